@@ -1,0 +1,1 @@
+"""controller_target: the MCU firmware emulator (TCP client of the plant)."""

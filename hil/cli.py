@@ -1,0 +1,54 @@
+"""``hil``: one entry point, one subcommand per workflow.
+
+Each subcommand lives in its own module exposing ``add_parser(subparsers)`` (which sets
+``func`` on its parser); user errors surface as one line on stderr and a non-zero exit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from protocol import ProtocolError
+from protocol.config import ConfigError
+
+from . import __version__
+from .errors import UserError
+
+# (module, summary) in the order --help lists them.
+COMMANDS = [
+    ("hil.up", "up"),
+    ("hil.config_cmd", "config"),
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="hil",
+        description="Hardware-in-the-loop workbench for robot-arm joint control "
+                    "(PUMA560 built in): a simulated plant and an MCU-firmware emulator over TCP.",
+    )
+    parser.add_argument("--version", action="version", version=f"hil {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for module, _ in COMMANDS:
+        importlib.import_module(module).add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (UserError, ConfigError, ProtocolError) as exc:
+        print(f"hil {args.command}: error: {exc}", file=sys.stderr)
+        return getattr(exc, "exit_code", 2)
+    except KeyboardInterrupt:
+        print(f"hil {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""plant_server: the simulated arm behind TCP port 50001."""
