@@ -20,6 +20,7 @@ from .errors import UserError
 COMMANDS = [
     ("hil.up", "up"),
     ("hil.config_cmd", "config"),
+    ("hil.invdyn", "invdyn"),
 ]
 
 
