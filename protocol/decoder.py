@@ -123,6 +123,23 @@ class Decoder:
     def error(self) -> RemoteProtocolError | None:
         return self._error
 
+    def skip_bad_frame(self) -> bool:
+        """After a NON_FINITE error, drop that frame and leave the error state.
+
+        Only a frame that was complete and aligned but carried NaN/Inf can be skipped (the
+        stream is still in sync, so the plant can reject one bad command and keep the
+        connection); every other error stays final. Returns True if the decoder resumed.
+        """
+        err = self._error
+        if err is None or err.code != E.NON_FINITE:
+            return False
+        if self.wire is Wire.RAW:
+            self._consume(self._payload)
+            self.frames_decoded += 1
+        self._error = None
+        self._deferred = None
+        return True
+
     def feed(self, data: bytes | bytearray | memoryview) -> None:
         """Append received bytes; ``b""`` marks end of stream."""
         if self._eof:

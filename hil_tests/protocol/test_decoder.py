@@ -225,3 +225,31 @@ def test_decoder_rejects_bad_arguments():
         Decoder(FrameKind.HELLO, 6)
     with pytest.raises(LocalProtocolError, match=r"joint count in \[1, 255\], got 0"):
         Decoder(FrameKind.STATE, 0)
+
+
+@pytest.mark.parametrize("wire", ["raw", "framed"])
+def test_a_non_finite_frame_can_be_skipped_and_the_stream_goes_on(wire):
+    good = encode(CommandFrame([0.5] * 6), wire)
+    bad = CommandFrame._trusted(np.array([0.5, 0.5, float("nan"), 0.5, 0.5, 0.5]))
+    if wire == "raw":
+        bad_bytes = struct.pack("<6f", *bad.duty)
+    else:
+        bad_bytes = framed(3, struct.pack("<6f", *bad.duty), seq=1)
+    dec = Decoder(FrameKind.COMMAND, 6, wire)
+    dec.feed(good + bad_bytes + good)
+    assert isinstance(dec.next_frame(), CommandFrame)
+    with pytest.raises(RemoteProtocolError, match=r"duty\[2\] is nan"):
+        dec.next_frame()
+    assert dec.skip_bad_frame()
+    assert dec.next_frame() == expected_frame(CommandFrame([0.5] * 6))
+    assert dec.next_frame() is NEED_DATA
+
+
+def test_other_errors_cannot_be_skipped():
+    dec = Decoder(FrameKind.STATE, 6)
+    dec.feed(struct.pack(">12f", *Q6, *T6))
+    with pytest.raises(RemoteProtocolError):
+        dec.next_frame()
+    assert not dec.skip_bad_frame()
+    with pytest.raises(RemoteProtocolError, match="big-endian"):
+        dec.next_frame()

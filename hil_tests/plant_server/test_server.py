@@ -1,0 +1,239 @@
+"""plant_server end to end: a separate process and a client made of socket + struct only,
+reading and writing fixed-size blocks the way a Simulink TCP/IP block does."""
+
+import json
+import signal
+import socket
+import struct
+import time
+
+import numpy as np
+import pytest
+
+from protocol import (CommandFrame, Decoder, FrameKind, HelloFrame, RefuseFrame, StateFrame,
+                      encode)
+from robot_model import RobotModel
+
+from hil_tests.programs import plant
+
+
+class BlockClient:
+    """What a Simulink TCP/IP Receive/Send pair does: fixed-size float32 blocks."""
+
+    def __init__(self, port, n=6, timeout=5.0):
+        self.n = n
+        self.s = socket.create_connection(("127.0.0.1", port), timeout=timeout)
+        self.s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+    def read(self, nbytes):
+        buf = b""
+        while len(buf) < nbytes:
+            chunk = self.s.recv(nbytes - len(buf))
+            if not chunk:
+                raise EOFError(f"closed after {len(buf)} of {nbytes} bytes")
+            buf += chunk
+        return buf
+
+    def state(self):
+        v = struct.unpack(f"<{2 * self.n}f", self.read(8 * self.n))
+        return np.array(v[:self.n]), np.array(v[self.n:])
+
+    def send(self, duty):
+        self.s.sendall(struct.pack(f"<{self.n}f", *duty))
+
+    def close(self):
+        self.s.close()
+
+
+def lockstep_rollout(port, steps, duty=(0.0,) * 6):
+    c = BlockClient(port)
+    qs = [c.state()[0]]
+    raw = []
+    for _ in range(steps):
+        c.send(duty)
+        q, tau = c.state()
+        qs.append(q)
+        raw.append(np.concatenate((q, tau)).astype("<f4").tobytes())
+    c.close()
+    return np.array(qs), raw
+
+
+def test_zero_duty_arm_falls_as_the_dynamics_predict(tmp_path):
+    m = RobotModel.puma560()
+    cfg = tmp_path / "nofriction.toml"
+    cfg.write_text('[plant]\nfriction = "none"\n')
+    with plant("--mode", "lockstep", "--config", str(cfg)) as p:
+        qs, _ = lockstep_rollout(p.port, 20)
+    q0 = m.pose("qs")
+    np.testing.assert_allclose(qs[0], q0, atol=1e-7)
+    # from rest under gravity alone: q_N = qdd0 h^2 N (N + 1) / 2 for N semi-implicit Euler
+    # substeps of h (the curve bends slightly as the pose changes: 1 % tolerance)
+    qdd0 = m.accel(q0, np.zeros(6), np.zeros(6))
+    n_sub, h = 50, 1e-3 / 5
+    expected = 0.5 * qdd0 * h * h * n_sub * (n_sub + 1)
+    moving = np.abs(expected) > 1e-6
+    np.testing.assert_allclose((qs[10] - q0)[moving], expected[moving], rtol=0.01, atol=5e-8)
+    assert qs[20][1] < qs[10][1] < q0[1]  # joint 2 (upper arm) drops
+
+
+def test_lockstep_is_deterministic_byte_for_byte():
+    with plant("--mode", "lockstep") as p1:
+        _, a = lockstep_rollout(p1.port, 200, duty=(0.05, -0.1, 0.02, 0.0, 0.01, 0.0))
+    with plant("--mode", "lockstep") as p2:
+        _, b = lockstep_rollout(p2.port, 200, duty=(0.05, -0.1, 0.02, 0.0, 0.01, 0.0))
+    assert a == b
+
+
+def test_reconnect_resumes_from_the_same_state():
+    with plant("--mode", "lockstep") as p:
+        c = BlockClient(p.port)
+        c.state()
+        for _ in range(50):
+            c.send([0.0] * 6)
+            last = c.state()
+        c.close()
+        p.wait_for_stderr("disconnected")
+        c2 = BlockClient(p.port)
+        first = c2.state()
+        np.testing.assert_array_equal(first[0], last[0])
+        c2.send([0.0] * 6)
+        assert c2.state()[0][1] < first[0][1]
+        c2.close()
+
+
+def test_second_controller_is_refused_and_the_first_undisturbed():
+    with plant("--mode", "lockstep") as p:
+        c = BlockClient(p.port)
+        c.state()
+        intruder = socket.create_connection(("127.0.0.1", p.port), timeout=5)
+        assert intruder.recv(100) == b""  # closed at once (raw mode has no text channel)
+        intruder.close()
+        p.wait_for_stderr(r"refused controller .* is already connected")
+        c.send([0.0] * 6)
+        c.state()
+        c.close()
+
+
+def test_second_controller_gets_a_refuse_frame_in_framed_mode():
+    with plant("--mode", "lockstep", "--wire", "framed") as p:
+        first = socket.create_connection(("127.0.0.1", p.port), timeout=5)
+        d1 = Decoder(FrameKind.STATE, 6, "framed")
+        d1.feed(first.recv(200))
+        assert isinstance(d1.next_frame(), HelloFrame)
+        second = socket.create_connection(("127.0.0.1", p.port), timeout=5)
+        d = Decoder(FrameKind.STATE, 6, "framed")
+        data = b""
+        while chunk := second.recv(4096):
+            data += chunk
+        d.feed(data)
+        f = d.next_frame()
+        assert isinstance(f, RefuseFrame)
+        assert "already connected" in f.reason
+        first.close()
+        second.close()
+
+
+def test_duty_out_of_range_is_rejected_and_the_connection_kept():
+    with plant("--mode", "lockstep") as p:
+        c = BlockClient(p.port)
+        c.state()
+        c.send([0.2] * 6)
+        assert np.abs(c.state()[1]).max() > 0  # drives on: torque applied
+        c.send([0.0, 1.5, 0.0, 0.0, 0.0, 0.0])
+        q, tau = c.state()
+        assert np.all(tau == 0.0)  # rejected: drives disabled for that period
+        c.send([float("nan")] + [0.0] * 5)
+        q, tau = c.state()
+        assert np.all(tau == 0.0)
+        c.send([0.2] * 6)
+        assert np.abs(c.state()[1]).max() > 0  # valid commands re-enable the drives
+        c.close()
+        line = p.wait_for_stderr(r"duty\[1\] \(joint 2\) = 1\.5 is outside \[-1, 1\]")
+        assert "drives disabled" in line
+        p.wait_for_stderr(r"duty\[0\] is nan")
+
+
+@pytest.mark.parametrize("garbage,why", [
+    (struct.pack(">6f", 0.5, 0.5, 0.5, 0.5, 0.5, 0.5), "big-endian"),
+    (struct.pack("<6f", 1e20, 0, 0, 0, 0, 0), "implausible"),
+])
+def test_undecodable_stream_closes_with_the_reason(garbage, why):
+    with plant("--mode", "lockstep") as p:
+        c = BlockClient(p.port)
+        c.state()
+        c.s.sendall(garbage)
+        with pytest.raises((EOFError, ConnectionResetError)):
+            c.state()
+        p.wait_for_stderr(why)
+        # the plant survives and serves the next controller
+        c2 = BlockClient(p.port)
+        c2.state()
+        c2.close()
+
+
+def test_lockstep_step_timeout_closes_a_silent_controller():
+    with plant("--mode", "lockstep", "--step-timeout", "0.3") as p:
+        c = BlockClient(p.port)
+        c.state()
+        t0 = time.monotonic()
+        with pytest.raises(EOFError):
+            c.state()  # we never send a command
+        waited = time.monotonic() - t0
+        assert 0.25 < waited < 3.0
+        p.wait_for_stderr(r"no command for 0\.3 s in lockstep")
+
+
+def test_realtime_streams_at_1khz_and_the_watchdog_trips_after_50_ms():
+    with plant("--mode", "realtime", "--wire", "framed") as p:
+        s = socket.create_connection(("127.0.0.1", p.port), timeout=5)
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        dec = Decoder(FrameKind.STATE, 6, "framed")
+        s.sendall(encode(HelloFrame(6, 0.001, "realtime", 2), "framed"))
+        frames = []
+
+        def pump(until):
+            while time.monotonic() < until:
+                dec.feed(s.recv(65536))
+                while isinstance(f := dec.next_frame(), (StateFrame, HelloFrame)):
+                    if isinstance(f, StateFrame):
+                        frames.append((time.monotonic(), f))
+
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 0.3:  # 0.3 s of commands at ~1 kHz, enable flag set
+            s.sendall(encode(CommandFrame([0.0] * 6, flags=1), "framed"))
+            pump(time.monotonic() + 0.001)
+        t_last = time.monotonic()
+        assert frames[-1][1].drives_enabled
+        pump(t_last + 0.4)
+        s.close()
+    rate = [f for t, f in frames if t0 + 0.05 < t < t_last]
+    span_s = rate[-1].sim_time_s - rate[0].sim_time_s
+    assert (len(rate) - 1) / span_s == pytest.approx(1000, rel=0.05)  # frames per simulated second
+    off = next(t for t, f in frames if t > t_last and not f.drives_enabled)
+    assert 0.045 < off - t_last < 0.25  # 50 ms watchdog (+ scheduling on a loaded CI machine)
+    assert "drive watchdog: no valid command for" in p.stderr
+
+
+def test_sigterm_exits_cleanly_and_writes_stats(tmp_path):
+    stats = tmp_path / "stats.json"
+    p = plant("--mode", "lockstep", "--stats", str(stats))
+    c = BlockClient(p.port)
+    c.state()
+    for _ in range(10):
+        c.send([0.0] * 6)
+        c.state()
+    assert p.stop(signal.SIGTERM) == 0
+    data = json.loads(stats.read_text())
+    assert data["steps"] == 10 and data["commands"] == 10 and data["connections"] == 1
+    assert "drives disabled" in p.stderr
+    c.close()
+
+
+def test_bad_flag_value_is_one_line_without_traceback(tmp_path):
+    from hil_tests.programs import Program
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[plant]\nfriction = 'sticky'\n")
+    p = Program("plant_server", "--config", str(cfg))
+    assert p.wait() == 2
+    assert "plant.friction = 'sticky': expected one of 'none', 'viscous_coulomb', 'lugre'" in p.stderr
+    assert "Traceback" not in p.stderr

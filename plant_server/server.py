@@ -1,0 +1,409 @@
+"""The TCP shell around the plant core: one controller at a time on 127.0.0.1:50001.
+
+Pacing
+* lockstep: on connect (after the hello exchange on the framed wire) the plant sends the
+  current state; each command advances one control period and is answered by the next
+  state. No command within ``plant.step_timeout_s`` ends the connection with a diagnosis;
+  the plant keeps its state and resumes with the next controller.
+* realtime: a physics thread integrates on the wall clock with absolute deadlines and
+  publishes a state frame every ``1/state_rate_hz``; the last valid command is held; state
+  frames are latest-value (dropped and counted when the client reads too slowly). The drive
+  watchdog disables the drives after ``plant.cmd_timeout_s`` without a valid command.
+
+Robustness: a second controller is refused with a reason (framed: a refuse frame), unless
+``takeover``; a command with |duty| > 1 is rejected (drives disabled, reason logged,
+connection kept); undecodable bytes close the connection with the reason logged.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from protocol import (CommandFrame, Decoder, FrameKind, HelloFrame, Mode, RefuseFrame,
+                      RemoteProtocolError, Role, StateFrame, Wire, check_hello, encode)
+from protocol.clock import RealClock, reduce_timer_slack
+from protocol.config import Config
+from protocol.frames import FLAG_DRIVES_ENABLED
+from protocol.stats import LatencyStats
+
+from .core import Plant
+
+log = logging.getLogger("plant")
+
+DUTY_LIMIT = 1.0
+
+
+@dataclass
+class PlantStats:
+    """Counters reported at exit (and in ``--stats`` JSON)."""
+
+    steps: int = 0
+    commands: int = 0
+    rejected_commands: int = 0
+    watchdog_trips: int = 0
+    state_frames_sent: int = 0
+    state_frames_dropped: int = 0
+    connections: int = 0
+    refused: int = 0
+    disconnects: list = field(default_factory=list)
+    physics_overruns: int = 0
+    physics_lateness: LatencyStats = field(default_factory=LatencyStats)
+    send_lateness: LatencyStats = field(default_factory=LatencyStats)
+
+    def as_dict(self) -> dict:
+        return {
+            "steps": self.steps, "commands": self.commands,
+            "rejected_commands": self.rejected_commands, "watchdog_trips": self.watchdog_trips,
+            "state_frames_sent": self.state_frames_sent,
+            "state_frames_dropped": self.state_frames_dropped,
+            "connections": self.connections, "refused": self.refused,
+            "disconnects": self.disconnects[-50:],
+            "physics_overruns": self.physics_overruns,
+            "physics_lateness_us": self.physics_lateness.summary_us(),
+            "send_lateness_us": self.send_lateness.summary_us(),
+        }
+
+
+class _Connection(asyncio.Protocol):
+    """One controller connection: decodes commands, hands them to the server."""
+
+    def __init__(self, server: "PlantServer") -> None:
+        self.server = server
+        self.transport: asyncio.Transport | None = None
+        self.peer = "?"
+        self.decoder = Decoder(FrameKind.COMMAND, server.n, server.wire)
+        self.hello_ok = server.wire is Wire.RAW
+        self.closed = False
+        self.close_reason = ""
+
+    # asyncio callbacks ------------------------------------------------------------
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]
+        sock = transport.get_extra_info("socket")
+        if sock is not None:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        peer = transport.get_extra_info("peername")
+        self.peer = f"{peer[0]}:{peer[1]}" if peer else "?"
+        self.server.on_connect(self)
+
+    def data_received(self, data: bytes) -> None:
+        if self.closed:
+            return
+        dec = self.decoder
+        dec.feed(data)
+        while not self.closed:
+            try:
+                frame = dec.next_frame()
+            except RemoteProtocolError as exc:
+                if dec.skip_bad_frame():  # NaN/Inf in an aligned frame: reject it, keep going
+                    self.server.on_command(self, None, problem=f"command rejected: {exc}")
+                    continue
+                self.close(f"undecodable data from the controller: {exc}", refuse=True)
+                return
+            if frame.__class__ is CommandFrame:
+                self.server.on_command(self, frame)
+            elif isinstance(frame, HelloFrame):
+                self.server.on_hello(self, frame)
+            else:  # NEED_DATA (CLOSED cannot happen before eof_received)
+                return
+
+    def eof_received(self) -> bool:
+        try:
+            self.decoder.feed(b"")
+            self.decoder.next_frame()
+        except RemoteProtocolError as exc:
+            self.close_reason = self.close_reason or f"controller closed mid-frame: {exc}"
+        return False
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self.closed = True
+        reason = self.close_reason or (f"connection lost: {exc}" if exc else "controller closed the connection")
+        self.server.on_disconnect(self, reason)
+
+    # actions ----------------------------------------------------------------------
+    def send(self, data: bytes) -> None:
+        if not self.closed and self.transport is not None:
+            self.transport.write(data)
+
+    def close(self, reason: str, *, refuse: bool = False) -> None:
+        if self.closed:
+            return
+        self.close_reason = reason
+        if refuse and self.server.wire is Wire.FRAMED and self.transport is not None:
+            self.transport.write(encode(RefuseFrame(reason), Wire.FRAMED))
+        self.closed = True
+        if self.transport is not None:
+            self.transport.close()
+
+
+class PlantServer:
+    """Serve ``plant`` to one controller at a time, paced by ``cfg.link.mode``."""
+
+    def __init__(self, cfg: Config, plant: Plant, *, host: str, port: int,
+                 recorder=None) -> None:
+        self.cfg = cfg
+        self.plant = plant
+        self.n = plant.n
+        self.host, self.port = host, port
+        self.wire = Wire.parse(cfg.link.wire)
+        self.mode = Mode.parse(cfg.link.mode)
+        self.period_s = cfg.controller.period_s
+        self.stats = PlantStats()
+        self.recorder = recorder
+        self.active: _Connection | None = None
+        self._server: asyncio.base_events.Server | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stopping = asyncio.Event()
+        self._hello = HelloFrame(self.n, self.period_s, self.mode, Role.PLANT)
+        self._seq = 0
+        self._ack = 0
+        self._step_timer: asyncio.TimerHandle | None = None
+        self._switch = self._switch_substeps()
+        # realtime shared state (physics thread <-> loop thread); single assignments only
+        self._cmd_duty = np.zeros(self.n)
+        self._cmd_time = -math.inf
+        self._drive_reason = "no controller connected"
+        self._physics: threading.Thread | None = None
+        self._physics_stop = threading.Event()
+        self._state_lock = threading.Lock()
+        self.bound_port = port
+
+    # ------------------------------------------------------------------ lifecycle
+    def _switch_substeps(self) -> int:
+        d = self.cfg.controller.delays
+        latency_s = (d.sensor_us + d.compute_us + d.actuation_us) * 1e-6
+        n_sub = max(1, int(math.ceil(self.period_s * self.plant.p.physics_rate_hz - 1e-9)))
+        return min(n_sub, int(round(latency_s / (self.period_s / n_sub))))
+
+    async def start(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._server = await self._loop.create_server(lambda: _Connection(self), self.host, self.port,
+                                                      reuse_address=True)
+        self.bound_port = self._server.sockets[0].getsockname()[1]
+        if self.mode is Mode.REALTIME:
+            self._physics = threading.Thread(target=self._physics_loop, name="physics", daemon=True)
+            self._physics.start()
+
+    async def wait_closed(self) -> None:
+        await self._stopping.wait()
+
+    def request_stop(self, why: str) -> None:
+        """Orderly shutdown: stop accepting, drives off, close the controller, stop physics."""
+        if self._stopping.is_set():
+            return
+        log.info("shutting down (%s): drives disabled", why)
+        if self._server is not None:
+            self._server.close()
+        self.plant.set_drives(False)
+        if self.active is not None:
+            self.active.close(f"plant shutting down ({why})", refuse=True)
+        self._physics_stop.set()
+        if self._physics is not None:
+            self._physics.join(timeout=2.0)
+        self._stopping.set()
+
+    # ------------------------------------------------------------------ connections
+    def on_connect(self, conn: _Connection) -> None:
+        if self.active is not None and not self.active.closed:
+            if not self.cfg.plant.takeover:
+                self.stats.refused += 1
+                reason = (f"refused controller {conn.peer}: controller {self.active.peer} is already "
+                          "connected (one controller at a time; start the plant with --takeover to "
+                          "let a new connection replace it)")
+                log.warning(reason)
+                conn.close(reason, refuse=True)
+                return
+            log.warning("controller %s takes over from %s (--takeover)", conn.peer, self.active.peer)
+            self.active.close(f"replaced by controller {conn.peer} (--takeover)", refuse=True)
+        self.active = conn
+        self.stats.connections += 1
+        log.info("controller connected from %s", conn.peer)
+        self._event("connect", f"controller connected from {conn.peer}")
+        if self.wire is Wire.FRAMED:
+            conn.send(encode(self._hello, Wire.FRAMED))
+        else:
+            self._start_streaming(conn)
+
+    def on_hello(self, conn: _Connection, hello: HelloFrame) -> None:
+        try:
+            check_hello(self._hello, hello)
+        except RemoteProtocolError as exc:
+            log.error("refusing controller %s: %s", conn.peer, exc)
+            conn.close(str(exc), refuse=True)
+            return
+        if not conn.hello_ok:
+            conn.hello_ok = True
+            self._start_streaming(conn)
+
+    def _start_streaming(self, conn: _Connection) -> None:
+        if self.mode is Mode.LOCKSTEP:
+            self._send_state(conn, self.plant.state)
+            self._arm_step_timer(conn)
+        # realtime: the physics thread streams to self.active
+
+    def on_disconnect(self, conn: _Connection, reason: str) -> None:
+        if conn is not self.active:
+            return
+        self.active = None
+        self._cancel_step_timer()
+        self.plant.set_drives(False)
+        self._drive_reason = "no controller connected"
+        self._cmd_time = -math.inf
+        self.stats.disconnects.append({"t_s": round(self.plant.t_s, 6), "peer": conn.peer,
+                                       "reason": reason})
+        log.info("controller %s disconnected: %s; drives disabled, waiting for a controller",
+                 conn.peer, reason)
+        self._event("disconnect", f"controller {conn.peer} disconnected: {reason}")
+
+    # ------------------------------------------------------------------ commands
+    def _validate(self, frame: CommandFrame) -> str | None:
+        if frame.duty.shape[0] != self.n:  # pragma: no cover - the decoder guarantees n
+            return f"command has {frame.duty.shape[0]} duties, expected {self.n}"
+        bad = np.flatnonzero(np.abs(frame.duty) > DUTY_LIMIT)
+        if bad.size:
+            j = int(bad[0])
+            return (f"command rejected: duty[{j}] (joint {j + 1}) = {frame.duty[j]:.6g} is outside "
+                    f"[-1, 1]; drives disabled until a valid command arrives")
+        return None
+
+    def on_command(self, conn: _Connection, frame: CommandFrame | None, problem: str | None = None) -> None:
+        """A command arrived (``frame``), or one that could not be used (``problem``)."""
+        if conn is not self.active or not conn.hello_ok:
+            return
+        self.stats.commands += 1
+        if frame is not None:
+            if self.recorder is not None:
+                self.recorder.wire_frame("upstream", frame, self.plant.t_s)
+            problem = self._validate(frame)
+        else:
+            problem = f"{problem}; drives disabled until a valid command arrives"
+        enable = problem is None
+        if problem is not None:
+            self.stats.rejected_commands += 1
+            if self.plant.drives_enabled or self.stats.rejected_commands <= 3:
+                log.warning(problem)
+            self._event("command_rejected", problem)
+        elif self.wire is Wire.FRAMED and not frame.flags & FLAG_DRIVES_ENABLED:
+            enable = False  # the controller asks for drives off (ESTOP / SAFE_STOP)
+        if self.mode is Mode.LOCKSTEP:
+            if frame is not None:
+                self._ack = frame.seq
+            self._lockstep_step(conn, frame.duty if problem is None else None, enable)
+        else:
+            if problem is None:
+                self._cmd_duty = frame.duty
+                self._cmd_time = time.perf_counter()
+                self._ack = frame.seq
+                if enable != self.plant.drives_enabled:
+                    self._set_drives_rt(enable, "valid commands resumed" if enable
+                                        else "controller requested drives off")
+            else:
+                self._set_drives_rt(False, problem)
+
+    def _lockstep_step(self, conn: _Connection, duty: np.ndarray | None, enable: bool) -> None:
+        if enable != self.plant.drives_enabled:
+            self.plant.set_drives(enable)
+        if duty is None:
+            duty = np.zeros(self.n)
+        state = self.plant.step(duty, self.period_s, switch_substeps=self._switch)
+        self.stats.steps += 1
+        self._send_state(conn, state)
+        self._arm_step_timer(conn)
+
+    def _arm_step_timer(self, conn: _Connection) -> None:
+        self._cancel_step_timer()
+        assert self._loop is not None
+        self._step_timer = self._loop.call_later(self.cfg.plant.step_timeout_s, self._step_timeout, conn)
+
+    def _cancel_step_timer(self) -> None:
+        if self._step_timer is not None:
+            self._step_timer.cancel()
+            self._step_timer = None
+
+    def _step_timeout(self, conn: _Connection) -> None:
+        if conn is self.active and not conn.closed:
+            reason = (f"no command for {self.cfg.plant.step_timeout_s:g} s in lockstep (step timeout "
+                      f"after state {self._seq}); closing the connection, the plant keeps its state")
+            log.warning(reason)
+            conn.close(reason, refuse=True)
+
+    def _send_state(self, conn: _Connection, state) -> None:
+        flags = FLAG_DRIVES_ENABLED if state.drives_enabled else 0
+        frame = StateFrame._trusted(state.q_meas_rad, state.tau_nm, self._seq & 0xFFFFFFFF,
+                                    self._ack & 0xFFFFFFFF, state.t_s, flags)
+        self._seq += 1
+        conn.send(encode(frame, self.wire))
+        self.stats.state_frames_sent += 1
+        if self.recorder is not None:
+            self.recorder.wire_frame("downstream", frame, state.t_s)
+            self.recorder.plant_state(state)
+
+    def _event(self, kind: str, text: str) -> None:
+        if self.recorder is not None:
+            self.recorder.event(kind, text, self.plant.t_s)
+
+    # ------------------------------------------------------------------ realtime
+    def _set_drives_rt(self, enabled: bool, reason: str) -> None:
+        with self._state_lock:
+            if enabled == self.plant.drives_enabled:
+                return
+            self.plant.set_drives(enabled)
+            self._drive_reason = reason
+        log.info("drives %s: %s", "enabled" if enabled else "disabled", reason)
+        self._event("drives", f"drives {'enabled' if enabled else 'disabled'}: {reason}")
+
+    def _physics_loop(self) -> None:
+        reduce_timer_slack()
+        clock = RealClock(spin_s=30e-6)
+        h = 1.0 / self.plant.p.physics_rate_hz
+        per_frame = max(1, int(round(self.plant.p.physics_rate_hz / self.cfg.plant.state_rate_hz)))
+        timeout = self.cfg.plant.cmd_timeout_s
+        t0 = clock.now()
+        k = 0
+        lat = self.stats.physics_lateness
+        while not self._physics_stop.is_set():
+            deadline = t0 + k * h
+            now = clock.sleep_until(deadline)
+            lat.add(now - deadline)
+            conn = self.active
+            if (self.plant.drives_enabled and conn is not None
+                    and now - self._cmd_time > timeout):
+                self.stats.watchdog_trips += 1
+                self._set_drives_rt(False, (
+                    f"drive watchdog: no valid command for {(now - self._cmd_time) * 1e3:.0f} ms "
+                    f"(limit {timeout * 1e3:.0f} ms)"))
+            with self._state_lock:
+                state = self.plant.step(self._cmd_duty, h)
+            self.stats.steps += 1
+            if k % per_frame == 0 and conn is not None and conn.hello_ok and not conn.closed:
+                self._loop.call_soon_threadsafe(self._send_rt, conn, state, deadline)  # type: ignore[union-attr]
+            k += 1
+            behind = clock.now() - (t0 + k * h)
+            if behind > 10 * h:  # fell far behind (VM stall): skip deadlines, keep sim time honest
+                skipped = int(behind / h)
+                self.stats.physics_overruns += skipped
+                for _ in range(min(skipped, 200)):
+                    with self._state_lock:
+                        self.plant.step(self._cmd_duty, h)
+                k += skipped
+
+    def _send_rt(self, conn: _Connection, state, deadline: float) -> None:
+        if conn.closed or conn.transport is None:
+            return
+        if conn.transport.get_write_buffer_size() > 2 * self.active_frame_bytes():
+            self.stats.state_frames_dropped += 1
+            return
+        self.stats.send_lateness.add(time.perf_counter() - deadline)
+        self._send_state(conn, state)
+
+    def active_frame_bytes(self) -> int:
+        from protocol import frame_size
+        return frame_size(FrameKind.STATE, self.n, self.wire)
