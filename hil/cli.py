@@ -19,6 +19,7 @@ from .errors import UserError
 # (module, summary) in the order --help lists them.
 COMMANDS = [
     ("hil.up", "up"),
+    ("hil.tune", "tune"),
     ("hil.config_cmd", "config"),
     ("hil.invdyn", "invdyn"),
 ]

@@ -1,17 +1,167 @@
-"""``hil up``: launch the plant and the controller and run a scenario."""
+"""``hil up``: launch the plant and the controller, run a scenario, print the report."""
 
 from __future__ import annotations
 
 import argparse
+import json
+import shutil
+import signal
 import sys
+import tempfile
+import time
+from pathlib import Path
+
+from . import report as R
+from .admin_client import request
+from .errors import UserError
+from .launcher import Launcher, port_holder
+from .session import apply_variant, effective_config, parse_set, scenario_names, write_config
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("up", help="launch plant and controller, run a scenario, report")
+    p = sub.add_parser(
+        "up", help="launch plant and controller, run a scenario, report",
+        description="Start plant_server and controller_target as two processes talking TCP, run "
+                    "a scenario on the arm and print a report: tracking error per joint, timing "
+                    "and state transitions. Ctrl-C stops both (controller first: drives off).")
+    p.add_argument("--mode", choices=("lockstep", "realtime"),
+                   help="lockstep (deterministic, as fast as possible; default) or realtime "
+                        "(wall clock, two independent clocks as on a rig; use it for hil tune)")
+    p.add_argument("--duration", type=float, metavar="S",
+                   help="run length in s (simulated in lockstep); 0 = until the scenario ends "
+                        "(default)")
+    p.add_argument("--scenario", metavar="NAME|FILE",
+                   help=f"built-in scenario ({', '.join(scenario_names())}) or a TOML file")
+    p.add_argument("--config", metavar="FILE", help="session TOML config (hil config --dump)")
+    p.add_argument("--wire", choices=("raw", "framed"), help="wire format (default raw)")
+    p.add_argument("--port", type=int, metavar="PORT", help="plant data port (default 50001; 0 = free)")
+    p.add_argument("--admin-port", type=int, metavar="PORT",
+                   help="controller admin port (default 50002; 0 = free)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a config key, e.g. --set controller.kp[2]=120 (repeatable)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    p.add_argument("--workdir", metavar="DIR", help="keep the session files (effective config, "
+                   "reports) in DIR instead of a temporary directory")
     p.set_defaults(func=run)
 
 
+def _overrides(args: argparse.Namespace) -> dict:
+    o = parse_set(args.set)
+    flags = {"link.mode": args.mode, "scenario.duration_s": args.duration, "link.wire": args.wire,
+             "link.port": args.port, "link.admin_port": args.admin_port}
+    o.update({k: v for k, v in flags.items() if v is not None})
+    return o
+
+
+class _Status:
+    """A live status line on a terminal (sim time, state, tracking error, lateness)."""
+
+    def __init__(self, enabled: bool, admin) -> None:
+        self.enabled = enabled
+        self.admin = admin
+        self.last = 0.0
+        self.width = 0
+
+    def poll(self) -> None:
+        if not self.enabled or self.admin is None or time.monotonic() - self.last < 0.3:
+            return
+        self.last = time.monotonic()
+        try:
+            st = request(self.admin, {"cmd": "status"}, timeout_s=0.5)
+        except UserError:
+            return
+        if not st.get("ok"):
+            return
+        rmse = " ".join(f"{x:.3f}" for x in st.get("rmse_rad", []))
+        lat = (st.get("timing") or {}).get("lateness_us") or {}
+        text = f"  t={st['t_s']:8.2f} s  {st['state']:<10} rmse [rad] {rmse or '-'}"
+        if lat.get("p99") is not None:
+            text += f"  lateness p99 {lat['p99']:.0f} us"
+        self.width = max(self.width, len(text))
+        sys.stderr.write("\r" + text.ljust(self.width))
+        sys.stderr.flush()
+
+    def clear(self) -> None:
+        if self.enabled and self.width:
+            sys.stderr.write("\r" + " " * self.width + "\r")
+            sys.stderr.flush()
+
+
+def run_session(cfg, workdir: Path, *, tty: bool, label: str = "") -> tuple[dict, int]:
+    """One plant + controller session; returns (merged report, exit code)."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    cfg_path = write_config(cfg, workdir / "session.toml")
+    for port, what in ((cfg.link.port, "plant data"), (cfg.link.admin_port, "controller admin")):
+        if port and (holder := port_holder(port)):
+            raise UserError(f"port {port} ({what}) is in use by {holder}; stop it, or choose "
+                            f"another port (--port / --admin-port, 0 = any free port)", exit_code=1)
+    launcher = Launcher(cfg_path, workdir)
+    hits = {"n": 0}
+
+    def on_sigint(signum, frame):
+        hits["n"] += 1
+        if hits["n"] > 1:
+            launcher.kill()
+            raise KeyboardInterrupt
+        launcher.interrupt()
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    previous_term = signal.signal(signal.SIGTERM, on_sigint)
+    try:
+        launcher.start()
+        status = _Status(tty, launcher.admin_address)
+        result = launcher.wait(on_poll=status.poll)
+        status.clear()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        signal.signal(signal.SIGTERM, previous_term)
+    exit_reason = result.failure
+    if result.interrupted:
+        exit_reason = "interrupted (Ctrl-C): controller and plant stopped, drives disabled"
+    rep = R.merge(result.controller_report, result.plant_stats, mode=cfg.link.mode,
+                  scenario=label or cfg.scenario.name, exit_reason=exit_reason)
+    if result.interrupted:
+        code = 130
+    elif result.failure or rep["exit"] != "ok":
+        code = 1
+    else:
+        code = 0
+    return rep, code
+
+
 def run(args: argparse.Namespace) -> int:
-    print("hil up: the plant and controller programs are not implemented yet; "
-          "only the protocol package and `hil config` work in this build", file=sys.stderr)
-    return 2
+    cfg, variants = effective_config(args.config, args.scenario, _overrides(args))
+    tmp = None
+    if args.workdir:
+        workdir = Path(args.workdir)
+    else:
+        tmp = workdir = Path(tempfile.mkdtemp(prefix="hil-session-"))
+    tty = sys.stderr.isatty() and not args.json
+    try:
+        if not variants:
+            rep, code = run_session(cfg, workdir, tty=tty)
+            print(json.dumps(rep, indent=1) if args.json else R.render(rep))
+            return code
+        results = []
+        code = 0
+        for i, v in enumerate(variants):
+            vcfg = apply_variant(cfg, v)
+            rep, vcode = run_session(vcfg, workdir / f"variant{i + 1}", tty=tty,
+                                     label=f"{cfg.scenario.name}: {v.name}")
+            results.append((v.name, rep))
+            code = max(code, vcode)
+            if not args.json:
+                print(R.render(rep))
+                print()
+            if vcode == 130:
+                break
+        if args.json:
+            print(json.dumps({"scenario": cfg.scenario.name, "mode": cfg.link.mode,
+                              "variants": [{"name": n, **r} for n, r in results],
+                              "exit": "ok" if code == 0 else "failed"}, indent=1))
+        else:
+            print(R.render_variants(results))
+        return code
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)

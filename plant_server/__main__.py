@@ -11,7 +11,7 @@ import signal
 import sys
 
 from protocol import ProtocolError, describe_sizes
-from protocol.config import ConfigError, load, with_overrides
+from protocol.config import ConfigError, load, with_flags
 
 from .core import Plant, PlantParams
 from .server import PlantServer
@@ -50,8 +50,7 @@ def config_from_args(args: argparse.Namespace):
              "plant.state_rate_hz": args.rate, "plant.physics_rate_hz": args.physics_rate,
              "plant.step_timeout_s": args.step_timeout, "plant.cmd_timeout_s": args.cmd_timeout,
              "plant.takeover": True if args.takeover else None}
-    overrides = {k: v for k, v in flags.items() if v is not None}
-    return with_overrides(cfg, overrides) if overrides else cfg
+    return with_flags(cfg, flags)
 
 
 async def serve(cfg, args) -> int:

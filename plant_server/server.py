@@ -31,14 +31,12 @@ from protocol import (CommandFrame, Decoder, FrameKind, HelloFrame, Mode, Refuse
                       RemoteProtocolError, Role, StateFrame, Wire, check_hello, encode)
 from protocol.clock import RealClock, reduce_timer_slack
 from protocol.config import Config
-from protocol.frames import FLAG_DRIVES_ENABLED
 from protocol.stats import LatencyStats
 
 from .core import Plant
+from .endpoint import PlantEndpoint
 
 log = logging.getLogger("plant")
-
-DUTY_LIMIT = 1.0
 
 
 @dataclass
@@ -163,10 +161,8 @@ class PlantServer:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stopping = asyncio.Event()
         self._hello = HelloFrame(self.n, self.period_s, self.mode, Role.PLANT)
-        self._seq = 0
-        self._ack = 0
+        self.endpoint = PlantEndpoint(cfg, plant)
         self._step_timer: asyncio.TimerHandle | None = None
-        self._switch = self._switch_substeps()
         # realtime shared state (physics thread <-> loop thread); single assignments only
         self._cmd_duty = np.zeros(self.n)
         self._cmd_time = -math.inf
@@ -177,12 +173,6 @@ class PlantServer:
         self.bound_port = port
 
     # ------------------------------------------------------------------ lifecycle
-    def _switch_substeps(self) -> int:
-        d = self.cfg.controller.delays
-        latency_s = (d.sensor_us + d.compute_us + d.actuation_us) * 1e-6
-        n_sub = max(1, int(math.ceil(self.period_s * self.plant.p.physics_rate_hz - 1e-9)))
-        return min(n_sub, int(round(latency_s / (self.period_s / n_sub))))
-
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
         self._server = await self._loop.create_server(lambda: _Connection(self), self.host, self.port,
@@ -264,59 +254,31 @@ class PlantServer:
         self._event("disconnect", f"controller {conn.peer} disconnected: {reason}")
 
     # ------------------------------------------------------------------ commands
-    def _validate(self, frame: CommandFrame) -> str | None:
-        if frame.duty.shape[0] != self.n:  # pragma: no cover - the decoder guarantees n
-            return f"command has {frame.duty.shape[0]} duties, expected {self.n}"
-        bad = np.flatnonzero(np.abs(frame.duty) > DUTY_LIMIT)
-        if bad.size:
-            j = int(bad[0])
-            return (f"command rejected: duty[{j}] (joint {j + 1}) = {frame.duty[j]:.6g} is outside "
-                    f"[-1, 1]; drives disabled until a valid command arrives")
-        return None
-
     def on_command(self, conn: _Connection, frame: CommandFrame | None, problem: str | None = None) -> None:
         """A command arrived (``frame``), or one that could not be used (``problem``)."""
         if conn is not self.active or not conn.hello_ok:
             return
         self.stats.commands += 1
-        if frame is not None:
-            if self.recorder is not None:
-                self.recorder.wire_frame("upstream", frame, self.plant.t_s)
-            problem = self._validate(frame)
+        if frame is not None and self.recorder is not None:
+            self.recorder.wire_frame("upstream", frame, self.plant.t_s)
+        if self.mode is Mode.LOCKSTEP:
+            state_frame, problem = self.endpoint.lockstep(frame, problem)
+            self.stats.steps += 1
+            self._send(conn, state_frame)
+            self._arm_step_timer(conn)
         else:
-            problem = f"{problem}; drives disabled until a valid command arrives"
-        enable = problem is None
+            duty, enable, problem = self.endpoint.decide(frame, problem)
+            if duty is not None:
+                self._cmd_duty = duty
+                self._cmd_time = time.perf_counter()
+            if enable != self.plant.drives_enabled:
+                self._set_drives_rt(enable, problem or ("valid commands resumed" if enable
+                                                        else "controller requested drives off"))
         if problem is not None:
             self.stats.rejected_commands += 1
-            if self.plant.drives_enabled or self.stats.rejected_commands <= 3:
-                log.warning(problem)
+            if self.stats.rejected_commands <= 3 or self.stats.rejected_commands % 1000 == 0:
+                log.warning("%s (%d rejected so far)", problem, self.stats.rejected_commands)
             self._event("command_rejected", problem)
-        elif self.wire is Wire.FRAMED and not frame.flags & FLAG_DRIVES_ENABLED:
-            enable = False  # the controller asks for drives off (ESTOP / SAFE_STOP)
-        if self.mode is Mode.LOCKSTEP:
-            if frame is not None:
-                self._ack = frame.seq
-            self._lockstep_step(conn, frame.duty if problem is None else None, enable)
-        else:
-            if problem is None:
-                self._cmd_duty = frame.duty
-                self._cmd_time = time.perf_counter()
-                self._ack = frame.seq
-                if enable != self.plant.drives_enabled:
-                    self._set_drives_rt(enable, "valid commands resumed" if enable
-                                        else "controller requested drives off")
-            else:
-                self._set_drives_rt(False, problem)
-
-    def _lockstep_step(self, conn: _Connection, duty: np.ndarray | None, enable: bool) -> None:
-        if enable != self.plant.drives_enabled:
-            self.plant.set_drives(enable)
-        if duty is None:
-            duty = np.zeros(self.n)
-        state = self.plant.step(duty, self.period_s, switch_substeps=self._switch)
-        self.stats.steps += 1
-        self._send_state(conn, state)
-        self._arm_step_timer(conn)
 
     def _arm_step_timer(self, conn: _Connection) -> None:
         self._cancel_step_timer()
@@ -331,20 +293,19 @@ class PlantServer:
     def _step_timeout(self, conn: _Connection) -> None:
         if conn is self.active and not conn.closed:
             reason = (f"no command for {self.cfg.plant.step_timeout_s:g} s in lockstep (step timeout "
-                      f"after state {self._seq}); closing the connection, the plant keeps its state")
+                      f"after state {self.endpoint.seq - 1}); closing the connection, the plant "
+                      "keeps its state")
             log.warning(reason)
             conn.close(reason, refuse=True)
 
     def _send_state(self, conn: _Connection, state) -> None:
-        flags = FLAG_DRIVES_ENABLED if state.drives_enabled else 0
-        frame = StateFrame._trusted(state.q_meas_rad, state.tau_nm, self._seq & 0xFFFFFFFF,
-                                    self._ack & 0xFFFFFFFF, state.t_s, flags)
-        self._seq += 1
+        self._send(conn, self.endpoint.state_frame(state))
+
+    def _send(self, conn: _Connection, frame: StateFrame) -> None:
         conn.send(encode(frame, self.wire))
         self.stats.state_frames_sent += 1
         if self.recorder is not None:
-            self.recorder.wire_frame("downstream", frame, state.t_s)
-            self.recorder.plant_state(state)
+            self.recorder.wire_frame("downstream", frame, frame.sim_time_s)
 
     def _event(self, kind: str, text: str) -> None:
         if self.recorder is not None:

@@ -55,6 +55,9 @@ class RobotConfig:
     payload_kg: float = _opt(0.0, "true payload mass at the tool flange", unit="kg", ge=0.0)
     payload_com_m: list = _opt([0.0, 0.0, 0.0], "payload centre of mass in the tool frame",
                                unit="m", kind="vec3")
+    link_mass_add_kg: Any = _opt(None, "point mass added at each link's centre of mass (the "
+                                 "plant's truth; seed 000 section 4.4: 1 kg on link 2)", unit="kg",
+                                 kind="joints", ge=0.0)
 
 
 @dataclass(frozen=True)
@@ -112,7 +115,8 @@ class PlantConfig:
     seed: int = _opt(0, "seed of the plant's random generator (noise)", ge=0)
     cmd_timeout_s: float = _opt(0.05, "drive watchdog: no valid command for this long disables "
                                 "the drives (realtime)", unit="s", gt=0.0)
-    brake_on_disable: bool = _opt(False, "engage holding brakes while the drives are disabled")
+    brake_on_disable: bool = _opt(True, "engage the holding brakes while the drives are disabled "
+                                  "(power-up, watchdog trip, framed-mode drives-off request)")
     step_timeout_s: float = _opt(1.0, "lockstep: longest wait for a command before the plant "
                                  "gives up on the controller", unit="s", gt=0.0)
     takeover: bool = _opt(False, "a new controller connection replaces the current one "
@@ -252,8 +256,8 @@ class ScenarioConfig:
                            kind="poses")
     move_s: Any = _opt(1.5, "jtraj duration of each move (one value or one per move)", unit="s",
                        kind="floats", gt=0.0)
-    hold_s: Any = _opt(0.5, "hold time after each move (one value or one per move)", unit="s",
-                       kind="floats", ge=0.0)
+    hold_s: Any = _opt([0.5, 0.5, 0.5, 1.0], "hold time after each move (one value or one per "
+                       "move)", unit="s", kind="floats", ge=0.0)
     start_delay_s: float = _opt(0.2, "hold at the start before the first move", unit="s", ge=0.0)
     duration_s: float = _opt(0.0, "run length; 0 = until the last hold ends", unit="s", ge=0.0)
     autostart: bool = _opt(True, "start the trajectory as soon as the controller is READY")
@@ -514,6 +518,12 @@ def with_overrides(cfg: Config, overrides: dict[str, Any], n_joints: int | None 
             vec[j - 1] = value
             node[part] = vec
     return from_dict(data)
+
+
+def with_flags(cfg: Config, flags: dict[str, Any]) -> Config:
+    """Apply command-line flags (``{"link.port": 5000, "link.mode": None, ...}``); None = unset."""
+    overrides = {k: v for k, v in flags.items() if v is not None}
+    return with_overrides(cfg, overrides) if overrides else cfg
 
 
 def dumps(cfg: Config) -> str:

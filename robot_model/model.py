@@ -146,10 +146,27 @@ class RobotModel:
             m = cls.puma560(armature=armature)
         else:
             m = cls.from_urdf(name, armature=armature)
+        added = getattr(robot_cfg, "link_mass_add_kg", None)
+        if added is not None:
+            m = m.with_link_mass(np.broadcast_to(np.asarray(added, dtype=float), (m.n,)))
         payload = float(robot_cfg.payload_kg or 0.0)
         if payload > 0.0:
             m = m.with_payload(payload, robot_cfg.payload_com_m)
         return m
+
+    def with_link_mass(self, added_kg: Iterable[float]) -> "RobotModel":
+        """A copy with ``added_kg[i]`` of point mass at link i's centre of mass (seed 000
+        section 4.4: ``puma560.links(2).m = 18.4`` for a 1 kg tool on link 2). The added mass
+        has no rotational inertia of its own; the centre of mass stays where it is."""
+        add = vector(added_kg, self._n, "link_mass_add_kg")
+        if (add < 0.0).any():
+            raise RobotModelError(f"link_mass_add_kg must be >= 0 for every link, got {add.tolist()}")
+        base = self._base.copy()
+        for j in range(1, self._n + 1):
+            if add[j - 1] > 0.0:
+                Y = base.inertias[j]
+                base.inertias[j] = Y + pin.Inertia(float(add[j - 1]), Y.lever.copy(), np.zeros((3, 3)))
+        return self._derive(base, self._payload_kg, self._payload_com_m)
 
     # ------------------------------------------------------------------ derived copies
     def with_payload(self, mass_kg: float, com_m: Iterable[float] = (0.0, 0.0, 0.0)

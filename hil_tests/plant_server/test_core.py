@@ -15,6 +15,7 @@ from hil_tests.plant_server import pendulum as P
 
 
 def make_plant(model, **plant_cfg):
+    plant_cfg.setdefault("brake_on_disable", False)  # let the arm move with the drives off
     cfg = from_dict({"plant": plant_cfg})
     return Plant(model, PlantParams.from_config(cfg, model))
 

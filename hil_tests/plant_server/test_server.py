@@ -200,15 +200,17 @@ def test_realtime_streams_at_1khz_and_the_watchdog_trips_after_50_ms():
 
         t0 = time.monotonic()
         while time.monotonic() - t0 < 0.3:  # 0.3 s of commands at ~1 kHz, enable flag set
+            t_last = time.monotonic()
             s.sendall(encode(CommandFrame([0.0] * 6, flags=1), "framed"))
             pump(time.monotonic() + 0.001)
-        t_last = time.monotonic()
         assert frames[-1][1].drives_enabled
         pump(t_last + 0.4)
         s.close()
-    rate = [f for t, f in frames if t0 + 0.05 < t < t_last]
-    span_s = rate[-1].sim_time_s - rate[0].sim_time_s
-    assert (len(rate) - 1) / span_s == pytest.approx(1000, rel=0.05)  # frames per simulated second
+    # one state frame per millisecond of simulated time; a slow reader loses frames
+    # (latest-value semantics) but never sees them bunched or late-stamped
+    steps = np.diff([f.sim_time_s for _, f in frames])
+    assert np.median(steps) == pytest.approx(0.001, abs=1e-6)
+    np.testing.assert_allclose(steps / 0.001, np.round(steps / 0.001), atol=1e-6)
     off = next(t for t, f in frames if t > t_last and not f.drives_enabled)
     assert 0.045 < off - t_last < 0.25  # 50 ms watchdog (+ scheduling on a loaded CI machine)
     assert "drive watchdog: no valid command for" in p.stderr

@@ -248,3 +248,23 @@ def test_non_finite_input_is_named(puma, fn, args, match):
         getattr(puma, fn)(*[bad[a] for a in args])
     with pytest.raises(RobotModelError, match="finite"):
         puma.rne_batch(np.full((3, 6), np.nan), np.zeros((3, 6)), np.zeros((3, 6)))
+
+
+def test_with_link_mass_adds_a_point_mass_at_the_link_com():
+    import pinocchio as pin
+    from robot_model import RobotModel as RM
+    m = RM.puma560()
+    m2 = m.with_link_mass([0, 1.0, 0, 0, 0, 0])
+    q = m.pose("qn")
+    # oracle: a 1 kg point at link 2's centre of mass adds m g times the horizontal lever of
+    # that point about joint 2's axis; measured through the Jacobian of the COM position
+    data = m.new_data()
+    pin.forwardKinematics(m.pin_model, data, q)
+    pin.updateFramePlacements(m.pin_model, data)
+    com_local = m.pin_model.inertias[2].lever
+    J = pin.computeJointJacobians(m.pin_model, data, q)
+    Jj = pin.getJointJacobian(m.pin_model, data, 2, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+    r = data.oMi[2].rotation @ com_local
+    Jp = Jj[:3] - np.cross(r, Jj[3:].T).T  # velocity of the COM point
+    expected = m.gravload(q) + (Jp.T @ np.array([0, 0, 9.81]))
+    np.testing.assert_allclose(m2.gravload(q), expected, rtol=1e-9, atol=1e-9)

@@ -1,0 +1,241 @@
+"""Smith predictor for a known loop delay of d control ticks (seed 002 section 6.2).
+
+A delay of d ticks between "command computed" and "its effect measured" (sensor, compute,
+actuation, network; ``link.delay_ms`` each way) costs phase margin in the feedback loop. The
+Smith predictor runs an undelayed internal model of the arm, driven by the torques actually
+sent, and feeds back, for both q and qd,
+
+    y_fb[k] = y_meas[k] + y_model[k] - y_model[k - d]
+
+If the model is exact, ``y_meas[k] = y_model[k - d]`` and the loop sees ``y_model[k]``, the
+undelayed output: the delay leaves the loop. Any model error shows up in ``y_meas[k] -
+y_model[k - d]`` and is fed back like a disturbance.
+
+Internal model (:class:`NominalDynamics`): the firmware's NOMINAL robot model (its
+``RobotModel.nominal(...)``, with the armature Jm G^2 when that model has it) with its
+nominal viscous and Coulomb friction, the Coulomb term tanh-regularised with the plant's
+smoothing velocity ``plant.coulomb_smoothing_rad_s``:
+
+    F(qd)   = B qd + Tc(sign qd) tanh(qd / v_eps)          (resists motion)
+    qdd     = M(q)^-1 (tau - F(qd) - C(q, qd) qd - g(q))   (``model.accel(q, qd, tau - F)``)
+
+integrated over one control period per tick, the torque held, in ``substeps`` semi-implicit
+Euler steps (``qd += h qdd; q += h qd``; 5 substeps of 0.2 ms at 1 kHz by default, as the
+plant's 5 kHz physics: the stiff regularised Coulomb slope Tc / v_eps needs them).
+
+Drift correction. An open-loop model of a real arm drifts away from it (mass errors,
+friction, a payload, the emulated actuation delay inside a period), and the model's M(q),
+g(q) and friction are then evaluated at the wrong place, so its prediction gets worse the
+longer it runs. Each tick the whole model trajectory, its current state AND its stored
+history, is shifted by
+
+    delta = L (y_meas[k] - y_model[k - d])          (q and qd, gain L per tick)
+
+Shifting the history with the state keeps ``y_model[k] - y_model[k - d]`` unchanged, so the
+correction never disturbs the fed-back signal directly; it only keeps the model where the
+arm is, with the error shrinking by (1 - L) per tick. ``L = 0`` is the textbook predictor;
+the default 0.05 per tick gives a 20-tick (20 ms at 1 kHz) time constant, slow next to the
+loop, fast next to the drift.
+
+Timing, per tick k: :meth:`SmithPredictor.update` first advances the model over the last
+period with the torque sent at tick k - 1 (the joint torque the drives were told to apply:
+``duty peak_torque`` after PWM quantisation and saturation), then forms y_fb from the
+measurement of tick k. The first call (and the first after :meth:`~SmithPredictor.reset`)
+initialises the model and its history from the measurement, the arm assumed at rest before.
+With ``d = 0`` the predictor is a pass-through and runs no model.
+
+Delay: ``controller.smith.delay_s``, or ``'auto'`` = 1.2 x the configured loop delay (the
+seed's margin), in whole ticks (nearest, :func:`controller_target.hal.delay.delay_ticks`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..hal import ParameterError, joint_array, set_frozen, whole_number
+from ..hal.delay import delay_ticks
+
+AUTO_DELAY_FACTOR = 1.2  # seed 002 section 6.2: model 1.2 x the measured delay
+
+
+@dataclass(frozen=True)
+class SmithParams:
+    """delay_ticks: modelled loop delay d (>= 0; 0 = pass-through); period_s: control period
+    [s]; substeps: model integration steps per period (>= 1); drift_gain: L per tick, [0, 1]."""
+
+    delay_ticks: int
+    period_s: float
+    substeps: int = 5
+    drift_gain: float = 0.05
+
+    def __post_init__(self) -> None:
+        set_frozen(self, delay_ticks=whole_number(self.delay_ticks, "delay_ticks", 0, "ticks"),
+                   substeps=whole_number(self.substeps, "substeps", 1))
+        if not (math.isfinite(self.period_s) and self.period_s > 0.0):
+            raise ParameterError(f"period_s = {self.period_s!r}: expected a period > 0 s")
+        if not (math.isfinite(self.drift_gain) and 0.0 <= self.drift_gain <= 1.0):
+            raise ParameterError(f"drift_gain = {self.drift_gain!r}: expected a gain per tick "
+                                 "in [0, 1] (0 = textbook predictor)")
+
+    @classmethod
+    def from_config(cls, smith: Any, period_s: float, loop_delay_s: float, substeps: int = 5,
+                    drift_gain: float = 0.05) -> "SmithParams":
+        """From ``[controller.smith]``: disabled -> d = 0 (pass-through); ``delay_s = 'auto'``
+        -> d = ticks of 1.2 x ``loop_delay_s`` (the configured round-trip delay [s])."""
+        if not smith.enabled:
+            ticks = 0
+        elif smith.delay_s == "auto":
+            ticks = delay_ticks(AUTO_DELAY_FACTOR * loop_delay_s, period_s)
+        else:
+            ticks = delay_ticks(float(smith.delay_s), period_s)
+        return cls(delay_ticks=ticks, period_s=period_s, substeps=substeps,
+                   drift_gain=drift_gain)
+
+
+class NominalDynamics:
+    """The nominal arm with friction: ``qdd = accel(q, qd, tau - F(qd))`` (module docstring).
+
+    model: a ``RobotModel`` (``accel``, ``n``); viscous_nms_rad: B (n,) [N m s/rad];
+    coulomb_nm: (n, 2) Coulomb levels for qd > 0 and qd < 0 [N m] (signs ignored: the
+    dataset's Tc- is negative); smoothing_rad_s: v_eps [rad/s] (> 0).
+    """
+
+    def __init__(self, model: Any, viscous_nms_rad: Any, coulomb_nm: Any,
+                 smoothing_rad_s: float) -> None:
+        n = int(model.n)
+        self.model = model
+        self.n = n
+        self.viscous_nms_rad = joint_array(viscous_nms_rad, n, "viscous_nms_rad", "N m s/rad",
+                                           min_value=0.0)
+        c = np.abs(np.array(coulomb_nm, dtype=np.float64))
+        if c.shape != (n, 2) or not np.isfinite(c).all():
+            raise ParameterError(f"coulomb_nm must be a finite ({n}, 2) array of [Tc+, Tc-] "
+                                 f"rows, got shape {c.shape}")
+        self.coulomb_pos_nm, self.coulomb_neg_nm = c[:, 0].copy(), c[:, 1].copy()
+        if not (math.isfinite(smoothing_rad_s) and smoothing_rad_s > 0.0):
+            raise ParameterError(f"smoothing_rad_s = {smoothing_rad_s!r}: expected a velocity "
+                                 "> 0 rad/s (plant.coulomb_smoothing_rad_s)")
+        self.smoothing_rad_s = float(smoothing_rad_s)
+        self._inv_eps = 1.0 / self.smoothing_rad_s
+        # Hot path: Pinocchio's ABA on the model's own pin_model (payload and armature
+        # included) with a private Data, skipping RobotModel.accel's argument checks; a model
+        # without pin_model (a test fake) goes through its accel().
+        pin_model = getattr(model, "pin_model", None)
+        if pin_model is not None:
+            import pinocchio as pin
+
+            data = model.new_data()
+            self._accel = lambda q, qd, tau: pin.aba(pin_model, data, q, qd, tau)
+        else:
+            self._accel = model.accel
+
+    @classmethod
+    def from_model(cls, model: Any, smoothing_rad_s: float,
+                   friction: bool = True) -> "NominalDynamics":
+        """From the nominal ``RobotModel`` and its drive data (``friction = False``: none)."""
+        drive = model.drive
+        k = 1.0 if friction else 0.0
+        return cls(model, k * np.asarray(drive.viscous_joint_nms_rad),
+                   k * np.asarray(drive.coulomb_joint_nm), smoothing_rad_s)
+
+    def friction_nm(self, qd_rad_s: np.ndarray) -> np.ndarray:
+        """F(qd) = B qd + Tc(sign qd) tanh(qd / v_eps) [N m] (n,), the torque resisting motion."""
+        level = np.where(qd_rad_s >= 0.0, self.coulomb_pos_nm, self.coulomb_neg_nm)
+        return self.viscous_nms_rad * qd_rad_s + level * np.tanh(qd_rad_s * self._inv_eps)
+
+    def advance(self, q_rad: np.ndarray, qd_rad_s: np.ndarray, tau_nm: np.ndarray,
+                dt_s: float, substeps: int) -> tuple[np.ndarray, np.ndarray]:
+        """Integrate ``dt_s`` with ``tau_nm`` held, in ``substeps`` semi-implicit Euler steps.
+
+        Returns new ``(q, qd)`` arrays (the inputs are not modified).
+        """
+        h = dt_s / substeps
+        q = np.array(q_rad, dtype=np.float64)
+        qd = np.array(qd_rad_s, dtype=np.float64)
+        tau = np.asarray(tau_nm, dtype=np.float64)
+        accel, friction = self._accel, self.friction_nm
+        for _ in range(substeps):
+            qd += h * accel(q, qd, tau - friction(qd))
+            q += h * qd
+        return q, qd
+
+
+class SmithPredictor:
+    """Smith predictor with drift correction over a :class:`NominalDynamics` model.
+
+    ``update(q_meas, qd_meas, tau_sent)`` once per tick returns ``(q_fb, qd_fb)`` (n,) for
+    the feedback law; see the module docstring for the law, the timing and the correction.
+    """
+
+    def __init__(self, dynamics: NominalDynamics, params: SmithParams) -> None:
+        self.dynamics = dynamics
+        self.params = params
+        n, d = dynamics.n, params.delay_ticks
+        self._q = np.zeros(n)
+        self._qd = np.zeros(n)
+        self._hist_q = np.zeros((d, n))
+        self._hist_qd = np.zeros((d, n))
+        self._i = 0
+        self._started = False
+
+    @property
+    def delay_ticks(self) -> int:
+        """The modelled delay d [ticks]."""
+        return self.params.delay_ticks
+
+    @property
+    def model_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """The model's current (q [rad], qd [rad/s]), copies, (n,) each."""
+        return self._q.copy(), self._qd.copy()
+
+    def reset(self) -> None:
+        """Forget the model: the next :meth:`update` re-initialises it from the measurement."""
+        self._started = False
+
+    def update(self, q_meas_rad: Any, qd_meas_rad_s: Any,
+               tau_sent_nm: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        """One tick: advance the model with the torque sent last tick, return (q_fb, qd_fb).
+
+        q_meas_rad, qd_meas_rad_s (n,): this tick's (delayed) measurement; tau_sent_nm (n,):
+        the joint torque commanded at the previous tick [N m], ignored on the first call.
+        """
+        q_m = np.asarray(q_meas_rad, dtype=np.float64)
+        qd_m = np.asarray(qd_meas_rad_s, dtype=np.float64)
+        p = self.params
+        d = p.delay_ticks
+        if d == 0:
+            return q_m.copy(), qd_m.copy()
+        if not self._started:
+            self._q, self._qd = q_m.copy(), qd_m.copy()
+            self._hist_q[:] = q_m
+            self._hist_qd[:] = qd_m
+            self._i = 0
+            self._started = True
+        else:
+            if tau_sent_nm is None:
+                raise ParameterError("tau_sent_nm is None: after the first update the predictor "
+                                     "needs the torque sent at the previous tick (zeros while "
+                                     "the drives are off)")
+            self._q, self._qd = self.dynamics.advance(self._q, self._qd, tau_sent_nm,
+                                                      p.period_s, p.substeps)
+        i = self._i
+        q_old, qd_old = self._hist_q[i].copy(), self._hist_qd[i].copy()   # y_model[k - d]
+        self._hist_q[i], self._hist_qd[i] = self._q, self._qd              # y_model[k]
+        self._i = (i + 1) % d
+        q_fb = q_m + (self._q - q_old)
+        qd_fb = qd_m + (self._qd - qd_old)
+        if p.drift_gain > 0.0:
+            dq = p.drift_gain * (q_m - q_old)
+            dqd = p.drift_gain * (qd_m - qd_old)
+            self._q = self._q + dq
+            self._qd = self._qd + dqd
+            self._hist_q += dq
+            self._hist_qd += dqd
+        return q_fb, qd_fb
+
+
+__all__ = ["AUTO_DELAY_FACTOR", "NominalDynamics", "SmithParams", "SmithPredictor"]

@@ -1,0 +1,265 @@
+"""The executive: the firmware's timer interrupt, around the pure firmware core.
+
+realtime: absolute deadlines ``t0 + k T`` with a precise sleep (``protocol.clock.RealClock``;
+never ``asyncio.sleep``, whose timers round to 1 ms). An overrun (a tick released after the
+next deadline) is handled as ros2_control does: the missed cycles are counted, the deadline
+skips forward to the next one in the future, and a warning is printed at most once a second.
+
+lockstep: the plant's state frames pace the loop; time is simulated (``k T``), so the same
+firmware code sees the same inputs whatever the machine's speed.
+
+Both modes emulate the firmware's delays: the sensor + compute + actuation latency (seed
+002 section 6.2: about 5 + 20 + 100 us) delays the command inside the period (realtime:
+on the wall clock; lockstep: the plant applies it that many physics substeps into the
+period), and ``link.delay_ms`` adds a transport delay in each direction (whole ticks).
+
+Link failures become safety events (the firmware goes to SAFE_STOP) and the executive
+reconnects with backoff; a reconnect counts as the reset that SAFE_STOP needs.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from protocol.clock import RealClock, reduce_timer_slack
+from protocol.config import Config
+from protocol.stats import LatencyStats
+
+from .link import LinkError, LinkLost, PlantLink
+from .lockstep import LockstepController, transport_ticks
+
+log = logging.getLogger("controller")
+
+
+@dataclass
+class TickStats:
+    ticks: int = 0
+    overruns: int = 0
+    lateness: LatencyStats = field(default_factory=LatencyStats)
+    compute: LatencyStats = field(default_factory=LatencyStats)
+    rtt: LatencyStats = field(default_factory=LatencyStats)
+    reconnects: int = 0
+    link_losses: list = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        return {"ticks": self.ticks, "overruns": self.overruns,
+                "lateness_us": self.lateness.summary_us(), "compute_us": self.compute.summary_us(),
+                "rtt_us": self.rtt.summary_us(), "reconnects": self.reconnects,
+                "link_losses": self.link_losses[-50:]}
+
+
+class Executive:
+    def __init__(self, cfg: Config, firmware, link: PlantLink, admin=None) -> None:
+        self.cfg = cfg
+        self.fw = firmware
+        self.link = link
+        self.admin = admin
+        self.period_s = cfg.controller.period_s
+        self.stats = TickStats()
+        d = cfg.controller.delays
+        self.latency_s = (d.sensor_us + d.compute_us + d.actuation_us) * 1e-6
+        self.transport_ticks = transport_ticks(cfg)
+        self.stop_requested = False
+        self.exit_reason = "running"
+        self._sent_at: dict[int, float] = {}
+        self._last_warn = -math.inf
+
+    # ------------------------------------------------------------------ helpers
+    def request_stop(self, why: str = "stop requested") -> None:
+        """Stop at the next tick boundary; ``why`` becomes the exit reason (first one wins)."""
+        if not self.stop_requested:
+            self.exit_reason = why
+        self.stop_requested = True
+
+    def _drain_admin(self) -> None:
+        if self.admin is not None:
+            self.admin.drain(self._apply_admin)
+
+    def _apply_admin(self, req: dict) -> dict:
+        reply = self.fw.apply_admin(req)
+        if req.get("cmd") == "status":
+            reply["timing"] = self.timing()
+        return reply
+
+    def timing(self) -> dict:
+        s = self.stats
+        return {"ticks": s.ticks, "overruns": s.overruns, "lateness_us": s.lateness.summary_us(),
+                "compute_us": s.compute.summary_us(), "rtt_us": s.rtt.summary_us(),
+                "stale_ticks": self.fw.stale_ticks, "reconnects": s.reconnects}
+
+    def _lost(self, exc: LinkLost) -> None:
+        self.stats.link_losses.append({"tick": self.stats.ticks, "code": exc.code, "reason": str(exc)})
+        log.error("%s", exc)
+        self.fw.link_event(exc.code, str(exc))
+
+    def _connect(self, timeout_s: float) -> bool:
+        lc = self.cfg.link
+        try:
+            self.link.connect(timeout_s, lc.connect_backoff_s, lc.connect_backoff_max_s,
+                              should_stop=lambda: self.stop_requested)
+        except LinkError as exc:
+            if not self.stop_requested:
+                log.error("%s", exc)
+            return False
+        if self.link.connects > 1:
+            self.stats.reconnects += 1
+            log.info("reconnected to the plant at %s", self.link.address)
+        self.fw.link_event("link_up", f"connected to the plant at {self.link.address}")
+        return True
+
+    def _finished(self, t_s: float, duration_s: float) -> bool:
+        if duration_s > 0 and t_s >= duration_s - 1e-12:
+            self.request_stop("duration reached")
+            return True
+        if duration_s <= 0 and self.fw.scenario_done():
+            self.request_stop("scenario done")
+            return True
+        return self.stop_requested
+
+    def shutdown(self) -> None:
+        """Drives off first: one last command with zero duty and the enable flag clear."""
+        self.fw.link_event("shutdown", "controller shutting down")
+        if self.link.connected:
+            try:
+                self.link.send_command(np.zeros(self.fw.n), enable=False)
+            except LinkLost:
+                pass
+        self.link.close(graceful=True)
+
+    # ------------------------------------------------------------------ lockstep
+    def run_lockstep(self, duration_s: float) -> str:
+        """Run until ``duration_s`` of simulated time (0: until the scenario is done)."""
+        T = self.period_s
+        core = LockstepController(self.cfg, self.fw)
+        step_timeout = self.cfg.plant.step_timeout_s + 1.0
+        k = 0
+        sent_at = None
+        while not self.stop_requested:
+            if not self.link.connected:
+                if k > 0 and not self.cfg.link.reconnect:
+                    self.exit_reason = "link lost (reconnect disabled)"
+                    break
+                if not self._connect(self.cfg.link.connect_timeout_s):
+                    if not self.stop_requested:
+                        self.exit_reason = "plant unreachable"
+                    break
+                core.link_reset()
+                sent_at = None
+            try:
+                frame = self.link.recv_state(step_timeout)
+                t_rx = time.perf_counter()
+                if frame is None:
+                    raise LinkLost(f"no state frame from the plant for {step_timeout:g} s in "
+                                   "lockstep", "stale")
+                if sent_at is not None:
+                    self.stats.rtt.add(t_rx - sent_at)
+                self._drain_admin()
+                cmd = core.step(k, frame)
+                self.stats.compute.add(time.perf_counter() - t_rx)
+                self.link.send_frame(cmd)
+                sent_at = time.perf_counter()
+            except LinkLost as exc:
+                self._lost(exc)
+                continue
+            self.stats.ticks += 1
+            k += 1
+            if self._finished(k * T, duration_s):
+                break
+        return self.exit_reason
+
+    # ------------------------------------------------------------------ realtime
+    def run_realtime(self, duration_s: float) -> str:
+        """Run on the wall clock for ``duration_s`` (0: until the scenario is done)."""
+        reduce_timer_slack()
+        clock = RealClock(spin_s=100e-6)
+        T = self.period_s
+        delay_s = self.transport_ticks * T
+        inbox: deque = deque()   # (release_time, frame) when a transport delay is set
+        outbox: deque = deque()  # (send_time, duty, enable, ack, t)
+        next_connect = -math.inf
+        backoff = self.cfg.link.connect_backoff_s
+        t0 = clock.now()
+        k = 0
+        while not self.stop_requested:
+            deadline = t0 + k * T
+            now = clock.sleep_until(deadline)
+            self.stats.lateness.add(now - deadline)
+            t_s = now - t0
+            frame = None
+            if self.link.connected:
+                try:
+                    got = self.link.poll_state()
+                except LinkLost as exc:
+                    self._lost(exc)
+                    got = None
+                    inbox.clear()
+                    outbox.clear()
+                if got is not None:
+                    self._rtt_realtime(got, now)
+                    if delay_s > 0:
+                        inbox.append((now + delay_s, got))
+                    else:
+                        frame = got
+                while inbox and inbox[0][0] <= now:
+                    frame = inbox.popleft()[1]
+            elif now >= next_connect:
+                if self.stop_requested:
+                    break
+                if self._connect(min(0.2, self.cfg.link.connect_timeout_s)):
+                    backoff = self.cfg.link.connect_backoff_s
+                else:
+                    if k == 0 or not self.cfg.link.reconnect:
+                        self.exit_reason = "plant unreachable" if k == 0 else "link lost (reconnect disabled)"
+                        break
+                    next_connect = clock.now() + backoff
+                    backoff = min(2 * backoff, self.cfg.link.connect_backoff_max_s)
+            self._drain_admin()
+            duty, enable = self.fw.tick(k, t_s, frame)
+            self.stats.compute.add(clock.now() - now)
+            if self.link.connected:
+                # sensor + compute + actuation latency inside the period, on the wall clock
+                send_at = now + self.latency_s + delay_s
+                ack = frame.seq if frame is not None else 0
+                outbox.append((send_at, duty, enable, ack, t_s))
+                if delay_s == 0:
+                    clock.sleep_until(send_at)
+                self._send_due(outbox, clock.now())
+            self.stats.ticks += 1
+            k += 1
+            if self._finished(t_s, duration_s):
+                break
+            late = clock.now() - (t0 + k * T)
+            if late > 0:  # overrun: the next release is already past
+                missed = int(late // T) + 1
+                self.stats.overruns += missed
+                k += missed
+                if now - self._last_warn > 1.0:
+                    self._last_warn = now
+                    log.warning("overrun: tick %d ended %.0f us after the next deadline; %d "
+                                "cycle(s) skipped (%d so far)", k - missed, late * 1e6, missed,
+                                self.stats.overruns)
+        return self.exit_reason
+
+    def _send_due(self, outbox: deque, now: float) -> None:
+        while outbox and outbox[0][0] <= now + 1e-6:
+            _, duty, enable, ack, t_s = outbox.popleft()
+            try:
+                frame = self.link.send_command(duty, ack=ack, sim_time_s=t_s, enable=enable)
+                self._sent_at[frame.seq] = now
+                if len(self._sent_at) > 4096:
+                    self._sent_at.pop(next(iter(self._sent_at)))
+            except LinkLost as exc:
+                self._lost(exc)
+                outbox.clear()
+                return
+
+    def _rtt_realtime(self, frame, now: float) -> None:
+        """Framed wire: the state's ack is the last command the plant applied."""
+        if self.link.wire.value == "framed" and frame.ack in self._sent_at:
+            self.stats.rtt.add(now - self._sent_at.pop(frame.ack))

@@ -1,0 +1,453 @@
+"""The firmware core: one control tick as a pure function of its inputs (no socket, no clock).
+
+Per tick ``k`` (period T), given the newest state frame (or None):
+
+    counts   = encoder(q_frame)                 32-bit motor-side counters (hal/encoder.py)
+    q, qd    = decode(counts), filtered diff    (hal/velocity.py)
+    safety   : stale data, soft limits, temperature, link events -> state machine (safety.py)
+    q_ref... = reference(t)                     RUNNING: the scenario's plan; READY/HOLD: hold
+    q_fb     = Smith(q, qd, tau_sent)           when enabled (control/smith.py)
+    tau      = law(q_fb, qd_fb, q_ref, qd_ref) + g_nom(q_fb) + feed-forward
+    assert |tau| <= torque_assert               else ESTOP (seed 002 section 6)
+    tau_sat  = saturate(tau, torque_limit x thermal derating)
+    duty     = pwm(tau_sat)                     quantised to the timer (hal/pwm.py)
+
+ESTOP ramps the duty to zero within ``estop_ramp_ms`` (<= 5 ms), then SAFE_STOP; the
+drives are enabled only in READY, RUNNING and HOLD. The TCP shell (executive.py) calls
+:meth:`Firmware.tick`; sweeps and ``hil replay --check`` call it in-process with the same
+frames and get the same duties, bit for bit.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any
+
+import numpy as np
+
+from protocol.config import Config, joint_vector
+from robot_model import RobotModel
+
+from .control.feedforward import coulomb_feedforward, rne_nominal
+from .control.pd import pd_gravity
+from .control.pid import PidParams, pid_init, pid_step
+from .control.smith import NominalDynamics, SmithParams, SmithPredictor
+from .gains import default_gains
+from .hal.encoder import EncoderParams, EncoderReader, counter_value
+from .hal.pwm import PwmParams, duty_to_torque, torque_to_duty
+from .hal.velocity import VelocityParams, velocity_init, velocity_step
+from .metrics import tracking_metrics
+from .reference import ReferencePlan
+from .safety import (DRIVES_ON, Event, SafetyMachine, SafetyParams, State, check_soft_limits,
+                     check_stale, check_temperature, check_torque, estop_duty,
+                     estop_ramp_ticks)
+from .thermal import ThermalParams, derating_factor, thermal_init, thermal_step
+
+log = logging.getLogger("controller")
+
+INIT_FRAMES = 3           # valid frames INIT_CHECK wants before READY
+GAIN_MAX = 1e5            # admin bound on kp, kd, ki (N m/rad and friends)
+LINK_EVENTS = {"link_lost": Event.LINK_LOST, "stale": Event.STALE_DATA,
+               "stalled": Event.LINK_LOST, "refused": Event.LINK_LOST,
+               "byte_order": Event.BYTE_ORDER, "non_finite": Event.NON_FINITE}
+
+
+class _Series:
+    """Growable (N, m) float64 table for the per-tick tracking record."""
+
+    def __init__(self, m: int) -> None:
+        self.a = np.empty((4096, m))
+        self.len = 0
+
+    def append(self, row: np.ndarray) -> None:
+        if self.len == self.a.shape[0]:
+            self.a = np.concatenate((self.a, np.empty_like(self.a)))
+        self.a[self.len] = row
+        self.len += 1
+
+    @property
+    def data(self) -> np.ndarray:
+        return self.a[:self.len]
+
+
+class Firmware:
+    """The controller as it would run on the MCU. ``model`` is the NOMINAL robot."""
+
+    def __init__(self, cfg: Config, model: RobotModel) -> None:
+        c = cfg.controller
+        self.cfg = cfg
+        self.model = model
+        self.n = n = model.n
+        self.T = c.period_s
+        d = model.drive
+        self.enc = EncoderParams.from_config(c.encoder, d)
+        self.reader = EncoderReader(self.enc)
+        self.vel_p = VelocityParams.from_config(c.velocity)
+        self.pwm = PwmParams.from_config(c.pwm, cfg.plant.actuator, d)
+        kp0, kd0 = default_gains(model)
+        self.kp = np.array(joint_vector(c.kp, n, "controller.kp", kp0))
+        self.kd = np.array(joint_vector(c.kd, n, "controller.kd", kd0))
+        self.ki = np.array(joint_vector(c.ki, n, "controller.ki"))
+        self.kf = np.array(joint_vector(c.friction_comp_kf, n, "controller.friction_comp_kf"))
+        self.torque_limit = np.array(joint_vector(c.torque_limit_nm, n, "controller.torque_limit_nm"))
+        self.law = c.law
+        self.anti_windup = c.anti_windup
+        self.pid = PidParams(self.kp, self.ki, self.kd, anti_windup=c.anti_windup) if c.law == "pid" else None
+        self.safety_p = SafetyParams.from_config(c.safety, model.qlim_rad, self.pwm.peak_torque_nm, self.T)
+        self.thermal_p = ThermalParams.from_config(cfg.plant.thermal, c.safety, d)
+        dl = c.delays
+        self.loop_delay_s = 2 * cfg.link.delay_ms * 1e-3 + (dl.sensor_us + dl.compute_us + dl.actuation_us) * 1e-6
+        self._dyn = NominalDynamics.from_model(model, cfg.plant.coulomb_smoothing_rad_s)
+        self._set_smith(SmithParams.from_config(c.smith, self.T, self.loop_delay_s))
+        estop_ramp_ticks(c.safety.estop_ramp_ms, self.T)  # validates the ramp (<= 5 ms)
+        sc = cfg.scenario
+        self.waypoints = [model.pose(w) for w in sc.waypoints]
+        self.move_s, self.hold_s = sc.move_s, sc.hold_s
+        self.sm = SafetyMachine()
+        self.events: list[dict] = []          # transitions, refusals, gain changes (report)
+        self.gain_changes: list[dict] = []
+        self.record = _Series(1 + 2 * n)      # t, q_ref, q (while the drives are on)
+        self.on_event = None                  # optional callback(kind, text, tick, t_s)
+        self.stale_ticks = 0
+        self.reset_state()
+
+    # ------------------------------------------------------------------ state
+    def reset_state(self) -> None:
+        n = self.n
+        self.reader.reset()
+        self.vel = None
+        self.t_sample = 0.0
+        self.q = np.zeros(n)
+        self.qd = np.zeros(n)
+        self.have_q = False
+        self.ticks_since_frame = 0
+        self.init_frames = 0
+        self.temp_c = thermal_init(self.thermal_p)
+        self.integral = pid_init(n)
+        self.duty = np.zeros(n)
+        self.tau_cmd = np.zeros(n)
+        self.tau_sent = np.zeros(n)
+        self.q_ref = np.zeros(n)
+        self.qd_ref = np.zeros(n)
+        self.q_hold: np.ndarray | None = None
+        self.plan: ReferencePlan | None = None
+        self.plan_t0 = 0.0
+        self.plan_done = False
+        self.started_once = False
+        self.duty_at_estop = np.zeros(n)
+        self.q_fb = np.zeros(n)
+        self.counts = np.zeros(n, dtype=np.int64)
+        self.tick_k = 0
+        self.t_s = 0.0
+
+    def _set_smith(self, params: SmithParams) -> None:
+        self.smith_p = params
+        self.smith = SmithPredictor(self._dyn, params) if params.delay_ticks > 0 else None
+
+    @property
+    def state(self) -> State:
+        return self.sm.state
+
+    def scenario_done(self) -> bool:
+        return self.plan_done and self.sm.state is State.HOLD
+
+    # ------------------------------------------------------------------ events
+    def _emit(self, kind: str, text: str) -> None:
+        if self.on_event is not None:
+            self.on_event(kind, text, self.tick_k, self.t_s)
+
+    def handle(self, event: Event, cause: str) -> bool:
+        """Feed the safety machine; log and record what happened. True if it moved."""
+        before = len(self.sm.refusals)
+        tr = self.sm.handle(event, cause, self.tick_k)
+        if tr is not None:
+            entry = {"tick": tr.tick, "t_s": round(self.t_s, 6), "from": tr.from_state.value,
+                     "state": tr.to_state.value, "event": tr.event.value, "cause": cause}
+            self.events.append(entry)
+            log.info("state %s -> %s (%s): %s", tr.from_state.value, tr.to_state.value,
+                     tr.event.value, cause)
+            self._emit("state", f"{tr.from_state.value} -> {tr.to_state.value} "
+                                f"({tr.event.value}): {cause}")
+            self._entered(tr.to_state)
+            return True
+        if len(self.sm.refusals) > before:
+            r = self.sm.refusals[-1]
+            log.info("refused %s in %s: %s", r.event.value, r.state.value, r.reason)
+        return False
+
+    def _entered(self, state: State) -> None:
+        if state is State.ESTOP:
+            self.duty_at_estop = self.duty.copy()
+        elif state is State.INIT_CHECK:
+            self.init_frames = 0
+            self.ticks_since_frame = 0
+        elif state is State.READY:
+            self.q_hold = self.q.copy()
+            self.integral = pid_init(self.n)
+            if self.smith is not None:
+                self.smith.reset()
+        elif state is State.HOLD:
+            self.q_hold = self.q_ref.copy()
+        elif state is State.RUNNING:
+            self._plan_from_here()
+
+    def _plan_from_here(self) -> None:
+        sc = self.cfg.scenario
+        if self.plan is None:
+            self.plan = ReferencePlan(self.q, self.waypoints, self.move_s, self.hold_s,
+                                      sc.start_delay_s, sample_period_s=self.T)
+        else:  # resume: from where the arm is, to the waypoints not reached yet
+            idx = self.plan.segment_index(self.t_s - self.plan_t0)
+            self.plan = self.plan.remaining_from(idx, self.q)
+        self.plan_t0 = self.t_s
+        self.plan_done = not self.plan.segments
+
+    def link_event(self, code: str, cause: str) -> None:
+        """From the executive: ``link_up``, ``shutdown`` or a LinkLost code."""
+        if code == "link_up":
+            if self.sm.state is State.SAFE_STOP or self.sm.state is State.BOOT:
+                self.reader.reset()
+                self.vel = None
+                self.have_q = False
+            self.handle(Event.LINK_UP, cause)
+        elif code == "shutdown":
+            self.handle(Event.ESTOP_REQUEST, cause)
+        else:
+            event = LINK_EVENTS.get(code, Event.PROTOCOL_ERROR)
+            self.handle(event, cause)
+            if event is not Event.LINK_LOST and self.sm.state in (State.ESTOP, State.SAFE_STOP):
+                self.handle(Event.LINK_LOST, cause)
+
+    # ------------------------------------------------------------------ the tick
+    def tick(self, k: int, t_s: float, frame) -> tuple[np.ndarray, bool]:
+        """One control period. Returns (duty (n,), drives-enable flag)."""
+        self.tick_k, self.t_s = k, t_s
+        sm = self.sm
+        if frame is not None:
+            self._sense(frame.q_rad, t_s)
+            self.ticks_since_frame = 0
+            if sm.state is State.BOOT:
+                self.handle(Event.LINK_UP, "first state frame received")
+        else:
+            self.ticks_since_frame += 1
+        state = sm.state
+        if state in DRIVES_ON:
+            stale = check_stale(self.ticks_since_frame, self.safety_p.stale_ticks, self.T)
+            if stale is not None:
+                self.stale_ticks += 1
+                self.handle(stale.event, stale.message)
+        elif state is State.INIT_CHECK and frame is not None:
+            self._init_check()
+        state = sm.state
+        if state in DRIVES_ON:
+            duty = self._control(t_s)
+        elif state is State.ESTOP:
+            duty = estop_duty(self.duty_at_estop, sm.ticks_in_state(k),
+                              self.cfg.controller.safety.estop_ramp_ms, self.T)
+        else:
+            duty = np.zeros(self.n)
+        if sm.state is State.ESTOP and not duty.any():
+            self.handle(Event.DUTY_ZEROED, f"duty is zero {sm.ticks_in_state(k)} tick(s) after ESTOP")
+        enable = sm.state in DRIVES_ON or (sm.state is State.ESTOP and bool(duty.any()))
+        self.duty = duty
+        self.tau_sent = duty_to_torque(duty, self.pwm) if enable else np.zeros(self.n)
+        self.temp_c = thermal_step(self.temp_c, np.abs(duty) * self.pwm.peak_current_a,
+                                   self.thermal_p, self.T)
+        return duty, enable
+
+    def _sense(self, q_frame: np.ndarray, t_s: float) -> None:
+        self.counts = counter_value(q_frame, self.enc)
+        q = self.reader.read(self.counts)
+        if self.vel is None:
+            self.vel = velocity_init(q)
+            qd = np.zeros(self.n)
+        else:
+            # the time since the last sample, not the nominal period: after missed ticks or
+            # stale frames (realtime) dividing by T would inflate the velocity (and Kd qd)
+            dt = max(self.T, t_s - self.t_sample)
+            self.vel, qd = velocity_step(self.vel, q, self.vel_p, dt)
+        self.t_sample = t_s
+        self.q, self.qd = q, qd
+        self.have_q = True
+
+    def _init_check(self) -> None:
+        self.init_frames += 1
+        if self.init_frames < INIT_FRAMES:
+            return
+        fault = (check_soft_limits(self.q, self.safety_p.qlim_rad, self.safety_p.soft_limit_margin_rad)
+                 or check_temperature(self.temp_c, self.thermal_p.temp_limit_c))
+        if fault is not None:
+            self.handle(Event.INIT_FAILED, f"initialisation check failed: {fault.message}")
+            return
+        self.handle(Event.FRAMES_OK, f"{self.init_frames} valid frames, q inside the soft "
+                                     "limits, temperature normal")
+        if self.cfg.scenario.autostart and not self.started_once and not self.plan_done:
+            self.started_once = True
+            self.handle(Event.START, "scenario autostart")
+
+    def _control(self, t_s: float) -> np.ndarray:
+        sm = self.sm
+        n = self.n
+        qdd_ref = None
+        if sm.state is State.RUNNING and self.plan is not None:
+            tp = t_s - self.plan_t0
+            q_ref, qd_ref, qdd_ref = self.plan.sample(tp)
+            if self.plan.done(tp):
+                self.plan_done = True
+                self.q_ref = q_ref
+                self.handle(Event.TRAJECTORY_DONE, "trajectory finished")
+        else:
+            q_ref = self.q_hold if self.q_hold is not None else self.q
+            qd_ref = np.zeros(n)
+        self.q_ref, self.qd_ref = q_ref, qd_ref
+        if self.smith is not None:
+            q_fb, qd_fb = self.smith.update(self.q, self.qd, self.tau_sent)
+        else:
+            q_fb, qd_fb = self.q, self.qd
+        self.q_fb = q_fb
+        e = q_ref - q_fb
+        ed = qd_ref - qd_fb
+        c = self.cfg.controller
+        ff = np.zeros(n)
+        if c.computed_torque_ff and qdd_ref is not None:
+            ff = ff + rne_nominal(self.model, q_ref, qd_ref, qdd_ref, include_gravity=not c.gravity_comp)
+        if c.gravity_comp:
+            ff = ff + self.model.gravload(q_fb)
+        if self.kf.any():
+            ff = ff + coulomb_feedforward(qd_ref, self.kf)
+        limit = self.torque_limit * derating_factor(self.temp_c, self.thermal_p)
+        if self.pid is not None:
+            self.integral, tau_unsat, tau = pid_step(self.integral, e, ed, self.pid, self.T, limit, ff)
+        else:
+            tau_unsat = pd_gravity(q_fb, qd_fb, q_ref, qd_ref, self.kp, self.kd, ff)
+            tau = np.clip(tau_unsat, -limit, limit)
+        self.tau_cmd = tau
+        fault = (check_torque(tau_unsat, self.safety_p.torque_assert_nm)
+                 or check_soft_limits(self.q, self.safety_p.qlim_rad, self.safety_p.soft_limit_margin_rad)
+                 or check_temperature(self.temp_c, self.thermal_p.temp_limit_c))
+        self.record.append(np.concatenate(((t_s,), q_ref, self.q)))
+        if fault is not None:
+            self.handle(fault.event, fault.message)
+            return estop_duty(self.duty, 0, self.cfg.controller.safety.estop_ramp_ms, self.T)
+        return torque_to_duty(tau, self.pwm).duty
+
+    # ------------------------------------------------------------------ admin
+    def apply_admin(self, req: dict) -> dict:
+        """Apply one admin request at a tick boundary; return the reply."""
+        cmd = req["cmd"]
+        if cmd == "status":
+            return {"ok": True, **self.status()}
+        if cmd == "set":
+            return self._set(req)
+        event = {"estop": Event.ESTOP_REQUEST, "reset": Event.RESET, "start": Event.START,
+                 "stop": Event.STOP}[cmd]
+        before = self.sm.state
+        cause = req.get("cause") or f"admin {cmd}"
+        if cmd == "start" and self.plan_done:
+            self.plan = None  # a finished scenario starts again from the beginning
+            self.plan_done = False
+        moved = self.handle(event, str(cause))
+        if moved or self.sm.state is not before:
+            return {"ok": True, "tick": self.tick_k, "from": before.value, "state": self.sm.state.value}
+        cell = self.sm.outcome(event)
+        reason = getattr(cell, "reason", "no effect")
+        return {"ok": False, "tick": self.tick_k, "state": self.sm.state.value,
+                "error": f"{cmd} refused in {self.sm.state.value}: {reason}"}
+
+    def status(self) -> dict:
+        data = self.record.data
+        joints = tracking_metrics(data[:, 0], data[:, 1:1 + self.n], data[:, 1 + self.n:]) if len(data) else []
+        return {"tick": self.tick_k, "t_s": round(self.t_s, 6), "state": self.sm.state.value,
+                "gains": {"kp": self.kp.tolist(), "kd": self.kd.tolist(), "ki": self.ki.tolist()},
+                "law": self.law, "friction_comp_kf": self.kf.tolist(),
+                "smith_delay_s": self.smith_p.delay_ticks * self.T,
+                "q_rad": self.q.tolist(), "q_ref_rad": self.q_ref.tolist(),
+                "rmse_rad": [j["rmse_rad"] for j in joints],
+                "max_abs_err_rad": [j["max_abs_err_rad"] for j in joints],
+                "temperature_c": self.temp_c.tolist()}
+
+    _VECTORS = ("kp", "kd", "ki", "friction_comp_kf")
+
+    def _set(self, req: dict) -> dict:
+        unknown = [k for k in req if k not in ("cmd", "cause", "smith_delay_s") + self._VECTORS]
+        if unknown:
+            return {"ok": False, "error": f"unknown setting(s) {', '.join(map(repr, unknown))}; "
+                                          "expected kp, kd, ki, friction_comp_kf, smith_delay_s"}
+        new: dict[str, np.ndarray] = {}
+        attr = {"kp": "kp", "kd": "kd", "ki": "ki", "friction_comp_kf": "kf"}
+        for key in self._VECTORS:
+            if key not in req:
+                continue
+            try:
+                new[key] = self._vector_update(key, getattr(self, attr[key]), req[key])
+            except ValueError as exc:
+                return {"ok": False, "error": str(exc)}
+        smith = None
+        if "smith_delay_s" in req:
+            v = req["smith_delay_s"]
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) \
+                    or not 0 <= v <= 10.0:
+                return {"ok": False, "error": f"smith_delay_s = {v!r}: expected seconds in [0, 10] "
+                                              "(0 turns the predictor off)"}
+            smith = SmithParams(int(round(v / self.T)), self.T, self.smith_p.substeps,
+                                self.smith_p.drift_gain)
+        if not new and smith is None:
+            return {"ok": False, "error": "set needs at least one of kp, kd, ki, friction_comp_kf, "
+                                          "smith_delay_s"}
+        applied = {}
+        for key, vec in new.items():   # all validated: now swap atomically
+            old = getattr(self, attr[key])
+            applied[key] = {"old": old.tolist(), "new": vec.tolist()}
+            setattr(self, attr[key], vec)
+        if self.pid is not None and new.keys() & {"kp", "kd", "ki"}:
+            self.pid = PidParams(self.kp, self.ki, self.kd, anti_windup=self.anti_windup)
+        if smith is not None:
+            applied["smith_delay_s"] = {"old": self.smith_p.delay_ticks * self.T,
+                                        "new": smith.delay_ticks * self.T}
+            self._set_smith(smith)
+        change = {"tick": self.tick_k, "t_s": round(self.t_s, 6), "applied": applied,
+                  "request": {k: v for k, v in req.items() if k != "cmd"}}
+        self.gain_changes.append(change)
+        for key, ch in applied.items():
+            log.info("tick %d: %s %s -> %s", self.tick_k, key, ch["old"], ch["new"])
+            self._emit("gain", f"tick {self.tick_k}: {key} {ch['old']} -> {ch['new']}")
+        return {"ok": True, "tick": self.tick_k, "applied": applied}
+
+    def _vector_update(self, key: str, current: np.ndarray, value: Any) -> np.ndarray:
+        n = self.n
+        vec = current.copy()
+        if isinstance(value, dict):
+            items = value.items()
+        elif isinstance(value, list):
+            if len(value) != n:
+                raise ValueError(f"{key} has {len(value)} values, expected {n} (one per joint) "
+                                 "or a single number for all joints")
+            items = ((str(j + 1), v) for j, v in enumerate(value))
+        else:
+            items = ((str(j + 1), value) for j in range(n))
+        for joint, v in items:
+            try:
+                j = int(joint)
+            except (TypeError, ValueError):
+                raise ValueError(f"{key}: joint {joint!r} is not a joint number; joints are "
+                                 f"1..{n}") from None
+            if not 1 <= j <= n:
+                raise ValueError(f"{key}: joint {j} is out of range; joints are 1..{n}")
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+                raise ValueError(f"{key}[{j}] = {v!r}: expected a finite number")
+            if not 0 <= v <= GAIN_MAX:
+                raise ValueError(f"{key}[{j}] = {v!r}: expected a value in [0, {GAIN_MAX:g}]")
+            vec[j - 1] = float(v)
+        return vec
+
+    # ------------------------------------------------------------------ report
+    def report(self) -> dict:
+        data = self.record.data
+        n = self.n
+        joints = tracking_metrics(data[:, 0], data[:, 1:1 + n], data[:, 1 + n:])
+        return {"joints": joints, "states": self.events, "gain_changes": self.gain_changes,
+                "refusals": [{"tick": r.tick, "state": r.state.value, "event": r.event.value,
+                              "reason": r.reason} for r in self.sm.refusals],
+                "stale_ticks": self.stale_ticks, "final_state": self.sm.state.value,
+                "samples": int(len(data))}

@@ -1,0 +1,250 @@
+"""The firmware's TCP link to the plant: a blocking client socket, like an MCU's TCP stack.
+
+The executive owns it and calls it from one thread: ``recv_state(timeout)`` (lockstep: wait
+for the next state frame), ``poll_state()`` (realtime: drain what arrived, keep the newest),
+``send_command(...)``. Connecting retries with exponential backoff; the framed wire
+exchanges hello frames first and fails on a mismatch with both values named.
+
+Every way the link can fail ends in :class:`LinkLost` (with the protocol error ``code`` when
+the peer sent bad bytes: ``byte_order``, ``non_finite``, ``crc``, ...) or, when connecting,
+:class:`LinkError` / :class:`LinkRefused`; the caller turns those into safety events.
+"""
+
+from __future__ import annotations
+
+import errno
+import select
+import socket
+import time
+
+import numpy as np
+
+from protocol import (CLOSED, NEED_DATA, CommandFrame, Decoder, FrameKind, HelloFrame, Mode,
+                      RefuseFrame, RemoteProtocolError, Role, StateFrame, Wire, check_hello,
+                      encode)
+
+from .lockstep import command_frame
+
+
+class LinkError(ConnectionError):
+    """Could not (re)connect to the plant; the message says where and why."""
+
+
+class LinkRefused(LinkError):
+    """The plant refused this controller (another one is connected, or a hello mismatch)."""
+
+
+class LinkLost(ConnectionError):
+    """An established link failed: EOF, reset, or bytes that violate the protocol."""
+
+    def __init__(self, message: str, code: str = "link_lost") -> None:
+        super().__init__(message)
+        self.code = code
+
+
+class PlantLink:
+    def __init__(self, host: str, port: int, n: int, *, wire: str = "raw", mode: str = "lockstep",
+                 period_s: float = 0.001) -> None:
+        self.host, self.port, self.n = host, port, n
+        self.wire = Wire.parse(wire)
+        self.mode = Mode.parse(mode)
+        self.period_s = period_s
+        self.sock: socket.socket | None = None
+        self.decoder: Decoder | None = None
+        self._seq = 0
+        self._buf = bytearray(65536)
+        self.connects = 0
+        self.bytes_in = 0
+        self.bytes_out = 0
+        self.on_wire = None  # optional callback(direction, frame) for the recorder
+        self._out = bytearray()
+        self.send_stalls = 0
+
+    MAX_UNSENT = 1 << 16
+
+    @property
+    def address(self) -> str:
+        return f"{self.host}:{self.port}"
+
+    @property
+    def connected(self) -> bool:
+        return self.sock is not None
+
+    # ------------------------------------------------------------------ connect
+    def connect(self, timeout_s: float, backoff_s: float = 0.05, backoff_max_s: float = 1.0,
+                should_stop=lambda: False) -> None:
+        """Connect, retrying with exponential backoff for up to ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        delay = backoff_s
+        last = "no attempt"
+        while True:
+            try:
+                sock = socket.create_connection((self.host, self.port),
+                                                timeout=max(0.05, min(1.0, deadline - time.monotonic())))
+                break
+            except OSError as exc:
+                last = exc.strerror or str(exc)
+            if should_stop():
+                raise LinkError(f"stopped while connecting to the plant at {self.address}")
+            if time.monotonic() + delay > deadline:
+                raise LinkError(f"cannot reach the plant at {self.address}: {last} (tried for "
+                                f"{timeout_s:g} s); is plant_server running on that port?")
+            time.sleep(delay)
+            delay = min(delay * 2, backoff_max_s)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        sock.settimeout(None)
+        self.sock = sock
+        self._out.clear()
+        self.decoder = Decoder(FrameKind.STATE, self.n, self.wire)
+        self.connects += 1
+        if self.wire is Wire.FRAMED:
+            self._handshake(deadline)
+
+    def _handshake(self, deadline: float) -> None:
+        mine = HelloFrame(self.n, self.period_s, self.mode, Role.CONTROLLER)
+        try:
+            frame = self._read_frame(max(0.5, deadline - time.monotonic()))
+        except LinkLost as exc:
+            self.close()
+            raise LinkError(f"plant at {self.address} closed during the hello exchange: {exc}") from None
+        if isinstance(frame, RefuseFrame):
+            self.close()
+            raise LinkRefused(f"plant at {self.address} refused this controller: {frame.reason}")
+        if not isinstance(frame, HelloFrame):
+            self.close()
+            raise LinkError(f"plant at {self.address} sent {type(frame).__name__} before its hello")
+        try:
+            check_hello(mine, frame)
+        except RemoteProtocolError as exc:
+            self.close()
+            raise LinkRefused(str(exc)) from None
+        self._send(encode(mine, Wire.FRAMED))
+
+    def close(self, graceful: bool = False) -> None:
+        """Close the socket; ``graceful``: send FIN and drain what the plant still sends, so
+        that the plant sees an orderly close instead of a reset."""
+        sock, self.sock = self.sock, None
+        if sock is None:
+            return
+        try:
+            if graceful:
+                sock.shutdown(socket.SHUT_WR)
+                sock.settimeout(0.2)
+                while sock.recv(65536):
+                    pass
+        except OSError:
+            pass
+        finally:
+            sock.close()
+
+    # ------------------------------------------------------------------ receive
+    def _fill(self, timeout_s: float | None) -> None:
+        """Read what is available (waiting up to ``timeout_s``; None = don't wait)."""
+        sock = self.sock
+        if sock is None:
+            raise LinkLost("not connected")
+        if timeout_s is not None:
+            r, _, _ = select.select([sock], [], [], max(0.0, timeout_s))
+            if not r:
+                return
+        try:
+            nbytes = sock.recv_into(self._buf, len(self._buf), socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            self.close()
+            reason = "reset by peer" if exc.errno == errno.ECONNRESET else (exc.strerror or str(exc))
+            raise LinkLost(f"link to the plant lost: {reason}", "link_lost") from None
+        self.bytes_in += nbytes
+        self.decoder.feed(memoryview(self._buf)[:nbytes] if nbytes else b"")  # type: ignore[union-attr]
+
+    def _next(self):
+        try:
+            frame = self.decoder.next_frame()  # type: ignore[union-attr]
+        except RemoteProtocolError as exc:
+            self.close()
+            raise LinkLost(f"bad data from the plant: {exc}", exc.code) from None
+        if frame is CLOSED:
+            self.close()
+            raise LinkLost("the plant closed the connection", "link_lost")
+        if isinstance(frame, RefuseFrame):
+            self.close()
+            raise LinkLost(f"the plant closed the connection: {frame.reason}", "refused")
+        return frame
+
+    def _read_frame(self, timeout_s: float):
+        deadline = time.monotonic() + timeout_s
+        while True:
+            frame = self._next()
+            if frame is not NEED_DATA:
+                return frame
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            self._fill(remaining)
+
+    def recv_state(self, timeout_s: float) -> StateFrame | None:
+        """Lockstep: the next state frame, or None after ``timeout_s`` without one."""
+        frame = self._read_frame(timeout_s)
+        if frame is not None and frame.__class__ is not StateFrame:
+            return self.recv_state(timeout_s)  # a stray hello on framed: ignore
+        if frame is not None and self.on_wire is not None:
+            self.on_wire("downstream", frame)
+        return frame
+
+    def poll_state(self) -> StateFrame | None:
+        """Realtime: drain everything received; return the newest state frame (or None)."""
+        newest = None
+        while True:
+            frame = self._next()
+            if frame is NEED_DATA:
+                r, _, _ = select.select([self.sock], [], [], 0)
+                if not r:
+                    return newest
+                self._fill(None)
+                continue
+            if frame.__class__ is StateFrame:
+                if self.on_wire is not None:
+                    self.on_wire("downstream", frame)
+                newest = frame
+
+    # ------------------------------------------------------------------ send
+    def send_command(self, duty: np.ndarray, *, ack: int = 0, sim_time_s: float = 0.0,
+                     enable: bool = True) -> CommandFrame:
+        frame = command_frame(self._seq, duty, ack=ack, sim_time_s=sim_time_s, enable=enable)
+        self._seq += 1
+        return self.send_frame(frame)
+
+    def send_frame(self, frame: CommandFrame) -> CommandFrame:
+        self._send(encode(frame, self.wire))
+        if self.on_wire is not None:
+            self.on_wire("upstream", frame)
+        return frame
+
+    def _send(self, data: bytes) -> None:
+        """Send without ever blocking the control loop.
+
+        What the kernel does not take stays in an outgoing buffer that is flushed first on
+        the next send; if the plant stops reading long enough for ``MAX_UNSENT`` bytes to pile
+        up, the link is declared lost (the plant's drive watchdog has tripped long before).
+        """
+        sock = self.sock
+        if sock is None:
+            raise LinkLost("not connected")
+        out = self._out
+        out += data
+        try:
+            sent = sock.send(out, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            sent = 0
+        except OSError as exc:
+            self.close()
+            raise LinkLost(f"link to the plant lost while sending: {exc.strerror or exc}") from None
+        self.bytes_out += sent
+        del out[:sent]
+        if out:
+            self.send_stalls += 1
+            if len(out) > self.MAX_UNSENT:
+                self.close()
+                raise LinkLost(f"the plant has not read {len(out)} bytes of commands: link stalled",
+                               "stalled")

@@ -1,0 +1,97 @@
+"""The controller program: firmware core + executive + link + admin endpoint, wired up."""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+from protocol import describe_sizes
+from protocol.config import Config
+from robot_model import RobotModel
+
+from .admin import AdminServer
+from .executive import Executive
+from .firmware import Firmware
+from .link import LinkRefused, PlantLink
+
+log = logging.getLogger("controller")
+
+LOOPBACK = ("127.0.0.1", "::1", "localhost")
+CLEAN_EXITS = ("duration reached", "scenario done", "stop requested")
+
+
+def nominal_model(cfg: Config) -> RobotModel:
+    """The firmware's model of the arm: the robot without the true payload, with the
+    parameter errors of ``[controller.nominal]`` (seed 000: link masses known to +-15%)."""
+    nm = cfg.controller.nominal
+    base = RobotModel.from_config(type(cfg.robot)(model=cfg.robot.model))
+    return base.nominal(mass_scale=nm.mass_scale, link_mass_scale=nm.link_mass_scale,
+                        payload_kg=nm.payload_kg)
+
+
+class Program:
+    def __init__(self, cfg: Config, *, admin: bool = True) -> None:
+        self.cfg = cfg
+        self.model = nominal_model(cfg)
+        self.firmware = Firmware(cfg, self.model)
+        lc = cfg.link
+        self.link = PlantLink(lc.host, lc.port, self.model.n, wire=lc.wire, mode=lc.mode,
+                              period_s=cfg.controller.period_s)
+        self.admin = None
+        if admin:
+            if lc.admin_host not in LOOPBACK:
+                log.warning("admin endpoint on %s: anyone who can reach it can change gains and "
+                            "e-stop the arm", lc.admin_host)
+            self.admin = AdminServer(lc.admin_host, lc.admin_port)
+            self.admin.start()
+        self.executive = Executive(cfg, self.firmware, self.link, self.admin)
+
+    def ready_line(self) -> str:
+        lc = self.cfg.link
+        admin = f"{lc.admin_host}:{self.admin.bound_port}" if self.admin else "off"
+        return (f"controller_target ready: admin {admin} plant {lc.host}:{lc.port} "
+                f"wire={lc.wire} n={self.model.n} "
+                f"{describe_sizes(self.model.n, lc.wire).replace(', ', ' ').replace(' B', 'B')} "
+                f"mode={lc.mode} period={self.cfg.controller.period_s * 1e3:g}ms")
+
+    def run(self) -> tuple[int, dict]:
+        cfg = self.cfg
+        print(self.ready_line(), flush=True)
+        ex = self.executive
+        try:
+            if cfg.link.mode == "lockstep":
+                reason = ex.run_lockstep(cfg.scenario.duration_s)
+            else:
+                reason = ex.run_realtime(cfg.scenario.duration_s)
+        except LinkRefused as exc:
+            log.error("%s", exc)
+            reason = f"refused by the plant: {exc}"
+        finally:
+            ex.shutdown()
+            if self.admin is not None:
+                self.admin.stop()
+        report = self.report(reason)
+        self.print_summary(report)
+        return (0 if report["exit"] == "ok" else 1), report
+
+    def report(self, reason: str) -> dict:
+        rep = self.firmware.report()
+        rep["timing"] = self.executive.timing()
+        rep["exit"] = "ok" if reason in CLEAN_EXITS or reason.startswith("SIG") else reason
+        rep["exit_detail"] = reason
+        rep["mode"] = self.cfg.link.mode
+        # the time the run covered: up to the end of the last tick's period
+        ticks = self.executive.stats.ticks
+        rep["duration_s"] = round(self.firmware.t_s + self.cfg.controller.period_s, 6) if ticks else 0.0
+        rep["link_losses"] = self.executive.stats.link_losses
+        if self.admin is not None:
+            rep["admin_bad_requests"] = self.admin.bad_requests
+        return rep
+
+    def print_summary(self, rep: dict) -> None:
+        t = rep["timing"]
+        lat = t["lateness_us"]
+        rmse = ", ".join(f"{j['rmse_rad']:.4g}" for j in rep["joints"])
+        print(f"controller: exit ({rep['exit_detail']}): {t['ticks']} ticks, {t['overruns']} overruns, "
+              f"lateness p99 {lat['p99']} us, state {rep['final_state']}, rmse [rad] [{rmse}]",
+              file=sys.stderr)

@@ -1,0 +1,225 @@
+"""The reference trajectory of a scenario: quintic joint moves and holds, in one plan.
+
+A :class:`ReferencePlan` starts at the measured pose ``q_start`` and is a sequence of
+segments on one time axis (t = 0 at the start of the plan):
+
+    hold  q_start                     for start_delay_s
+    move  -> waypoint 1               for move_s[0]    (jtraj: quintic, rest to rest)
+    hold  waypoint 1                  for hold_s[0]
+    move  -> waypoint 2               for move_s[1]
+    ...
+
+Holds of zero length are left out. A waypoint is a joint vector (n,) [rad] or a
+:class:`CartesianTarget` (a tool pose): that move is a straight line of the tool in space
+(``ctraj`` + ``ctraj_to_joints`` on the firmware's model), refused with the IK report if it
+passes near a singularity, beyond a joint limit, or jumps branches.
+
+Each move is sampled once, when the plan is built, on a grid of at most ``sample_period_s``
+(the control period by default) with ``robot_model.trajectory.jtraj``; :meth:`sample`
+interpolates linearly between grid points, so it costs the same every tick and is exact on
+the grid (the executive samples at multiples of its period). Between grid points the
+error is at most ``qdd_max h^2 / 8`` in q (1e-6 rad for 8 rad/s^2 at h = 1 ms). Both ends of
+every move are exact: q equals the waypoint, qd and qdd are zero, so q and qd are
+continuous across segment boundaries. Cartesian moves get qd and qdd by differentiating
+the joint samples (``numpy.gradient``), with the ends set to rest.
+
+After a stop, :meth:`remaining_from` builds a new plan from the new measured pose to the
+waypoints that are left (the one being moved to, or the next one after a hold).
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from .hal import ParameterError, joint_array
+
+
+@dataclass(frozen=True, eq=False)
+class CartesianTarget:
+    """A waypoint given as the tool pose T (4, 4) in the base frame: reached by a straight line."""
+
+    T: np.ndarray
+
+    def __post_init__(self) -> None:
+        T = np.array(self.T, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ParameterError(f"CartesianTarget.T must be a finite (4, 4) transform, got "
+                                 f"shape {T.shape}")
+        T.flags.writeable = False
+        object.__setattr__(self, "T", T)
+
+
+@dataclass(frozen=True, eq=False)
+class Segment:
+    """One piece of the plan on [t0_s, t1_s].
+
+    kind: 'hold', 'move' (jtraj) or 'line' (Cartesian); waypoint: index of the waypoint
+    moved to or held at (-1 for the start hold); q0_rad, q1_rad (n,): the ends; for moves
+    t_s (N,) (from t0_s), q (N, n), qd (N, n), qdd (N, n): the samples.
+    """
+
+    kind: str
+    t0_s: float
+    t1_s: float
+    waypoint: int
+    q0_rad: np.ndarray
+    q1_rad: np.ndarray
+    t_s: np.ndarray | None = field(default=None, repr=False)
+    q: np.ndarray | None = field(default=None, repr=False)
+    qd: np.ndarray | None = field(default=None, repr=False)
+    qdd: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def duration_s(self) -> float:
+        return self.t1_s - self.t0_s
+
+
+class ReferencePlan:
+    """Holds and moves from ``q_start`` through ``waypoints`` (module docstring).
+
+    q_start_rad (n,): the measured pose at the start; waypoints: joint vectors (n,) [rad]
+    or :class:`CartesianTarget`; move_s, hold_s: one duration [s] or one per waypoint
+    (moves > 0, holds >= 0); start_delay_s >= 0: the first hold; sample_period_s: the grid
+    of the precomputed move samples [s]; model: the firmware's ``RobotModel``, needed only
+    for Cartesian targets; sigma_threshold: singularity threshold for Cartesian moves.
+    """
+
+    def __init__(self, q_start_rad: Any, waypoints: Sequence[Any], move_s: Any, hold_s: Any,
+                 start_delay_s: float = 0.0, *, sample_period_s: float = 1e-3,
+                 model: Any = None, sigma_threshold: float = 0.01) -> None:
+        q0 = np.array(joint_array(q_start_rad, None, "q_start_rad", "rad"))
+        n = q0.shape[0]
+        count = len(waypoints)
+        self.move_s = _per_move(move_s, count, "move_s", positive=True)
+        self.hold_s = _per_move(hold_s, count, "hold_s", positive=False)
+        if not (math.isfinite(start_delay_s) and start_delay_s >= 0.0):
+            raise ParameterError(f"start_delay_s = {start_delay_s!r}: expected a delay >= 0 s")
+        if not (math.isfinite(sample_period_s) and sample_period_s > 0.0):
+            raise ParameterError(f"sample_period_s = {sample_period_s!r}: expected a period > 0 s")
+        self.waypoints: tuple[Any, ...] = tuple(
+            w if isinstance(w, CartesianTarget) else joint_array(w, n, f"waypoints[{i}]", "rad")
+            for i, w in enumerate(waypoints))
+        if model is None and any(isinstance(w, CartesianTarget) for w in self.waypoints):
+            raise ParameterError("a CartesianTarget waypoint needs the robot model: pass model=")
+        self.q_start_rad = q0
+        self.start_delay_s = float(start_delay_s)
+        self.sample_period_s = float(sample_period_s)
+        self._model = model
+        self._sigma = float(sigma_threshold)
+        self.segments: tuple[Segment, ...] = tuple(self._build())
+        self._starts = [s.t0_s for s in self.segments]
+        self.total_s = self.segments[-1].t1_s if self.segments else 0.0
+
+    # ------------------------------------------------------------------ building
+    def _build(self) -> list[Segment]:
+        segs: list[Segment] = []
+        t, q = 0.0, self.q_start_rad
+        if self.start_delay_s > 0.0:
+            segs.append(Segment("hold", 0.0, self.start_delay_s, -1, q, q))
+            t = self.start_delay_s
+        for i, target in enumerate(self.waypoints):
+            seg = self._move(i, target, q, t, float(self.move_s[i]))
+            segs.append(seg)
+            t, q = seg.t1_s, seg.q1_rad
+            if self.hold_s[i] > 0.0:
+                segs.append(Segment("hold", t, t + float(self.hold_s[i]), i, q, q))
+                t += float(self.hold_s[i])
+        return segs
+
+    def _move(self, i: int, target: Any, q0: np.ndarray, t0: float, dur: float) -> Segment:
+        from robot_model.trajectory import ctraj, ctraj_to_joints, jtraj
+
+        steps = max(1, math.ceil(dur / self.sample_period_s * (1.0 - 1e-12)))
+        tv = np.linspace(0.0, dur, steps + 1)
+        if not isinstance(target, CartesianTarget):
+            tr = jtraj(q0, target, tv)
+            return Segment("move", t0, t0 + dur, i, q0, target, tv, tr.q, tr.qd, tr.qdd)
+        Ts = ctraj(self._model.fkine(q0), target.T, tv)
+        Q, report = ctraj_to_joints(self._model, Ts, q0, sigma_threshold=self._sigma)
+        if not report.ok:
+            problems = "; ".join(report.summary().splitlines())
+            raise ParameterError(f"Cartesian move to waypoint {i + 1} is not feasible from "
+                                 f"q = {np.round(q0, 4).tolist()} rad: {problems}; "
+                                 "choose another target, or a joint move")
+        Q[0] = q0
+        QD = np.gradient(Q, tv, axis=0)
+        QDD = np.gradient(QD, tv, axis=0)
+        QD[[0, -1]] = 0.0
+        QDD[[0, -1]] = 0.0
+        return Segment("line", t0, t0 + dur, i, q0, Q[-1].copy(), tv, Q, QD, QDD)
+
+    # ------------------------------------------------------------------ queries
+    def segment_index(self, t_s: float) -> int:
+        """Index of the segment containing ``t_s`` (a boundary belongs to the later segment;
+        before 0: 0; at or after the end: the last). -1 for a plan without segments."""
+        if not self.segments:
+            return -1
+        return max(0, bisect.bisect_right(self._starts, t_s) - 1)
+
+    def done(self, t_s: float) -> bool:
+        """True once ``t_s`` has reached the end of the plan."""
+        return t_s >= self.total_s
+
+    def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(q_ref [rad], qd_ref [rad/s], qdd_ref [rad/s^2])`` at ``t_s``, each (n,).
+
+        Before 0: the start pose; after the end: the last pose, at rest.
+        """
+        zero = np.zeros_like(self.q_start_rad)
+        if not self.segments or t_s <= 0.0:
+            q = self.q_start_rad if not self.segments else self.segments[0].q0_rad
+            return q.copy(), zero, zero.copy()
+        if t_s >= self.total_s:
+            return self.segments[-1].q1_rad.copy(), zero, zero.copy()
+        seg = self.segments[self.segment_index(t_s)]
+        if seg.kind == "hold":
+            return seg.q0_rad.copy(), zero, zero.copy()
+        tau = t_s - seg.t0_s
+        h = seg.t_s[1]  # uniform grid
+        k = min(int(tau / h), len(seg.t_s) - 2)
+        w = (tau - seg.t_s[k]) / h
+        def lerp(a: np.ndarray) -> np.ndarray:
+            return a[k] + w * (a[k + 1] - a[k])
+        return lerp(seg.q), lerp(seg.qd), lerp(seg.qdd)
+
+    def remaining_from(self, index: int, q_start_rad: Any,
+                       start_delay_s: float = 0.0) -> "ReferencePlan":
+        """A new plan from ``q_start_rad`` to the waypoints left after segment ``index``.
+
+        Stopped during a move: that move's waypoint and the rest; during a hold: the
+        waypoints after the one held at (all of them for the start hold). Move and hold
+        times are those of the remaining waypoints.
+        """
+        if not 0 <= index < len(self.segments):
+            raise ParameterError(f"segment index {index} is out of range "
+                                 f"0..{len(self.segments) - 1}")
+        seg = self.segments[index]
+        first = seg.waypoint if seg.kind != "hold" else seg.waypoint + 1
+        return ReferencePlan(q_start_rad, self.waypoints[first:], self.move_s[first:],
+                             self.hold_s[first:], start_delay_s,
+                             sample_period_s=self.sample_period_s, model=self._model,
+                             sigma_threshold=self._sigma)
+
+
+def _per_move(value: Any, count: int, name: str, positive: bool) -> np.ndarray:
+    if np.ndim(value) == 0:
+        a = np.full(count, float(value))
+    else:
+        a = np.array(value, dtype=np.float64).reshape(-1)
+    if a.shape != (count,):
+        raise ParameterError(f"{name} has {a.shape[0]} values for {count} waypoints: give one "
+                             f"value or one per waypoint")
+    bad = ~np.isfinite(a) | ((a <= 0.0) if positive else (a < 0.0))
+    if bad.any():
+        j = int(np.argmax(bad))
+        op = "> 0" if positive else ">= 0"
+        raise ParameterError(f"{name}[{j}] = {float(a[j])!r}: expected a duration {op} s")
+    return a
+
+
+__all__ = ["CartesianTarget", "ReferencePlan", "Segment"]

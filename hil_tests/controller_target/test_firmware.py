@@ -1,0 +1,112 @@
+"""The firmware core on the simulated plant, in-process (lockstep, through the wire codec):
+steady-state errors against the fixed points the dynamics predict."""
+
+import math
+
+import numpy as np
+import pytest
+
+from protocol.config import from_dict
+from robot_model import RobotModel
+
+from hil.inprocess import run_lockstep
+
+Q_REF = [0.0, math.pi / 4, -math.pi / 2, 0.0, 0.0, 0.0]
+KP = np.array([100, 150, 80, 40, 30, 20], dtype=float)
+
+
+def hold(**controller):
+    cfg = from_dict({
+        "plant": {"friction": "none"},
+        "controller": controller,
+        "scenario": {"q0": Q_REF, "waypoints": [Q_REF], "move_s": 0.01, "hold_s": 6.0,
+                     "start_delay_s": 0.0},
+    })
+    s = run_lockstep(cfg)
+    rep = s.firmware.report()
+    assert rep["final_state"] == "HOLD", rep["states"]
+    return np.array([j["ss_err_rad"] for j in rep["joints"]]), s
+
+
+def fixed_point(model, q_ref, kp, tau_offset=lambda q: 0.0):
+    """Solve kp e = g(q_ref - e) + offset for e by iteration (the PD-only equilibrium)."""
+    e = np.zeros(6)
+    for _ in range(200):
+        q = np.array(q_ref) - e
+        e = (model.gravload(q) + tau_offset(q)) / kp
+    return e
+
+
+def test_pd_without_gravity_compensation_sags_to_the_fixed_point():
+    ss, s = hold(gravity_comp=False)
+    model = RobotModel.puma560()
+    e = fixed_point(model, Q_REF, KP)
+    assert abs(e[1]) > 0.05  # joint 2 really sags
+    np.testing.assert_allclose(ss, e, atol=5e-4)
+
+
+def test_pd_with_exact_gravity_compensation_holds_at_the_quantisation_level():
+    ss, s = hold(gravity_comp=True)
+    fw = s.firmware
+    enc = fw.enc.resolution_rad
+    pwm = fw.pwm.torque_resolution_nm / KP
+    assert np.all(np.abs(ss) <= enc + pwm + 1e-6), (ss, enc, pwm)
+
+
+def test_a_15_percent_mass_error_leaves_the_predicted_error():
+    cfg_mass = {"gravity_comp": True, "nominal": {"mass_scale": 1.15}}
+    ss, s = hold(**cfg_mass)
+    true = RobotModel.puma560()
+    nominal = true.nominal(mass_scale=1.15)
+    # equilibrium: kp e + g_nom(q) = g_true(q)  ->  kp e = g_true(q) - g_nom(q)
+    e = np.zeros(6)
+    for _ in range(100):
+        q = np.array(Q_REF) - e
+        e = (true.gravload(q) - nominal.gravload(q)) / KP
+    assert abs(e[1]) > 0.01
+    np.testing.assert_allclose(ss, e, atol=5e-4)
+
+
+def test_estop_zeroes_the_duty_within_5_ms_on_the_simulated_clock():
+    cfg = from_dict({"scenario": {"duration_s": 1.0}})
+    from hil.inprocess import make_session
+    from protocol import Decoder, FrameKind, encode
+    sess = make_session(cfg)
+    fw, ctrl, ep = sess.firmware, sess.controller, sess.endpoint
+    fw.link_event("link_up", "test")
+    frame = ep.state_frame(sess.plant.state)
+    duties = []
+    for k in range(400):
+        if k == 300:
+            reply = fw.apply_admin({"cmd": "estop"})
+            assert reply["ok"] and reply["state"] in ("ESTOP", "SAFE_STOP")
+        cmd = ctrl.step(k, frame)
+        duties.append((fw.state.value, cmd.duty.copy()))
+        frame, _ = ep.lockstep(cmd)
+    assert np.abs(duties[299][1]).max() > 0           # running before
+    zero_from = next(k for k in range(300, 400) if not duties[k][1].any())
+    assert zero_from - 300 <= 5                        # seed 002 section 6.3: within 5 ms
+    assert duties[399][0] == "SAFE_STOP"
+    # leaving SAFE_STOP needs a reset and passes INIT_CHECK again, never straight to RUNNING
+    assert not fw.apply_admin({"cmd": "start"})["ok"]
+    assert fw.apply_admin({"cmd": "reset"})["state"] == "INIT_CHECK"
+
+
+def test_admin_set_validates_and_applies_atomically():
+    from hil.inprocess import make_session
+    fw = make_session(from_dict({})).firmware
+    before = fw.kp.copy()
+    bad = fw.apply_admin({"cmd": "set", "kp": {"2": 120, "9": 1}})
+    assert not bad["ok"] and "joint 9 is out of range; joints are 1..6" in bad["error"]
+    np.testing.assert_array_equal(fw.kp, before)  # nothing half-applied
+    neg = fw.apply_admin({"cmd": "set", "kd": -1})
+    assert not neg["ok"] and "expected a value in [0, 100000]" in neg["error"]
+    nan = fw.apply_admin({"cmd": "set", "kp": [1, 2, float("nan"), 4, 5, 6]})
+    assert not nan["ok"] and "expected a finite number" in nan["error"]
+    unk = fw.apply_admin({"cmd": "set", "kq": 1})
+    assert not unk["ok"] and "unknown setting(s) 'kq'" in unk["error"]
+    ok = fw.apply_admin({"cmd": "set", "kp": {"2": 120}, "kd": 15})
+    assert ok["ok"]
+    assert ok["applied"]["kp"] == {"old": before.tolist(), "new": [100, 120, 80, 40, 30, 20]}
+    assert fw.kd.tolist() == [15.0] * 6
+    assert fw.gain_changes[-1]["tick"] == 0

@@ -1,0 +1,145 @@
+"""``hil up`` end to end: real processes, real TCP, the JSON report, Ctrl-C, bad input."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hil_tests.programs import REPO
+
+
+def hil(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "hil", *args], cwd=REPO, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def test_lockstep_run_reports_json():
+    r = hil("up", "--mode", "lockstep", "--duration", "3", "--json", "--port", "0", "--admin-port", "0")
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    assert rep["mode"] == "lockstep" and rep["exit"] == "ok"
+    assert rep["duration_s"] == pytest.approx(3.0)
+    assert rep["timing"]["ticks"] == 3000
+    assert set(rep["timing"]["lateness_us"]) >= {"p50", "p99", "max"}
+    assert len(rep["joints"]) == 6
+    for j in rep["joints"]:
+        assert set(j) >= {"rmse_rad", "max_abs_err_rad", "ss_err_rad", "ise", "overshoot_pct"}
+        assert 0 < j["rmse_rad"] < 1.0
+    seq = [(s["state"], s["cause"]) for s in rep["states"]]
+    assert [s for s, _ in seq[:3]] == ["INIT_CHECK", "READY", "RUNNING"]
+    assert all(c for _, c in seq)
+
+
+def test_two_lockstep_runs_give_the_same_report():
+    a = json.loads(hil("up", "--duration", "1", "--json", "--port", "0", "--admin-port", "0").stdout)
+    b = json.loads(hil("up", "--duration", "1", "--json", "--port", "0", "--admin-port", "0").stdout)
+    assert a["joints"] == b["joints"]
+
+
+def test_gravity_comp_scenario_prints_both_steady_state_errors():
+    r = hil("up", "--scenario", "gravity-comp", "--port", "0", "--admin-port", "0", "--json")
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    names = [v["name"] for v in rep["variants"]]
+    assert names == ["PD only", "PD + gravity"]
+    pd, pdg = (abs(v["joints"][1]["ss_err_rad"]) for v in rep["variants"])
+    assert pd > 10 * pdg  # joint 2 sags without compensation
+    text = hil("up", "--scenario", "gravity-comp", "--port", "0", "--admin-port", "0").stdout
+    assert "steady-state error per joint" in text and "PD only" in text and "PD + gravity" in text
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--scenario", "nope"], "unknown scenario 'nope'; built-in scenarios:"),
+    (["--set", "controller.kpp=1"], "unknown config key 'controller.kpp'; did you mean 'controller.kp'?"),
+    (["--set", "link.wire=udp"], "link.wire = 'udp': expected one of 'raw', 'framed'"),
+    (["--config", "/nonexistent.toml"], "config file '/nonexistent.toml' does not exist"),
+])
+def test_bad_input_is_one_line_and_starts_nothing(args, message, tmp_path):
+    r = hil("up", "--workdir", str(tmp_path), *args)
+    assert r.returncode == 2
+    assert message in r.stderr
+    assert "Traceback" not in r.stderr
+    assert not (tmp_path / "pids.json").exists()
+
+
+def test_port_in_use_names_the_holder(tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        r = hil("up", "--port", str(port), "--admin-port", "0", "--workdir", str(tmp_path))
+    assert r.returncode == 1
+    assert f"port {port} (plant data) is in use by pid {os.getpid()}" in r.stderr
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    status = Path(f"/proc/{pid}/status").read_text() if Path(f"/proc/{pid}").exists() else ""
+    return "zombie" not in status
+
+
+def test_ctrl_c_stops_both_children_in_order(tmp_path):
+    p = subprocess.Popen([sys.executable, "-m", "hil", "up", "--mode", "realtime", "--port", "0",
+                          "--admin-port", "0", "--duration", "0", "--workdir", str(tmp_path)],
+                         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    pids_file = tmp_path / "pids.json"
+    deadline = time.monotonic() + 60
+    while not pids_file.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    pids = json.loads(pids_file.read_text())
+    time.sleep(2.0)  # both running
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 130, err
+    assert "interrupted (Ctrl-C)" in out
+    assert not _alive(pids["plant"]) and not _alive(pids["controller"])
+    report = json.loads((tmp_path / "controller_report.json").read_text())
+    assert report["timing"]["ticks"] > 500
+
+
+def test_live_gain_change_in_realtime_changes_the_response(tmp_path, free_port):
+    # PD only, no friction, holding a pose: joint 2 sags by g/Kp; raising Kp 4x cuts the sag 4x
+    admin = free_port
+    p = subprocess.Popen([sys.executable, "-m", "hil", "up", "--mode", "realtime", "--port", "0",
+                          "--admin-port", str(admin), "--scenario", "gravity-comp", "--set",
+                          "plant.friction=\"none\"", "--set", "scenario.hold_s=30",
+                          # a loaded CI machine stalls for tens of ms now and then: this test is
+                          # about the gain change, so it tolerates stalls the defaults would not
+                          "--set", "controller.safety.stale_ticks=1000",
+                          "--set", "plant.cmd_timeout_s=2.0", "--workdir",
+                          str(tmp_path)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    try:
+        def status():
+            r = hil("tune", "--show", "--json", "--admin", f"127.0.0.1:{admin}", timeout=10)
+            return json.loads(r.stdout) if r.returncode == 0 else None
+
+        deadline = time.monotonic() + 60
+        st = None
+        while time.monotonic() < deadline:
+            st = status()
+            if st and st["state"] == "RUNNING" and st["t_s"] > 3.0:
+                break
+            time.sleep(0.2)
+        sag_before = st["q_ref_rad"][1] - st["q_rad"][1]
+        r = hil("tune", "--kp", "2=600", "--admin", f"127.0.0.1:{admin}")
+        assert r.returncode == 0, r.stderr
+        assert "kp [100.0, 150.0, 80.0, 40.0, 30.0, 20.0] -> [100.0, 600.0" in r.stdout
+        time.sleep(3.0)
+        st = status()
+        sag_after = st["q_ref_rad"][1] - st["q_rad"][1]
+        assert sag_before > 0.1
+        assert sag_after == pytest.approx(sag_before / 4, rel=0.3)
+    finally:
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=30)
+    assert "gain change at t=" in out and "kp" in out
