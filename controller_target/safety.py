@@ -360,6 +360,8 @@ def check_soft_limits(q_rad: np.ndarray, qlim_rad: np.ndarray,
     q = np.asarray(q_rad, dtype=np.float64)
     lo = qlim_rad[:, 0] + margin_rad
     hi = qlim_rad[:, 1] - margin_rad
+    if (q >= lo).all() and (q <= hi).all():  # the common case, without building a message
+        return None
     excess = np.maximum(lo - q, q - hi)
     j = int(np.argmax(excess))
     if not excess[j] > 0.0:
@@ -377,6 +379,8 @@ def check_torque(tau_unsat_nm: np.ndarray, torque_assert_nm: np.ndarray) -> Faul
     """``torque_assert`` naming the joint whose |law output| most exceeds its limit (the
     seed's assertion on |tau_cmd|, checked on the unsaturated output)."""
     tau = np.asarray(tau_unsat_nm, dtype=np.float64)
+    if (np.abs(tau) <= torque_assert_nm).all():
+        return None
     ratio = np.abs(tau) / torque_assert_nm
     j = int(np.argmax(ratio))
     if not ratio[j] > 1.0:
@@ -401,6 +405,8 @@ def check_finite(values: np.ndarray, name: str) -> Fault | None:
 def check_temperature(temp_c: np.ndarray, temp_limit_c: float) -> Fault | None:
     """``over_temperature`` naming the hottest winding at or above ``temp_limit_c``."""
     t = np.asarray(temp_c, dtype=np.float64)
+    if t.max() < temp_limit_c:
+        return None
     j = int(np.argmax(t))
     if not t[j] >= temp_limit_c:
         return None

@@ -61,7 +61,8 @@ class ThermalParams:
                                  f"{self.temp_limit_c!r}: expected finite temperatures with "
                                  "temp_warn_c < temp_limit_c (degC)")
         set_frozen(self, resistance_ohm=r, thermal_resistance_k_w=rth, time_constant_s=tau,
-                   ambient_c=temps[0], temp_warn_c=temps[1], temp_limit_c=temps[2])
+                   ambient_c=temps[0], temp_warn_c=temps[1], temp_limit_c=temps[2],
+                   _heat=r * rth, _decay={})
 
     @classmethod
     def from_config(cls, thermal: Any, safety: Any, drive: Any) -> "ThermalParams":
@@ -105,14 +106,19 @@ def thermal_step(temp_c: np.ndarray, current_a: Any, params: ThermalParams,
     """Advance the winding temperatures (n,) [degC] by ``dt_s`` at ``current_a`` (n,) [A]."""
     if not dt_s > 0.0:
         raise ParameterError(f"dt_s = {dt_s!r}: expected a period > 0 s")
-    t_ss = steady_temperature_c(current_a, params)
-    decay = np.exp(-dt_s / params.time_constant_s)
-    return t_ss + (np.asarray(temp_c, dtype=np.float64) - t_ss) * decay
+    decay = params._decay.get(dt_s)  # type: ignore[attr-defined]
+    if decay is None:  # one exp per distinct step length, cached (the firmware uses one)
+        decay = params._decay.setdefault(dt_s, np.exp(-dt_s / params.time_constant_s))  # type: ignore[attr-defined]
+    i = np.asarray(current_a, dtype=np.float64)
+    t_ss = params.ambient_c + i * i * params._heat  # type: ignore[attr-defined]
+    return t_ss + (temp_c - t_ss) * decay
 
 
 def derating_factor(temp_c: Any, params: ThermalParams) -> np.ndarray:
     """Torque-limit factor k(T) in [0, 1] (n,), linear from temp_warn_c to temp_limit_c."""
     t = np.asarray(temp_c, dtype=np.float64)
+    if t.max() <= params.temp_warn_c:  # the common case: nothing to derate
+        return np.ones(t.shape)
     return np.clip((params.temp_limit_c - t) / (params.temp_limit_c - params.temp_warn_c), 0.0, 1.0)
 
 

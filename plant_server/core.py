@@ -135,6 +135,7 @@ class Plant:
         if params.integrator not in ("semi_implicit_euler", "rk4"):
             raise ValueError(f"integrator {params.integrator!r}: expected 'semi_implicit_euler' or 'rk4'")
         self._substep = self._euler if params.integrator == "semi_implicit_euler" else self._rk4
+        self._fast = params.integrator == "semi_implicit_euler" and params.friction.model != "lugre"
         self.drives_enabled = False
         self.q = np.zeros(self.n)
         self.v = np.zeros(self.n)
@@ -191,6 +192,8 @@ class Plant:
         lag = act.p.electrical_lag_s > 0.0
         braked = self.braked
         stops = self._stops_needed(dt_s)
+        if not (lag or braked or stops) and self._fast:
+            return self._step_fast(duty, dt_s, n_sub, h, switch_substeps)
         tau_sum = np.zeros(self.n)
         fric_sum = np.zeros(self.n)
         i2_sum = np.zeros(self.n)
@@ -212,6 +215,35 @@ class Plant:
         self.t_s += dt_s
         self._thermal(i2_sum / n_sub, dt_s)
         self._last = self._state(tau_sum / n_sub, fric_sum / n_sub)
+        return self._last
+
+    def _step_fast(self, duty: np.ndarray, dt_s: float, n_sub: int, h: float, switch: int
+                   ) -> PlantState:
+        """The common case, inlined: semi-implicit Euler, no electrical lag, no brake, no
+        joint near a stop, stateless friction. Same arithmetic as the general path (the
+        tests hold both to the same results), a third of the Python overhead."""
+        act = self.actuator
+        tau_old = act.torque(h)
+        i2_old = act.current_a * act.current_a
+        self._duty = duty
+        act.command(duty, self.drives_enabled)
+        tau_new = act.torque(h)
+        sw = min(max(switch, 0), n_sub)
+        aba, pm, pd = pin.aba, self._pm, self._pd
+        friction = self.friction.torque
+        q, v = self.q, self.v
+        fric_sum = np.zeros(self.n)
+        for s in range(n_sub):
+            tau = tau_old if s < sw else tau_new
+            f = friction(v, h)
+            v += h * aba(pm, pd, q, v, tau - f)
+            q += h * v
+            fric_sum += f
+        self.t_s += dt_s
+        w_old = sw / n_sub
+        i2_mean = w_old * i2_old + (1.0 - w_old) * act.current_a * act.current_a
+        self._thermal(i2_mean, dt_s)
+        self._last = self._state(w_old * tau_old + (1.0 - w_old) * tau_new, fric_sum / n_sub)
         return self._last
 
     def _stops_needed(self, dt_s: float) -> bool:

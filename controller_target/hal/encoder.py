@@ -57,7 +57,7 @@ class EncoderParams:
                             strict=True)
         off = np.array(np.broadcast_to(np.asarray(self.offset_counts), (n,)), dtype=np.int64)
         set_frozen(self, gear_ratio=g, lines=lines, offset_counts=off,
-                   _cpr=g * lines * 4.0 / (2.0 * math.pi))
+                   _cpr=g * lines * 4.0 / (2.0 * math.pi), _off_f=off.astype(np.float64))
 
     @classmethod
     def from_config(cls, encoder: Any, drive: Any, offset_counts: Any = 0) -> "EncoderParams":
@@ -100,8 +100,14 @@ def wrap_int32(counts: Any) -> np.ndarray:
     return ((c + _TWO_31) % _TWO_32 - _TWO_31).astype(np.int32)
 
 
+_INT32_MIN, _INT32_MAX = -(1 << 31), (1 << 31) - 1
+
+
 def counter_value(q_rad: np.ndarray, params: EncoderParams) -> np.ndarray:
     """The 32-bit hardware counter at joint angle ``q_rad`` (n,): int32(offset + counts(q))."""
+    c = np.floor(np.asarray(q_rad, dtype=np.float64) * params.counts_per_rad) + params._off_f  # type: ignore[attr-defined]
+    if c.min() >= _INT32_MIN and c.max() <= _INT32_MAX:  # no wrap: the common case
+        return c.astype(np.int32)
     return wrap_int32(params.offset_counts + joint_to_counts(q_rad, params))
 
 
@@ -137,7 +143,10 @@ class EncoderReader:
         if self._prev is None:
             self._pos = wrap_int32(raw - self.params.offset_counts).astype(np.int64)
         else:
-            self._pos = self._pos + wrap_int32(raw - self._prev)
+            delta = raw - self._prev
+            if delta.min() < _INT32_MIN or delta.max() > _INT32_MAX:  # the register wrapped
+                delta = wrap_int32(delta)
+            self._pos = self._pos + delta
         self._prev = raw
         return self._pos / self.params.counts_per_rad
 

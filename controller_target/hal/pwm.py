@@ -23,6 +23,8 @@ predictor and the thermal estimate.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -63,7 +65,7 @@ class PwmParams:
                                  "[0, 1)")
         set_frozen(self, peak_torque_nm=peak, gear_ratio=g, torque_constant_nm_a=km,
                    counts_per_period=counts, deadband=float(self.deadband),
-                   _i_peak=peak / (np.abs(g) * km))
+                   _i_peak=peak / (np.abs(g) * km), _inv_peak=1.0 / peak)
 
     @classmethod
     def from_config(cls, pwm: Any, actuator: Any, drive: Any) -> "PwmParams":
@@ -120,17 +122,22 @@ def torque_to_duty(tau_nm: Any, params: PwmParams) -> PwmOutput:
     tau = np.asarray(tau_nm, dtype=np.float64)
     if tau.shape != (params.n,):
         raise ParameterError(f"tau_nm must have shape ({params.n},), got {tau.shape}")
-    if not np.isfinite(tau).all():
+    d_raw = tau * params._inv_peak  # type: ignore[attr-defined]
+    mag = np.abs(d_raw)
+    if not mag.max() < math.inf:  # NaN or inf anywhere (NaN fails every comparison)
         j = int(np.argmax(~np.isfinite(tau)))
         raise ParameterError(f"tau_nm[{j}] is {float(tau[j])!r}: expected a finite torque command; "
                              "the non_finite safety check should have stopped it")
-    d_raw = tau / params.peak_torque_nm
-    saturated = np.abs(d_raw) > 1.0
-    d = np.where(np.abs(d_raw) < params.deadband, 0.0, np.clip(d_raw, -1.0, 1.0))
+    saturated = mag > 1.0
+    d = np.minimum(np.maximum(d_raw, -1.0), 1.0)
+    if params.deadband > 0.0:
+        d[mag < params.deadband] = 0.0
     n_counts = params.counts_per_period
-    counts = (np.sign(d) * np.floor(np.abs(d) * n_counts + 0.5)).astype(np.int64)
-    duty = counts / n_counts
-    return PwmOutput(duty, counts, duty * params.peak_current_a, saturated)
+    # round half away from zero (an odd mapping): trunc(x + copysign(0.5, x))
+    scaled = d * n_counts
+    c = np.trunc(scaled + np.copysign(0.5, scaled))
+    duty = c / n_counts
+    return PwmOutput(duty, c.astype(np.int64), duty * params._i_peak, saturated)  # type: ignore[attr-defined]
 
 
 def duty_to_torque(duty: Any, params: PwmParams) -> np.ndarray:
