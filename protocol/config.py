@@ -37,9 +37,14 @@ def _opt(default: Any, doc: str, *, unit: str = "", kind: str = "scalar",
          choices: tuple[str, ...] | None = None, ge: float | None = None,
          gt: float | None = None, le: float | None = None, lt: float | None = None) -> Any:
     meta = dict(doc=doc, unit=unit, kind=kind, choices=choices, ge=ge, gt=gt, le=le, lt=lt)
-    if isinstance(default, (list, dict)):
-        return field(default_factory=lambda d=default: type(d)(d), metadata=meta)
-    return field(default=default, metadata=meta)
+    return field(default=_frozen(default), metadata=meta)
+
+
+def _frozen(v: Any) -> Any:
+    """Lists become tuples (recursively): configs are immutable values, ``Config() == loads('')``."""
+    if isinstance(v, (list, tuple)):
+        return tuple(_frozen(x) for x in v)
+    return v
 
 
 def _section(cls: type) -> Any:
@@ -290,7 +295,7 @@ def _is_number(v: Any) -> bool:
 
 
 def _check_bounds(key: str, value: float, meta: dict) -> None:
-    if not math.isfinite(value):
+    if not math.isfinite(float(value)):
         raise ConfigError(f"{key} = {value!r}: expected a finite number")
     for name, op, text in (("ge", lambda a, b: a >= b, ">="), ("gt", lambda a, b: a > b, ">"),
                            ("le", lambda a, b: a <= b, "<="), ("lt", lambda a, b: a < b, "<")):
@@ -345,7 +350,7 @@ def _convert(key: str, value: Any, default: Any, meta: dict) -> Any:
     if isinstance(default, int):
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{key} = {value!r}: expected an integer")
-        _check_bounds(key, float(value), meta)
+        _check_bounds(key, value, meta)
         return value
     if isinstance(default, float):
         if not _is_number(value):
