@@ -22,6 +22,7 @@ COMMANDS = [
     ("hil.tune", "tune"),
     ("hil.config_cmd", "config"),
     ("hil.invdyn", "invdyn"),
+    ("hil.faults.commands", "proxy, fault"),
 ]
 
 

@@ -71,7 +71,10 @@ class Child:
     def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> str:
         self._ready.wait(timeout_s)
         if not self.ready_line:
-            code = self.proc.poll()
+            try:
+                code = self.proc.wait(1.0)  # reap a child that exited at once
+            except subprocess.TimeoutExpired:
+                code = None
             self.kill()
             last = self.last_error()
             why = f"exited with code {code}" if code is not None else f"not ready after {timeout_s:g} s"
