@@ -91,7 +91,10 @@ class Executive:
         s = self.stats
         return {"ticks": s.ticks, "overruns": s.overruns, "lateness_us": s.lateness.summary_us(),
                 "compute_us": s.compute.summary_us(), "rtt_us": s.rtt.summary_us(),
-                "stale_ticks": self.fw.stale_ticks, "reconnects": s.reconnects}
+                "stale_ticks": self.fw.stale_ticks, "reconnects": s.reconnects,
+                "states_duplicated": self.link.states_duplicated,
+                "states_missing": self.link.states_missing,
+                "send_stalls": self.link.send_stalls}
 
     def _lost(self, exc: LinkLost) -> None:
         self.stats.link_losses.append({"tick": self.stats.ticks, "code": exc.code, "reason": str(exc)})

@@ -110,6 +110,11 @@ class Firmware:
         self.record = _Series(1 + 2 * n)      # t, q_ref, q (while the drives are on)
         self.on_event = None                  # optional callback(kind, text, tick, t_s)
         self.stale_ticks = 0
+        self.framed = cfg.link.wire == "framed"
+        # commands take up to the loop delay to show in the frames, plus the stale budget
+        self._drives_off_limit = (self.safety_p.stale_ticks + 2
+                                  + 2 * int(round(cfg.link.delay_ms * 1e-3 / self.T)))
+        self._tau_visible = 3.0 * float(self.pwm.torque_resolution_nm.max())
         self.reset_state()
 
     # ------------------------------------------------------------------ state
@@ -122,6 +127,7 @@ class Firmware:
         self.qd = np.zeros(n)
         self.have_q = False
         self.ticks_since_frame = 0
+        self.drives_off_ticks = 0
         self.init_frames = 0
         self.temp_c = thermal_init(self.thermal_p)
         self.integral = pid_init(n)
@@ -237,6 +243,8 @@ class Firmware:
             if stale is not None:
                 self.stale_ticks += 1
                 self.handle(stale.event, stale.message)
+            elif frame is not None:
+                self._check_drive_feedback(frame)
         elif state is State.INIT_CHECK and frame is not None:
             self._init_check()
         state = sm.state
@@ -255,6 +263,25 @@ class Firmware:
         self.temp_c = thermal_step(self.temp_c, np.abs(duty) * self.pwm.peak_current_a,
                                    self.thermal_p, self.T)
         return duty, enable
+
+    def _check_drive_feedback(self, frame) -> None:
+        """The plant must apply what we command: a state frame that says its drives are off
+        (framed wire) or that carries exactly zero torque while we command some (raw wire),
+        for longer than the loop delay plus ``stale_ticks``, means the plant's drives are
+        off (its drive watchdog tripped: the commands do not reach it) -> ESTOP."""
+        if self.framed:
+            off = not frame.drives_enabled
+        else:
+            off = not frame.tau_nm.any() and np.abs(self.tau_sent).max() > self._tau_visible
+        self.drives_off_ticks = self.drives_off_ticks + 1 if off else 0
+        if self.drives_off_ticks > self._drives_off_limit and \
+                self.sm.ticks_in_state(self.tick_k) > self._drives_off_limit:
+            ms = self.drives_off_ticks * self.T * 1e3
+            self.handle(Event.DRIVES_OFF,
+                        f"the plant has applied no torque for {ms:.3g} ms while the firmware "
+                        f"commands up to {np.abs(self.tau_sent).max():.3g} N m: its drives are off "
+                        "(drive watchdog: are the commands reaching it?): drives disabled, state "
+                        "SAFE_STOP")
 
     def _sense(self, q_frame: np.ndarray, t_s: float) -> None:
         self.counts = counter_value(q_frame, self.enc)

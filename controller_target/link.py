@@ -59,6 +59,9 @@ class PlantLink:
         self.on_wire = None  # optional callback(direction, frame) for the recorder
         self._out = bytearray()
         self.send_stalls = 0
+        self._last_state_seq: int | None = None
+        self.states_duplicated = 0   # framed wire: a state seq seen twice (dropped here)
+        self.states_missing = 0      # framed wire: gaps in the state seq
 
     MAX_UNSENT = 1 << 16
 
@@ -95,6 +98,7 @@ class PlantLink:
         sock.settimeout(None)
         self.sock = sock
         self._out.clear()
+        self._last_state_seq = None
         self.decoder = Decoder(FrameKind.STATE, self.n, self.wire)
         self.connects += 1
         if self.wire is Wire.FRAMED:
@@ -183,11 +187,26 @@ class PlantLink:
                 return None
             self._fill(remaining)
 
+    def _duplicate(self, frame: StateFrame) -> bool:
+        """Framed wire: count gaps and drop repeats of a state seq (raw frames have none)."""
+        if self.wire is Wire.RAW:
+            return False
+        last, self._last_state_seq = self._last_state_seq, frame.seq
+        if last is None:
+            return False
+        gap = (frame.seq - last) & 0xFFFFFFFF
+        if gap == 0:
+            self.states_duplicated += 1
+            return True
+        if gap < 0x80000000:
+            self.states_missing += gap - 1
+        return False
+
     def recv_state(self, timeout_s: float) -> StateFrame | None:
         """Lockstep: the next state frame, or None after ``timeout_s`` without one."""
         frame = self._read_frame(timeout_s)
-        if frame is not None and frame.__class__ is not StateFrame:
-            return self.recv_state(timeout_s)  # a stray hello on framed: ignore
+        if frame is not None and (frame.__class__ is not StateFrame or self._duplicate(frame)):
+            return self.recv_state(timeout_s)  # a stray hello, or a duplicated state: skip
         if frame is not None and self.on_wire is not None:
             self.on_wire("downstream", frame)
         return frame
@@ -203,7 +222,7 @@ class PlantLink:
                     return newest
                 self._fill(None)
                 continue
-            if frame.__class__ is StateFrame:
+            if frame.__class__ is StateFrame and not self._duplicate(frame):
                 if self.on_wire is not None:
                     self.on_wire("downstream", frame)
                 newest = frame

@@ -25,8 +25,9 @@ initialisation check and never jumps back to automatic operation):
   reason so that the admin endpoint can say why.
 
 Faults (``estop_request``, ``stale_data``, ``soft_limit``, ``torque_assert``, ``non_finite``,
-``over_temperature``, ``byte_order``, ``protocol_error``, ``link_lost`` and, in INIT_CHECK,
-``init_failed``) lead every state where the drives are or may soon be on to ESTOP; in ESTOP and
+``over_temperature``, ``byte_order``, ``protocol_error``, ``link_lost``, ``drives_off`` (only
+where the drives should be on) and, in INIT_CHECK, ``init_failed``) lead every state where the
+drives are or may soon be on to ESTOP; in ESTOP and
 SAFE_STOP they are ignored (the duty is already going or gone to zero and the latch holds).
 In BOOT, ``stale_data`` and ``link_lost`` are ignored: no frame has arrived and no link was
 up, so there is nothing to be stale or to lose.
@@ -78,6 +79,8 @@ class Event(str, enum.Enum):
     BYTE_ORDER = "byte_order"            # the plant speaks big-endian
     PROTOCOL_ERROR = "protocol_error"    # any other frame the decoder rejects
     LINK_LOST = "link_lost"              # the TCP link to the plant closed
+    DRIVES_OFF = "drives_off"            # the plant stopped applying the commands (its drives
+                                         # are off: drive watchdog, rejected commands)
     LINK_UP = "link_up"                  # the link is (re)connected / the first frame came
     RESET = "reset"                      # operator reset after a fault
     DUTY_ZEROED = "duty_zeroed"          # the e-stop ramp has reached zero duty
@@ -86,7 +89,7 @@ class Event(str, enum.Enum):
 FAULTS = frozenset({Event.ESTOP_REQUEST, Event.STALE_DATA, Event.SOFT_LIMIT,
                     Event.TORQUE_ASSERT, Event.NON_FINITE, Event.OVER_TEMPERATURE,
                     Event.BYTE_ORDER, Event.PROTOCOL_ERROR, Event.LINK_LOST,
-                    Event.INIT_FAILED})
+                    Event.INIT_FAILED, Event.DRIVES_OFF})
 
 
 @dataclass(frozen=True)
@@ -138,6 +141,7 @@ _ROWS: dict[Event, tuple[Cell, ...]] = {
     Event.BYTE_ORDER: (_FAULT, _FAULT, _FAULT, _FAULT, _FAULT, _ALREADY, _ALREADY),
     Event.PROTOCOL_ERROR: (_FAULT, _FAULT, _FAULT, _FAULT, _FAULT, _ALREADY, _ALREADY),
     Event.LINK_LOST: (_NO_LINK, _FAULT, _FAULT, _FAULT, _FAULT, _ALREADY, _ALREADY),
+    Event.DRIVES_OFF: (_NOT_HERE, _NOT_HERE, _FAULT, _FAULT, _FAULT, _ALREADY, _ALREADY),
     Event.LINK_UP: (S.INIT_CHECK, Ignore("link already up"), Ignore("link already up"),
                     Ignore("link already up"), Ignore("link already up"), _RAMPING,
                     S.INIT_CHECK),

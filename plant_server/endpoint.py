@@ -46,6 +46,9 @@ class PlantEndpoint:
         self.switch = switch_substeps(cfg, plant.p.physics_rate_hz)
         self.seq = 0
         self.ack = 0
+        self.last_cmd_seq: int | None = None
+        self.commands_duplicated = 0   # framed wire: a command seq seen twice (ignored)
+        self.commands_missing = 0      # framed wire: gaps in the command seq
 
     def validate(self, frame: CommandFrame) -> str | None:
         bad = np.flatnonzero(np.abs(frame.duty) > DUTY_LIMIT)
@@ -75,9 +78,31 @@ class PlantEndpoint:
         self.seq += 1
         return frame
 
+    def new_connection(self) -> None:
+        self.last_cmd_seq = None
+
+    def duplicate(self, frame: CommandFrame | None) -> bool:
+        """Framed wire: is this command a repeat of the last one (a buggy sender or link)?
+        Counts gaps in the sequence too. The raw wire carries no sequence numbers."""
+        if frame is None or self.wire is Wire.RAW:
+            return False
+        last, self.last_cmd_seq = self.last_cmd_seq, frame.seq
+        if last is None:
+            return False
+        gap = (frame.seq - last) & 0xFFFFFFFF
+        if gap == 0:
+            self.commands_duplicated += 1
+            return True
+        if gap < 0x80000000:
+            self.commands_missing += gap - 1
+        return False
+
     def lockstep(self, frame: CommandFrame | None, problem: str | None = None
-                 ) -> tuple[StateFrame, str | None]:
-        """Apply one command, advance one control period, return the next state frame."""
+                 ) -> tuple[StateFrame | None, str | None]:
+        """Apply one command, advance one control period, return the next state frame
+        (None for a duplicated command on the framed wire: ignored, no step, no reply)."""
+        if self.duplicate(frame):
+            return None, None
         duty, enable, problem = self.decide(frame, problem)
         if enable != self.plant.drives_enabled:
             self.plant.set_drives(enable)

@@ -53,6 +53,8 @@ class PlantStats:
     refused: int = 0
     disconnects: list = field(default_factory=list)
     physics_overruns: int = 0
+    commands_duplicated: int = 0
+    commands_missing: int = 0
     physics_lateness: LatencyStats = field(default_factory=LatencyStats)
     send_lateness: LatencyStats = field(default_factory=LatencyStats)
 
@@ -65,6 +67,8 @@ class PlantStats:
             "connections": self.connections, "refused": self.refused,
             "disconnects": self.disconnects[-50:],
             "physics_overruns": self.physics_overruns,
+            "commands_duplicated": self.commands_duplicated,
+            "commands_missing": self.commands_missing,
             "physics_lateness_us": self.physics_lateness.summary_us(),
             "send_lateness_us": self.send_lateness.summary_us(),
         }
@@ -214,6 +218,7 @@ class PlantServer:
             log.warning("controller %s takes over from %s (--takeover)", conn.peer, self.active.peer)
             self.active.close(f"replaced by controller {conn.peer} (--takeover)", refuse=True)
         self.active = conn
+        self.endpoint.new_connection()
         self.stats.connections += 1
         log.info("controller connected from %s", conn.peer)
         self._event("connect", f"controller connected from {conn.peer}")
@@ -263,10 +268,17 @@ class PlantServer:
             self.recorder.wire_frame("upstream", frame, self.plant.t_s)
         if self.mode is Mode.LOCKSTEP:
             state_frame, problem = self.endpoint.lockstep(frame, problem)
+            self._seq_stats()
+            if state_frame is None:
+                return  # a duplicated command (framed wire): ignored, counted
             self.stats.steps += 1
             self._send(conn, state_frame)
             self._arm_step_timer(conn)
         else:
+            duplicate = self.endpoint.duplicate(frame)
+            self._seq_stats()
+            if duplicate:
+                return
             duty, enable, problem = self.endpoint.decide(frame, problem)
             if duty is not None:
                 self._cmd_duty = duty
@@ -279,6 +291,10 @@ class PlantServer:
             if self.stats.rejected_commands <= 3 or self.stats.rejected_commands % 1000 == 0:
                 log.warning("%s (%d rejected so far)", problem, self.stats.rejected_commands)
             self._event("command_rejected", problem)
+
+    def _seq_stats(self) -> None:
+        self.stats.commands_duplicated = self.endpoint.commands_duplicated
+        self.stats.commands_missing = self.endpoint.commands_missing
 
     def _arm_step_timer(self, conn: _Connection) -> None:
         self._cancel_step_timer()
@@ -349,9 +365,10 @@ class PlantServer:
             k += 1
             behind = clock.now() - (t0 + k * h)
             if behind > 10 * h:  # fell far behind (VM stall): skip deadlines, keep sim time honest
-                skipped = int(behind / h)
+                # whole frame periods, so that state frames stay on the 1/state_rate grid
+                skipped = -(-int(behind / h) // per_frame) * per_frame
                 self.stats.physics_overruns += skipped
-                for _ in range(min(skipped, 200)):
+                for _ in range(min(skipped, 200 * per_frame)):
                     with self._state_lock:
                         self.plant.step(self._cmd_duty, h)
                 k += skipped

@@ -30,6 +30,7 @@ over_temperature  ESTOP       ESTOP       ESTOP    ESTOP    ESTOP    -          
 byte_order        ESTOP       ESTOP       ESTOP    ESTOP    ESTOP    -          -
 protocol_error    ESTOP       ESTOP       ESTOP    ESTOP    ESTOP    -          -
 link_lost         -           ESTOP       ESTOP    ESTOP    ESTOP    -          -
+drives_off        -           -           ESTOP    ESTOP    ESTOP    -          -
 link_up           INIT_CHECK  -           -        -        -        no         INIT_CHECK
 reset             -           -           no       no       no       no         INIT_CHECK
 duty_zeroed       -           -           -        -        -        SAFE_STOP  -

@@ -199,9 +199,11 @@ def test_realtime_streams_at_1khz_and_the_watchdog_trips_after_50_ms():
                         frames.append((time.monotonic(), f))
 
         t0 = time.monotonic()
+        seq = 0
         while time.monotonic() - t0 < 0.3:  # 0.3 s of commands at ~1 kHz, enable flag set
             t_last = time.monotonic()
-            s.sendall(encode(CommandFrame([0.0] * 6, flags=1), "framed"))
+            s.sendall(encode(CommandFrame([0.0] * 6, seq=seq, flags=1), "framed"))
+            seq += 1
             pump(time.monotonic() + 0.001)
         assert frames[-1][1].drives_enabled
         pump(t_last + 0.4)
@@ -239,3 +241,31 @@ def test_bad_flag_value_is_one_line_without_traceback(tmp_path):
     assert p.wait() == 2
     assert "plant.friction = 'sticky': expected one of 'none', 'viscous_coulomb', 'lugre'" in p.stderr
     assert "Traceback" not in p.stderr
+
+
+def test_framed_lockstep_ignores_a_duplicated_command(tmp_path):
+    stats = tmp_path / "stats.json"
+    p = plant("--mode", "lockstep", "--wire", "framed", "--stats", str(stats))
+    s = socket.create_connection(("127.0.0.1", p.port), timeout=5)
+    dec = Decoder(FrameKind.STATE, 6, "framed")
+    s.sendall(encode(HelloFrame(6, 0.001, "lockstep", 2), "framed"))
+
+    def next_state():
+        while True:
+            f = dec.next_frame()
+            if isinstance(f, StateFrame):
+                return f
+            if not isinstance(f, HelloFrame):
+                dec.feed(s.recv(4096))
+
+    first = next_state()
+    cmd = encode(CommandFrame([0.1] * 6, seq=0, ack=first.seq, flags=1), "framed")
+    s.sendall(cmd + cmd)  # the same command twice
+    second = next_state()
+    s.sendall(encode(CommandFrame([0.1] * 6, seq=1, ack=second.seq, flags=1), "framed"))
+    third = next_state()
+    assert (second.seq, third.seq) == (first.seq + 1, first.seq + 2)  # one step per command
+    s.close()
+    assert p.stop() == 0
+    data = json.loads(stats.read_text())
+    assert data["commands_duplicated"] == 1 and data["steps"] == 2
