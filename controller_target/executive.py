@@ -31,7 +31,7 @@ from protocol.clock import RealClock, reduce_timer_slack
 from protocol.config import Config
 from protocol.stats import LatencyStats
 
-from .link import LinkError, LinkLost, PlantLink
+from .link import LinkError, LinkLost, LinkMismatch, PlantLink
 from .lockstep import LockstepController, transport_ticks
 
 log = logging.getLogger("controller")
@@ -54,12 +54,29 @@ class TickStats:
                 "link_losses": self.link_losses[-50:]}
 
 
+class FirmwareTap:
+    """Stands in for the firmware in LockstepController and keeps what each tick was given
+    (``t_s``, ``frame``: after the transport delay line) and returned, for the recorder."""
+
+    __slots__ = ("fw", "n", "t_s", "frame", "out")
+
+    def __init__(self, fw) -> None:
+        self.fw, self.n = fw, fw.n
+        self.t_s, self.frame, self.out = 0.0, None, None
+
+    def tick(self, k: int, t_s: float, frame):
+        self.t_s, self.frame = t_s, frame
+        self.out = self.fw.tick(k, t_s, frame)
+        return self.out
+
+
 class Executive:
-    def __init__(self, cfg: Config, firmware, link: PlantLink, admin=None) -> None:
+    def __init__(self, cfg: Config, firmware, link: PlantLink, admin=None, recorder=None) -> None:
         self.cfg = cfg
         self.fw = firmware
         self.link = link
         self.admin = admin
+        self.recorder = recorder  # protocol.record.ControllerRecorder (or None)
         self.period_s = cfg.controller.period_s
         self.stats = TickStats()
         d = cfg.controller.delays
@@ -85,6 +102,8 @@ class Executive:
         reply = self.fw.apply_admin(req)
         if req.get("cmd") == "status":
             reply["timing"] = self.timing()
+        elif self.recorder is not None:
+            self.recorder.admin(req, reply)
         return reply
 
     def timing(self) -> dict:
@@ -99,6 +118,8 @@ class Executive:
     def _lost(self, exc: LinkLost) -> None:
         self.stats.link_losses.append({"tick": self.stats.ticks, "code": exc.code, "reason": str(exc)})
         log.error("%s", exc)
+        if self.recorder is not None:
+            self.recorder.link_event(exc.code, str(exc))
         self.fw.link_event(exc.code, str(exc))
 
     def _connect(self, timeout_s: float) -> bool:
@@ -106,6 +127,8 @@ class Executive:
         try:
             self.link.connect(timeout_s, lc.connect_backoff_s, lc.connect_backoff_max_s,
                               should_stop=lambda: self.stop_requested)
+        except LinkMismatch:
+            raise
         except LinkError as exc:
             if not self.stop_requested:
                 log.error("%s", exc)
@@ -113,7 +136,10 @@ class Executive:
         if self.link.connects > 1:
             self.stats.reconnects += 1
             log.info("reconnected to the plant at %s", self.link.address)
-        self.fw.link_event("link_up", f"connected to the plant at {self.link.address}")
+        cause = f"connected to the plant at {self.link.address}"
+        if self.recorder is not None:
+            self.recorder.link_event("link_up", cause)
+        self.fw.link_event("link_up", cause)
         return True
 
     def _finished(self, t_s: float, duration_s: float) -> bool:
@@ -127,6 +153,8 @@ class Executive:
 
     def shutdown(self) -> None:
         """Drives off first: one last command with zero duty and the enable flag clear."""
+        if self.recorder is not None:
+            self.recorder.link_event("shutdown", "controller shutting down")
         self.fw.link_event("shutdown", "controller shutting down")
         if self.link.connected:
             try:
@@ -139,7 +167,9 @@ class Executive:
     def run_lockstep(self, duration_s: float) -> str:
         """Run until ``duration_s`` of simulated time (0: until the scenario is done)."""
         T = self.period_s
-        core = LockstepController(self.cfg, self.fw)
+        rec = self.recorder
+        fw_in = FirmwareTap(self.fw) if rec is not None else self.fw
+        core = LockstepController(self.cfg, fw_in)
         step_timeout = self.cfg.plant.step_timeout_s + 1.0
         k = 0
         sent_at = None
@@ -160,13 +190,17 @@ class Executive:
                 if frame is None:
                     raise LinkLost(f"no state frame from the plant for {step_timeout:g} s in "
                                    "lockstep", "stale")
+                rtt = t_rx - sent_at if sent_at is not None else math.nan
                 if sent_at is not None:
-                    self.stats.rtt.add(t_rx - sent_at)
+                    self.stats.rtt.add(rtt)
                 self._drain_admin()
                 cmd = core.step(k, frame)
-                self.stats.compute.add(time.perf_counter() - t_rx)
+                compute = time.perf_counter() - t_rx
+                self.stats.compute.add(compute)
                 self.link.send_frame(cmd)
                 sent_at = time.perf_counter()
+                if rec is not None:
+                    rec.tick(k, fw_in.t_s, fw_in.frame, fw_in.out, self.fw, math.nan, compute, rtt)
             except LinkLost as exc:
                 self._lost(exc)
                 continue
@@ -192,9 +226,11 @@ class Executive:
         while not self.stop_requested:
             deadline = t0 + k * T
             now = clock.sleep_until(deadline)
-            self.stats.lateness.add(now - deadline)
+            late = now - deadline
+            self.stats.lateness.add(late)
             t_s = now - t0
             frame = None
+            rtt = math.nan
             if self.link.connected:
                 try:
                     got = self.link.poll_state()
@@ -204,7 +240,7 @@ class Executive:
                     inbox.clear()
                     outbox.clear()
                 if got is not None:
-                    self._rtt_realtime(got, now)
+                    rtt = self._rtt_realtime(got, now)
                     if delay_s > 0:
                         inbox.append((now + delay_s, got))
                     else:
@@ -224,7 +260,8 @@ class Executive:
                     backoff = min(2 * backoff, self.cfg.link.connect_backoff_max_s)
             self._drain_admin()
             duty, enable = self.fw.tick(k, t_s, frame)
-            self.stats.compute.add(clock.now() - now)
+            compute = clock.now() - now
+            self.stats.compute.add(compute)
             if self.link.connected:
                 # sensor + compute + actuation latency inside the period, on the wall clock
                 send_at = now + self.latency_s + delay_s
@@ -233,6 +270,8 @@ class Executive:
                 if delay_s == 0:
                     clock.sleep_until(send_at)
                 self._send_due(outbox, clock.now())
+            if self.recorder is not None:
+                self.recorder.tick(k, t_s, frame, (duty, enable), self.fw, late, compute, rtt)
             self.stats.ticks += 1
             k += 1
             if self._finished(t_s, duration_s):
@@ -262,7 +301,10 @@ class Executive:
                 outbox.clear()
                 return
 
-    def _rtt_realtime(self, frame, now: float) -> None:
+    def _rtt_realtime(self, frame, now: float) -> float:
         """Framed wire: the state's ack is the last command the plant applied."""
         if self.link.wire.value == "framed" and frame.ack in self._sent_at:
-            self.stats.rtt.add(now - self._sent_at.pop(frame.ack))
+            rtt = now - self._sent_at.pop(frame.ack)
+            self.stats.rtt.add(rtt)
+            return rtt
+        return math.nan

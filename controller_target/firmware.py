@@ -110,6 +110,7 @@ class Firmware:
         self.record = _Series(1 + 2 * n)      # t, q_ref, q (while the drives are on)
         self.on_event = None                  # optional callback(kind, text, tick, t_s)
         self.stale_ticks = 0
+        self._pending_link_up: str | None = None
         self.framed = cfg.link.wire == "framed"
         # commands take up to the loop delay to show in the frames, plus the stale budget
         self._drives_off_limit = (self.safety_p.stale_ticks + 2
@@ -163,13 +164,18 @@ class Firmware:
         if self.on_event is not None:
             self.on_event(kind, text, self.tick_k, self.t_s)
 
-    def handle(self, event: Event, cause: str) -> bool:
-        """Feed the safety machine; log and record what happened. True if it moved."""
+    def handle(self, event: Event, cause: str, value: float | None = None) -> bool:
+        """Feed the safety machine; log and record what happened. True if it moved.
+
+        ``value`` is the measured figure behind a fault (e.g. the age of the newest state
+        frame in ms for ``stale_data``), kept in the report for the fault matrix."""
         before = len(self.sm.refusals)
         tr = self.sm.handle(event, cause, self.tick_k)
         if tr is not None:
             entry = {"tick": tr.tick, "t_s": round(self.t_s, 6), "from": tr.from_state.value,
                      "state": tr.to_state.value, "event": tr.event.value, "cause": cause}
+            if value is not None:
+                entry["value"] = round(float(value), 6)
             self.events.append(entry)
             log.info("state %s -> %s (%s): %s", tr.from_state.value, tr.to_state.value,
                      tr.event.value, cause)
@@ -183,7 +189,10 @@ class Firmware:
         return False
 
     def _entered(self, state: State) -> None:
-        if state is State.ESTOP:
+        if state is State.SAFE_STOP and self._pending_link_up is not None:
+            cause, self._pending_link_up = self._pending_link_up, None
+            self.link_event("link_up", cause)
+        elif state is State.ESTOP:
             self.duty_at_estop = self.duty.copy()
         elif state is State.INIT_CHECK:
             self.init_frames = 0
@@ -212,6 +221,10 @@ class Firmware:
     def link_event(self, code: str, cause: str) -> None:
         """From the executive: ``link_up``, ``shutdown`` or a LinkLost code."""
         if code == "link_up":
+            if self.sm.state is State.ESTOP:
+                # reconnected before the e-stop ramp ended: counts once SAFE_STOP is reached
+                self._pending_link_up = cause
+                return
             if self.sm.state is State.SAFE_STOP or self.sm.state is State.BOOT:
                 self.reader.reset()
                 self.vel = None
@@ -242,7 +255,7 @@ class Firmware:
             stale = check_stale(self.ticks_since_frame, self.safety_p.stale_ticks, self.T)
             if stale is not None:
                 self.stale_ticks += 1
-                self.handle(stale.event, stale.message)
+                self.handle(stale.event, stale.message, stale.value)
             elif frame is not None:
                 self._check_drive_feedback(frame)
         elif state is State.INIT_CHECK and frame is not None:
@@ -281,7 +294,7 @@ class Firmware:
                         f"the plant has applied no torque for {ms:.3g} ms while the firmware "
                         f"commands up to {np.abs(self.tau_sent).max():.3g} N m: its drives are off "
                         "(drive watchdog: are the commands reaching it?): drives disabled, state "
-                        "SAFE_STOP")
+                        "SAFE_STOP", ms)
 
     def _sense(self, q_frame: np.ndarray, t_s: float) -> None:
         self.counts = counter_value(q_frame, self.enc)
@@ -355,7 +368,7 @@ class Firmware:
                  or check_temperature(self.temp_c, self.thermal_p.temp_limit_c))
         self.record.append(np.concatenate(((t_s,), q_ref, self.q)))
         if fault is not None:
-            self.handle(fault.event, fault.message)
+            self.handle(fault.event, fault.message, fault.value)
             return estop_duty(self.duty, 0, self.cfg.controller.safety.estop_ramp_ms, self.T)
         return torque_to_duty(tau, self.pwm).duty
 

@@ -34,6 +34,10 @@ class LinkRefused(LinkError):
     """The plant refused this controller (another one is connected, or a hello mismatch)."""
 
 
+class LinkMismatch(LinkRefused):
+    """The plant and this controller disagree (hello mismatch): fix the config, don't retry."""
+
+
 class LinkLost(ConnectionError):
     """An established link failed: EOF, reset, or bytes that violate the protocol."""
 
@@ -56,7 +60,7 @@ class PlantLink:
         self.connects = 0
         self.bytes_in = 0
         self.bytes_out = 0
-        self.on_wire = None  # optional callback(direction, frame) for the recorder
+        self.on_wire = None  # optional callback(direction, frame[, bytes sent]) for the recorder
         self._out = bytearray()
         self.send_stalls = 0
         self._last_state_seq: int | None = None
@@ -84,7 +88,19 @@ class PlantLink:
             try:
                 sock = socket.create_connection((self.host, self.port),
                                                 timeout=max(0.05, min(1.0, deadline - time.monotonic())))
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                sock.settimeout(None)
+                self.sock = sock
+                self._out.clear()
+                self._last_state_seq = None
+                self.decoder = Decoder(FrameKind.STATE, self.n, self.wire)
+                if self.wire is Wire.FRAMED:
+                    self._handshake(deadline)
                 break
+            except LinkMismatch:
+                raise  # the two configs disagree: retrying cannot help
+            except LinkError as exc:  # refused while busy (maybe our own old connection still
+                last = str(exc)       # closing), or the hello exchange failed on the way
             except OSError as exc:
                 last = exc.strerror or str(exc)
             if should_stop():
@@ -94,15 +110,7 @@ class PlantLink:
                                 f"{timeout_s:g} s); is plant_server running on that port?")
             time.sleep(delay)
             delay = min(delay * 2, backoff_max_s)
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        sock.settimeout(None)
-        self.sock = sock
-        self._out.clear()
-        self._last_state_seq = None
-        self.decoder = Decoder(FrameKind.STATE, self.n, self.wire)
         self.connects += 1
-        if self.wire is Wire.FRAMED:
-            self._handshake(deadline)
 
     def _handshake(self, deadline: float) -> None:
         mine = HelloFrame(self.n, self.period_s, self.mode, Role.CONTROLLER)
@@ -110,7 +118,12 @@ class PlantLink:
             frame = self._read_frame(max(0.5, deadline - time.monotonic()))
         except LinkLost as exc:
             self.close()
+            if exc.code == "refused":  # the plant sent a reason before closing
+                raise LinkRefused(f"plant at {self.address} refused this controller: {exc}") from None
             raise LinkError(f"plant at {self.address} closed during the hello exchange: {exc}") from None
+        if frame is None:
+            self.close()
+            raise LinkError(f"no hello from the plant at {self.address}")
         if isinstance(frame, RefuseFrame):
             self.close()
             raise LinkRefused(f"plant at {self.address} refused this controller: {frame.reason}")
@@ -121,7 +134,7 @@ class PlantLink:
             check_hello(mine, frame)
         except RemoteProtocolError as exc:
             self.close()
-            raise LinkRefused(str(exc)) from None
+            raise LinkMismatch(str(exc)) from None
         self._send(encode(mine, Wire.FRAMED))
 
     def close(self, graceful: bool = False) -> None:
@@ -235,9 +248,10 @@ class PlantLink:
         return self.send_frame(frame)
 
     def send_frame(self, frame: CommandFrame) -> CommandFrame:
-        self._send(encode(frame, self.wire))
+        data = encode(frame, self.wire)
+        self._send(data)
         if self.on_wire is not None:
-            self.on_wire("upstream", frame)
+            self.on_wire("upstream", frame, data)
         return frame
 
     def _send(self, data: bytes) -> None:

@@ -23,6 +23,9 @@ COMMANDS = [
     ("hil.config_cmd", "config"),
     ("hil.invdyn", "invdyn"),
     ("hil.faults.commands", "proxy, fault"),
+    ("hil.replay", "replay"),
+    ("hil.faults.matrix", "faults"),
+    ("hil.sweep", "sweep"),
 ]
 
 

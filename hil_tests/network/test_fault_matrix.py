@@ -1,0 +1,107 @@
+"""The network-fault suite: one test per row of the matrix (docs/faults.md), each driving
+plant_server, the fault proxy and controller_target as real processes on loopback and
+asserting the expected outcome and its timing figure."""
+
+import pytest
+
+from hil.faults.matrix import ROWS, run_rows
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    """Rows share a baseline run; each test asks for its row (run once, on first use)."""
+    cache: dict = {}
+    workdir = tmp_path_factory.mktemp("matrix")
+
+    def get(name):
+        if name not in cache:
+            cache[name] = run_rows([name], workdir)[0]
+        return cache[name]
+    return get
+
+
+def check(results, name):
+    r = results(name)
+    assert r.passed, f"{name}: {r.outcome}"
+    return r
+
+
+def test_every_row_has_a_test():
+    tested = {n[len("test_"):] for n in globals() if n.startswith("test_") and n != "test_every_row_has_a_test"}
+    assert set(ROWS) <= tested, set(ROWS) - tested
+
+
+def test_latency(results):
+    r = check(results, "latency")
+    f = r.figures
+    assert f["delay_estop"] or f["rmse_delay_rad"] > 2 * f["rmse_no_delay_rad"]
+    assert f["rmse_delay_smith_rad"] < 2 * f["rmse_no_delay_rad"]
+
+
+def test_stall_downstream(results):
+    r = check(results, "stall_downstream")
+    assert r.detection_ms <= 6.0 + 1e-6  # stale_ticks = 5 at 1 kHz: the 6th tick without a frame
+
+
+def test_blackhole_downstream(results):
+    assert check(results, "blackhole_downstream").detection_ms <= 6.0 + 1e-6
+
+
+def test_stall_upstream(results):
+    r = check(results, "stall_upstream")
+    assert r.figures["watchdog_trips"] >= 1
+
+
+def test_blackhole_upstream(results):
+    assert check(results, "blackhole_upstream").figures["watchdog_trips"] >= 1
+
+
+def test_reset_peer(results):
+    assert check(results, "reset_peer").recovery_ms < 5000
+
+
+def test_slicer(results):
+    check(results, "slicer")
+
+
+def test_byte_swap_downstream(results):
+    assert check(results, "byte_swap_downstream").figures["plant_commands"] == 0
+
+
+def test_byte_swap_upstream(results):
+    check(results, "byte_swap_upstream")
+
+
+def test_corrupt(results):
+    r = check(results, "corrupt")
+    assert r.figures["framed"]["corrupted_frames"] >= 10_000
+    assert r.figures["framed"]["caught_fraction"] == 1.0
+    assert 0.0 < r.figures["raw"]["caught_fraction"] < 1.0
+
+
+def test_bandwidth(results):
+    assert check(results, "bandwidth").detection_ms <= 6.0 + 1e-6
+
+
+def test_duplicate_downstream(results):
+    assert check(results, "duplicate_downstream").figures["states_duplicated"] > 0
+
+
+def test_duplicate_upstream(results):
+    assert check(results, "duplicate_upstream").figures["commands_duplicated"] > 0
+
+
+def test_drop_downstream(results):
+    assert check(results, "drop_downstream").figures["states_missing"] >= 3
+
+
+def test_limit_data(results):
+    check(results, "limit_data")
+
+
+def test_slow_close(results):
+    check(results, "slow_close")
+
+
+def test_intruders(results):
+    assert check(results, "intruders").figures["refused"] >= 2
