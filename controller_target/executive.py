@@ -46,6 +46,7 @@ class TickStats:
     rtt: LatencyStats = field(default_factory=LatencyStats)
     reconnects: int = 0
     link_losses: list = field(default_factory=list)
+    wall_s: float = 0.0           # wall-clock time of the run loop (steps per second = ticks / wall_s)
 
     def as_dict(self) -> dict:
         return {"ticks": self.ticks, "overruns": self.overruns,
@@ -111,6 +112,7 @@ class Executive:
         return {"ticks": s.ticks, "overruns": s.overruns, "lateness_us": s.lateness.summary_us(),
                 "compute_us": s.compute.summary_us(), "rtt_us": s.rtt.summary_us(),
                 "stale_ticks": self.fw.stale_ticks, "reconnects": s.reconnects,
+                "wall_s": round(s.wall_s, 6),
                 "states_duplicated": self.link.states_duplicated,
                 "states_missing": self.link.states_missing,
                 "send_stalls": self.link.send_stalls}
@@ -166,6 +168,13 @@ class Executive:
     # ------------------------------------------------------------------ lockstep
     def run_lockstep(self, duration_s: float) -> str:
         """Run until ``duration_s`` of simulated time (0: until the scenario is done)."""
+        t_start = time.perf_counter()
+        try:
+            return self._run_lockstep(duration_s)
+        finally:
+            self.stats.wall_s = time.perf_counter() - t_start
+
+    def _run_lockstep(self, duration_s: float) -> str:
         T = self.period_s
         rec = self.recorder
         fw_in = FirmwareTap(self.fw) if rec is not None else self.fw
@@ -213,6 +222,13 @@ class Executive:
     # ------------------------------------------------------------------ realtime
     def run_realtime(self, duration_s: float) -> str:
         """Run on the wall clock for ``duration_s`` (0: until the scenario is done)."""
+        t_start = time.perf_counter()
+        try:
+            return self._run_realtime(duration_s)
+        finally:
+            self.stats.wall_s = time.perf_counter() - t_start
+
+    def _run_realtime(self, duration_s: float) -> str:
         reduce_timer_slack()
         clock = RealClock(spin_s=100e-6)
         T = self.period_s

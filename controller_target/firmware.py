@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from protocol.config import Config, joint_vector
+from protocol.config import Config, ConfigError, joint_vector
 from robot_model import RobotModel
 
 from .control.feedforward import coulomb_feedforward, rne_nominal
@@ -102,7 +102,17 @@ class Firmware:
         self._set_smith(SmithParams.from_config(c.smith, self.T, self.loop_delay_s))
         estop_ramp_ticks(c.safety.estop_ramp_ms, self.T)  # validates the ramp (<= 5 ms)
         sc = cfg.scenario
-        self.waypoints = [model.pose(w) for w in sc.waypoints]
+        self.waypoints = []
+        for i, w in enumerate(sc.waypoints):
+            try:
+                self.waypoints.append(model.pose(w))
+            except ValueError as exc:
+                raise ConfigError(f"scenario.waypoints[{i + 1}] = {w!r}: {exc}") from None
+        for key in ("move_s", "hold_s"):
+            v = getattr(sc, key)
+            if isinstance(v, tuple) and len(v) not in (1, len(self.waypoints)):
+                raise ConfigError(f"scenario.{key} has {len(v)} values for {len(self.waypoints)} "
+                                  "waypoints: give one value or one per waypoint")
         self.move_s, self.hold_s = sc.move_s, sc.hold_s
         self.sm = SafetyMachine()
         self.events: list[dict] = []          # transitions, refusals, gain changes (report)
