@@ -25,6 +25,7 @@ COMMANDS = [
     ("hil.faults.commands", "proxy, fault"),
     ("hil.replay", "replay"),
     ("hil.faults.matrix", "faults"),
+    ("hil.bench", "bench"),
     ("hil.sweep", "sweep"),
 ]
 
