@@ -12,6 +12,7 @@ import sys
 
 from protocol import ProtocolError
 from protocol.config import ConfigError, load, with_flags
+from protocol.record import add_arguments as add_record_arguments
 
 log = logging.getLogger("controller")
 
@@ -57,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S",
                    help="stop after S seconds (simulated in lockstep); 0 = when the scenario ends")
     p.add_argument("--report", metavar="FILE", help="write the run report as JSON to FILE at exit")
+    add_record_arguments(p, "controller")
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     return p
 
@@ -65,7 +67,8 @@ def config_from_args(args: argparse.Namespace):
     cfg = load(args.config)
     flags = {"link.mode": args.mode, "link.wire": args.wire, "controller.period_s": args.period,
              "link.admin_port": args.admin_port, "link.admin_host": args.admin_host,
-             "scenario.duration_s": args.duration, "link.connect_timeout_s": args.connect_timeout}
+             "scenario.duration_s": args.duration, "link.connect_timeout_s": args.connect_timeout,
+             "record.path": args.record, "record.viewer": args.viewer}
     if args.connect:
         flags["link.host"], flags["link.port"] = args.connect
     return with_flags(cfg, flags)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -230,6 +231,7 @@ class Executive:
 
     def _run_realtime(self, duration_s: float) -> str:
         reduce_timer_slack()
+        sys.setswitchinterval(100e-6)  # the admin thread gets the GIL within 0.1 ms
         clock = RealClock(spin_s=100e-6)
         T = self.period_s
         delay_s = self.transport_ticks * T

@@ -6,7 +6,8 @@ import logging
 import sys
 
 from protocol import describe_sizes
-from protocol.config import Config
+from protocol.config import Config, dumps
+from protocol.record import ControllerRecorder, destination, open_recorder
 from robot_model import RobotModel
 
 from .admin import AdminServer
@@ -37,14 +38,25 @@ class Program:
         lc = cfg.link
         self.link = PlantLink(lc.host, lc.port, self.model.n, wire=lc.wire, mode=lc.mode,
                               period_s=cfg.controller.period_s)
+        self.recorder, self.viewer = open_recorder(
+            ControllerRecorder, cfg, n=self.model.n, config_text=dumps(cfg),
+            urdf=self.model.to_urdf(), info={"robot": self.model.name, "model": "nominal"})
+        if self.recorder is not None:
+            self.recorder.attach(self.firmware)
+            self.link.on_wire = self.recorder.wire_frame
+            log.info("recording to %s", destination(self.recorder, self.viewer))
         self.admin = None
         if admin:
             if lc.admin_host not in LOOPBACK:
                 log.warning("admin endpoint on %s: anyone who can reach it can change gains and "
                             "e-stop the arm", lc.admin_host)
             self.admin = AdminServer(lc.admin_host, lc.admin_port)
-            self.admin.start()
-        self.executive = Executive(cfg, self.firmware, self.link, self.admin)
+            try:
+                self.admin.start()
+            except OSError:
+                self.close_recording({"exit": "admin port unavailable"})
+                raise
+        self.executive = Executive(cfg, self.firmware, self.link, self.admin, self.recorder)
 
     def ready_line(self) -> str:
         lc = self.cfg.link
@@ -58,6 +70,7 @@ class Program:
         cfg = self.cfg
         print(self.ready_line(), flush=True)
         ex = self.executive
+        reason = None
         try:
             if cfg.link.mode == "lockstep":
                 reason = ex.run_lockstep(cfg.scenario.duration_s)
@@ -67,12 +80,21 @@ class Program:
             log.error("%s", exc)
             reason = f"refused by the plant: {exc}"
         finally:
-            ex.shutdown()
-            if self.admin is not None:
-                self.admin.stop()
-        report = self.report(reason)
+            try:
+                ex.shutdown()
+                if self.admin is not None:
+                    self.admin.stop()
+            finally:
+                report = self.report(ex.exit_reason if reason is None else reason)
+                self.close_recording(report)
         self.print_summary(report)
         return (0 if report["exit"] == "ok" else 1), report
+
+    def close_recording(self, report: dict) -> None:
+        """Write the end marker (the final report) and close the part file."""
+        if self.recorder is not None:
+            self.recorder.close(end={"report": report})
+            self.recorder = None
 
     def report(self, reason: str) -> dict:
         rep = self.firmware.report()

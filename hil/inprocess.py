@@ -7,8 +7,10 @@ lockstep`` with the same config.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+from controller_target.executive import FirmwareTap
 from controller_target.firmware import Firmware
 from controller_target.lockstep import LockstepController
 from controller_target.program import nominal_model
@@ -42,8 +44,12 @@ def make_session(cfg: Config) -> Session:
 
 
 def run_lockstep(cfg: Config, duration_s: float | None = None, *, on_step=None,
-                 max_steps: int | None = None) -> Session:
-    """Run a whole session; ``duration_s`` None = cfg (0 = until the scenario is done)."""
+                 max_steps: int | None = None, recorders: tuple = (None, None)) -> Session:
+    """Run a whole session; ``duration_s`` None = cfg (0 = until the scenario is done).
+
+    ``recorders`` = (PlantRecorder or None, ControllerRecorder or None) record the session
+    through the same hooks as the two programs (the caller closes them).
+    """
     s = make_session(cfg)
     wire = cfg.link.wire
     n = s.plant.n
@@ -52,14 +58,34 @@ def run_lockstep(cfg: Config, duration_s: float | None = None, *, on_step=None,
     duration = cfg.scenario.duration_s if duration_s is None else duration_s
     T = cfg.controller.period_s
     state_frame = s.endpoint.state_frame(s.plant.state)
+    prec, crec = recorders
+    if crec is not None:
+        crec.attach(s.firmware)
+        tap = FirmwareTap(s.firmware)
+        s.controller = LockstepController(cfg, tap)
+        crec.link_event("link_up", "in-process link")
     s.firmware.link_event("link_up", "in-process link")
     k = 0
+    nan = math.nan
     while True:
-        dec_state.feed(encode(state_frame, wire))
+        data = encode(state_frame, wire)
+        if prec is not None:
+            prec.wire_frame("downstream", state_frame, state_frame.sim_time_s, data,
+                            state_frame.seq)
+            prec.plant_state(state_frame.seq, s.plant.state)
+        dec_state.feed(data)
         frame = dec_state.next_frame()
+        if crec is not None:
+            crec.wire_frame("downstream", frame)
         cmd = s.controller.step(k, frame)
-        dec_cmd.feed(encode(cmd, wire))
+        data = encode(cmd, wire)
+        if crec is not None:
+            crec.wire_frame("upstream", cmd, data)
+            crec.tick(k, tap.t_s, tap.frame, tap.out, s.firmware, nan, nan, nan)
+        dec_cmd.feed(data)
         received = dec_cmd.next_frame()
+        if prec is not None:
+            prec.wire_frame("upstream", received, s.plant.t_s, tick=s.endpoint.seq - 1)
         if on_step is not None:
             on_step(k, frame, received)
         state_frame, _ = s.endpoint.lockstep(received)

@@ -7,7 +7,9 @@ plant and the controller can never disagree about n, period, wire or mode.
 from __future__ import annotations
 
 import copy
+import sys
 import tomllib
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -137,3 +139,43 @@ def parse_set(items: list[str] | None) -> dict[str, Any]:
 def write_config(cfg: C.Config, path: Path) -> Path:
     path.write_text(C.dumps(cfg), encoding="utf-8")
     return path
+
+
+# ---------------------------------------------------------------- recording (hil up --record)
+def variant_record_path(path: str, index: int) -> str:
+    """``s.rrd`` -> ``s.variant1.rrd``: one recording per variant of a scenario."""
+    p = Path(path)
+    stem = p.name[:-4] if p.name.endswith(".rrd") else p.name
+    return str(p.with_name(f"{stem}.variant{index}.rrd"))
+
+
+def with_recording(cfg: C.Config, path: str | None = None) -> C.Config:
+    """One session's record settings: a fresh recording id shared by both programs and an
+    absolute session path (each program writes its part next to it)."""
+    rc = cfg.record
+    if not rc.path and rc.viewer == "none":
+        return cfg
+    overrides: dict[str, Any] = {"record.recording_id": str(uuid.uuid4())}
+    if path or rc.path:
+        overrides["record.path"] = str(Path(path or rc.path).resolve())
+    return C.with_overrides(cfg, overrides)
+
+
+def merge_recording(cfg: C.Config, *, scenario: str, exit_reason: str | None) -> Path | None:
+    """Merge the session's parts into ``record.path`` (deleting the parts); on failure keep
+    the parts (``hil replay`` reads them too) and say so. Returns the merged file."""
+    from protocol.record import RecordError, merge_parts
+
+    if not cfg.record.path:
+        return None
+    path = Path(cfg.record.path)
+    from robot_model import RobotModel
+
+    n = RobotModel.from_config(type(cfg.robot)(model=cfg.robot.model)).n
+    try:
+        return merge_parts(path, n=n, recording_id=cfg.record.recording_id,
+                           extra={"scenario": scenario, "exit_reason": exit_reason})
+    except (RecordError, OSError, RuntimeError) as exc:
+        print(f"hil up: warning: could not merge the recording parts into {path}: {exc}; the "
+              f"parts are kept (hil replay {path} reads them)", file=sys.stderr)
+        return None

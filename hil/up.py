@@ -15,7 +15,8 @@ from . import report as R
 from .admin_client import request
 from .errors import UserError
 from .launcher import Launcher, port_holder
-from .session import apply_variant, effective_config, parse_set, scenario_names, write_config
+from .session import (apply_variant, effective_config, merge_recording, parse_set, scenario_names,
+                      variant_record_path, with_recording, write_config)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -42,13 +43,22 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     p.add_argument("--workdir", metavar="DIR", help="keep the session files (effective config, "
                    "reports) in DIR instead of a temporary directory")
+    p.add_argument("--record", metavar="PATH",
+                   help="record the session (rerun) to PATH (.rrd): each program writes its part "
+                        "(PATH.plant.rrd, PATH.controller.rrd), merged into PATH at the end; "
+                        "look at it with hil replay PATH")
+    p.add_argument("--viewer", metavar="MODE",
+                   help="live viewer: none (default), spawn (native viewer window), web (serve "
+                        "the web viewer on localhost and print its address; it keeps serving "
+                        "after the run until Ctrl-C) or a rerun+http://HOST:PORT/proxy URL")
     p.set_defaults(func=run)
 
 
 def _overrides(args: argparse.Namespace) -> dict:
     o = parse_set(args.set)
     flags = {"link.mode": args.mode, "scenario.duration_s": args.duration, "link.wire": args.wire,
-             "link.port": args.port, "link.admin_port": args.admin_port}
+             "link.port": args.port, "link.admin_port": args.admin_port,
+             "record.path": args.record, "record.viewer": args.viewer}
     o.update({k: v for k, v in flags.items() if v is not None})
     return o
 
@@ -90,6 +100,7 @@ class _Status:
 def run_session(cfg, workdir: Path, *, tty: bool, label: str = "") -> tuple[dict, int]:
     """One plant + controller session; returns (merged report, exit code)."""
     workdir.mkdir(parents=True, exist_ok=True)
+    cfg = with_recording(cfg)
     cfg_path = write_config(cfg, workdir / "session.toml")
     for port, what in ((cfg.link.port, "plant data"), (cfg.link.admin_port, "controller admin")):
         if port and (holder := port_holder(port)):
@@ -120,6 +131,10 @@ def run_session(cfg, workdir: Path, *, tty: bool, label: str = "") -> tuple[dict
         exit_reason = "interrupted (Ctrl-C): controller and plant stopped, drives disabled"
     rep = R.merge(result.controller_report, result.plant_stats, mode=cfg.link.mode,
                   scenario=label or cfg.scenario.name, exit_reason=exit_reason)
+    merged = merge_recording(cfg, scenario=label or cfg.scenario.name, exit_reason=exit_reason)
+    if merged is not None:
+        print(f"hil up: recorded to {merged} ({merged.stat().st_size / 1e6:.1f} MB); "
+              f"hil replay {merged}", file=sys.stderr)
     if result.interrupted:
         code = 130
     elif result.failure or rep["exit"] != "ok":
@@ -131,6 +146,41 @@ def run_session(cfg, workdir: Path, *, tty: bool, label: str = "") -> tuple[dict
 
 def run(args: argparse.Namespace) -> int:
     cfg, variants = effective_config(args.config, args.scenario, _overrides(args))
+    cfg, viewer = start_viewer(cfg)
+    try:
+        return _run(args, cfg, variants)
+    finally:
+        if viewer is not None:
+            keep_serving(viewer)
+
+
+def start_viewer(cfg):
+    """``--viewer spawn|web``: start one viewer here; both programs stream to its URL."""
+    from protocol.config import with_overrides
+    from protocol.record_viewer import ViewerError, ViewerProcess
+
+    if cfg.record.viewer not in ("spawn", "web"):
+        return cfg, None
+    try:
+        viewer = ViewerProcess(cfg.record.viewer, grpc_port=cfg.record.grpc_port,
+                               web_port=cfg.record.web_port)
+    except ViewerError as exc:
+        raise UserError(str(exc), exit_code=1) from None
+    if viewer.web_url:
+        print(f"hil up: web viewer: {viewer.web_url}", file=sys.stderr, flush=True)
+    return with_overrides(cfg, {"record.viewer": viewer.url}), viewer
+
+
+def keep_serving(viewer) -> None:
+    """The web viewer lives in this process's child: keep it up until Ctrl-C."""
+    if viewer.mode != "web":
+        return
+    print(f"hil up: the web viewer keeps serving the session at {viewer.web_url}; Ctrl-C to stop",
+          file=sys.stderr, flush=True)
+    viewer.serve_until_interrupted()
+
+
+def _run(args: argparse.Namespace, cfg, variants) -> int:
     tmp = None
     if args.workdir:
         workdir = Path(args.workdir)
@@ -146,6 +196,8 @@ def run(args: argparse.Namespace) -> int:
         code = 0
         for i, v in enumerate(variants):
             vcfg = apply_variant(cfg, v)
+            if cfg.record.path:
+                vcfg = with_recording(vcfg, variant_record_path(cfg.record.path, i + 1))
             rep, vcode = run_session(vcfg, workdir / f"variant{i + 1}", tty=tty,
                                      label=f"{cfg.scenario.name}: {v.name}")
             results.append((v.name, rep))

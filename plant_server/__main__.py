@@ -11,7 +11,9 @@ import signal
 import sys
 
 from protocol import ProtocolError, describe_sizes
-from protocol.config import ConfigError, load, with_flags
+from protocol.config import ConfigError, dumps, load, with_flags
+from protocol.record import PlantRecorder, destination, open_recorder
+from protocol.record import add_arguments as add_record_arguments
 
 from .core import Plant, PlantParams
 from .server import PlantServer
@@ -39,6 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cmd-timeout", type=float, metavar="S", help="realtime drive watchdog (default 0.05)")
     p.add_argument("--takeover", action="store_true", help="a new controller replaces the current one")
     p.add_argument("--stats", metavar="FILE", help="write exit statistics as JSON to FILE")
+    add_record_arguments(p, "plant")
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     return p
 
@@ -49,7 +52,8 @@ def config_from_args(args: argparse.Namespace):
              "link.wire": args.wire, "controller.period_s": args.period,
              "plant.state_rate_hz": args.rate, "plant.physics_rate_hz": args.physics_rate,
              "plant.step_timeout_s": args.step_timeout, "plant.cmd_timeout_s": args.cmd_timeout,
-             "plant.takeover": True if args.takeover else None}
+             "plant.takeover": True if args.takeover else None,
+             "record.path": args.record, "record.viewer": args.viewer}
     return with_flags(cfg, flags)
 
 
@@ -63,7 +67,25 @@ async def serve(cfg, args) -> int:
     if host not in LOOPBACK:
         log.warning("binding %s: the plant is reachable from other machines; anything that connects "
                     "can move the simulated arm (use 127.0.0.1 unless you need this)", host)
-    server = PlantServer(cfg, plant, host=host, port=cfg.link.port)
+    recorder, viewer = open_recorder(
+        PlantRecorder, cfg, n=model.n, config_text=dumps(cfg), urdf=model.to_urdf(),
+        info={"robot": model.name, "model": "true"},
+        kinematics=RobotModel.from_config(cfg.robot).fkine_all,  # its own data: writer thread
+        arm_rate_hz=cfg.record.arm_rate_hz)
+    if recorder is not None:
+        log.info("recording to %s", destination(recorder, viewer))
+    result: dict = {}
+    try:
+        return await _serve(cfg, args, model, plant, host, recorder, result)
+    finally:
+        if recorder is not None:
+            recorder.close(end={"stats": result.get("stats")})
+        if viewer is not None and viewer.mode == "web":
+            viewer.stop()
+
+
+async def _serve(cfg, args, model, plant, host, recorder, result: dict) -> int:
+    server = PlantServer(cfg, plant, host=host, port=cfg.link.port, recorder=recorder)
     try:
         await server.start()
     except OSError as exc:
@@ -89,6 +111,7 @@ async def serve(cfg, args) -> int:
           flush=True)
     await server.wait_closed()
     stats = server.stats.as_dict()
+    result["stats"] = stats
     log.info("exit: %d steps, %d commands (%d rejected), %d watchdog trips, %d connections, "
              "%d refused", stats["steps"], stats["commands"], stats["rejected_commands"],
              stats["watchdog_trips"], stats["connections"], stats["refused"])

@@ -21,6 +21,7 @@ import asyncio
 import logging
 import math
 import socket
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -37,6 +38,8 @@ from .core import Plant
 from .endpoint import PlantEndpoint
 
 log = logging.getLogger("plant")
+
+GIL_SWITCH_INTERVAL_S = 100e-6
 
 
 @dataclass
@@ -183,6 +186,10 @@ class PlantServer:
                                                       reuse_address=True)
         self.bound_port = self._server.sockets[0].getsockname()[1]
         if self.mode is Mode.REALTIME:
+            # The physics thread computes back to back when it runs behind; with the default
+            # 5 ms GIL switch interval the loop thread (which sends the state frames) would
+            # then wait up to 5 ms: the controller's stale-data limit. 100 us keeps it served.
+            sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
             self._physics = threading.Thread(target=self._physics_loop, name="physics", daemon=True)
             self._physics.start()
 
@@ -265,14 +272,14 @@ class PlantServer:
             return
         self.stats.commands += 1
         if frame is not None and self.recorder is not None:
-            self.recorder.wire_frame("upstream", frame, self.plant.t_s)
+            self.recorder.wire_frame("upstream", frame, self.plant.t_s, tick=self.endpoint.seq - 1)
         if self.mode is Mode.LOCKSTEP:
             state_frame, problem = self.endpoint.lockstep(frame, problem)
             self._seq_stats()
             if state_frame is None:
                 return  # a duplicated command (framed wire): ignored, counted
             self.stats.steps += 1
-            self._send(conn, state_frame)
+            self._send(conn, state_frame, self.plant.state)
             self._arm_step_timer(conn)
         else:
             duplicate = self.endpoint.duplicate(frame)
@@ -315,13 +322,18 @@ class PlantServer:
             conn.close(reason, refuse=True)
 
     def _send_state(self, conn: _Connection, state) -> None:
-        self._send(conn, self.endpoint.state_frame(state))
+        # realtime: the physics thread records every state sample itself
+        self._send(conn, self.endpoint.state_frame(state),
+                   state if self.mode is Mode.LOCKSTEP else None)
 
-    def _send(self, conn: _Connection, frame: StateFrame) -> None:
-        conn.send(encode(frame, self.wire))
+    def _send(self, conn: _Connection, frame: StateFrame, state=None) -> None:
+        data = encode(frame, self.wire)
+        conn.send(data)
         self.stats.state_frames_sent += 1
         if self.recorder is not None:
-            self.recorder.wire_frame("downstream", frame, frame.sim_time_s)
+            self.recorder.wire_frame("downstream", frame, frame.sim_time_s, data, frame.seq)
+            if state is not None:
+                self.recorder.plant_state(frame.seq, state)
 
     def _event(self, kind: str, text: str) -> None:
         if self.recorder is not None:
@@ -354,12 +366,15 @@ class PlantServer:
             if (self.plant.drives_enabled and conn is not None
                     and now - self._cmd_time > timeout):
                 self.stats.watchdog_trips += 1
-                self._set_drives_rt(False, (
-                    f"drive watchdog: no valid command for {(now - self._cmd_time) * 1e3:.0f} ms "
-                    f"(limit {timeout * 1e3:.0f} ms)"))
+                why = (f"drive watchdog: no valid command for {(now - self._cmd_time) * 1e3:.0f} "
+                       f"ms (limit {timeout * 1e3:.0f} ms)")
+                self._event("watchdog", why)
+                self._set_drives_rt(False, why)
             with self._state_lock:
                 state = self.plant.step(self._cmd_duty, h)
             self.stats.steps += 1
+            if k % per_frame == 0 and self.recorder is not None:
+                self.recorder.plant_state(k // per_frame, state)
             if k % per_frame == 0 and conn is not None and conn.hello_ok and not conn.closed:
                 self._loop.call_soon_threadsafe(self._send_rt, conn, state, deadline)  # type: ignore[union-attr]
             k += 1

@@ -32,6 +32,10 @@ class ConfigError(ValueError):
     """A configuration value or key is wrong; the message says which and what to do."""
 
 
+VIEWER_MODES = ("none", "spawn", "web")
+VIEWER_URL_SCHEMES = ("rerun://", "rerun+http://", "rerun+https://")
+
+
 # ---------------------------------------------------------------- field helpers
 def _opt(default: Any, doc: str, *, unit: str = "", kind: str = "scalar",
          choices: tuple[str, ...] | None = None, ge: float | None = None,
@@ -272,9 +276,23 @@ class ScenarioConfig:
 class RecordConfig:
     """Session recording (rerun)."""
 
-    path: str = _opt("", "write the session to this .rrd file; empty = no recording")
-    flush_interval_s: float = _opt(0.05, "longest time recorded data stays unwritten", unit="s",
-                                   gt=0.0)
+    path: str = _opt("", "write the session to this .rrd file (each program writes its part "
+                     "PATH.plant.rrd / PATH.controller.rrd; hil up merges them); empty = no "
+                     "recording")
+    flush_interval_s: float = _opt(0.05, "longest time recorded data stays unwritten (a killed "
+                                   "process loses at most about twice this)", unit="s", gt=0.0,
+                                   le=1.0)
+    recording_id: str = _opt("", "rerun recording id shared by the parts of a session; empty = "
+                             "derived from path (hil up sets a fresh one)")
+    viewer: str = _opt("none", "live viewer: 'none', 'spawn' (native viewer), 'web' (web viewer "
+                       "on localhost) or a viewer URL rerun+http://HOST:PORT/proxy",
+                       kind="viewer")
+    grpc_port: int = _opt(9876, "gRPC port of a viewer that --viewer spawn/web starts (0 = any "
+                          "free port)", ge=0, le=65535)
+    web_port: int = _opt(9090, "HTTP port of the web viewer (--viewer web; 0 = any free port)",
+                         ge=0, le=65535)
+    arm_rate_hz: float = _opt(50.0, "rate of the 3D arm poses in the recording (simulated time)",
+                              unit="Hz", gt=0.0)
 
 
 @dataclass(frozen=True)
@@ -335,6 +353,13 @@ def _convert(key: str, value: Any, default: Any, meta: dict) -> Any:
             raise ConfigError(f"{key} = {value!r}: expected a non-empty list of poses "
                               "(names like 'qr' or lists of joint angles)")
         return tuple(_pose(f"{key}[{i + 1}]", v) for i, v in enumerate(value))
+    if kind == "viewer":
+        if not isinstance(value, str) or not (
+                value in VIEWER_MODES or value.startswith(VIEWER_URL_SCHEMES)):
+            raise ConfigError(f"{key} = {value!r}: expected one of "
+                              + ", ".join(repr(m) for m in VIEWER_MODES)
+                              + " or a viewer URL like rerun+http://127.0.0.1:9876/proxy")
+        return value
     if kind == "auto_float":
         if value == "auto":
             return "auto"

@@ -1,0 +1,236 @@
+"""``hil replay`` end to end: a recorded ``hil up`` session is checked, summarised (equal to
+the live report), served to a plain-socket client and exported; two lockstep sessions give
+identical wire frames; a gain change shows where it diverges; a killed controller leaves a
+readable recording that says when it was cut short; bad input is one line."""
+
+import json
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from hil.inprocess import run_lockstep
+from hil_tests.programs import REPO, Program, plant
+from protocol import encode
+from protocol import record as R
+from protocol.config import with_overrides
+from protocol.record_reader import read_session
+
+
+def hil(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "hil", *args], cwd=REPO, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+UP = ("up", "--mode", "lockstep", "--duration", "2", "--port", "0", "--admin-port", "0", "--json")
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    """One recorded ``hil up`` session: (path, the live report)."""
+    path = tmp_path_factory.mktemp("replay") / "s.rrd"
+    r = hil(*UP, "--record", str(path))
+    assert r.returncode == 0, r.stderr
+    assert f"recorded to {path}" in r.stderr
+    assert not R.part_path(path, "plant").exists()   # merged, parts deleted
+    return path, json.loads(r.stdout)
+
+
+def test_check_passes_on_an_unchanged_controller(session):
+    path, _ = session
+    r = hil("replay", str(path), "--check", "--json")
+    assert r.returncode == 0, r.stderr + r.stdout
+    result = json.loads(r.stdout)
+    assert result["ok"] and result["ticks"] == 2000 and result["mode"] == "lockstep"
+    r = hil("replay", str(path), "--check")
+    assert r.stdout.startswith("check passed: 2000 ticks, command frames identical byte for byte")
+
+
+def test_summary_matches_the_live_report(session):
+    path, live = session
+    r = hil("replay", str(path), "--json")
+    assert r.returncode == 0, r.stderr
+    replayed = json.loads(r.stdout)
+    assert {k: replayed[k] for k in live} == live
+    assert replayed["recording"]["matches_live_report"] and not replayed["recording"]["cut_short"]
+    text = hil("replay", str(path)).stdout
+    assert "identical to the report the controller wrote at exit" in text
+    assert "RUNNING -> ESTOP" in text
+
+
+def test_two_lockstep_sessions_give_identical_wire_frames(session, tmp_path):
+    path, _ = session
+    other = tmp_path / "again.rrd"
+    assert hil(*UP, "--record", str(other)).returncode == 0
+    a, b = read_session(path), read_session(other)
+    assert a.recording_id != b.recording_id
+    for entity in (R.WIRE_STATE_SENT, R.WIRE_STATE_RECEIVED, R.WIRE_COMMAND_SENT,
+                   R.WIRE_COMMAND_RECEIVED):
+        assert a.wire[entity].frames == b.wire[entity].frames, entity
+        np.testing.assert_array_equal(a.wire[entity].tick, b.wire[entity].tick)
+    assert len(a.wire[R.WIRE_STATE_SENT]) == 2002   # + the answer to the drives-off command
+
+
+def _first_difference(path, cfg, on_step=None):
+    """Oracle: run the changed controller in process, closed loop, and find its first
+    command that differs from the recorded one (before it, replay and closed loop agree)."""
+    recorded = read_session(path).wire[R.WIRE_COMMAND_SENT].frames
+    replayed = []
+    run_lockstep(cfg, 2.0, on_step=lambda k, f, c: (replayed.append(encode(c)),
+                                                   on_step and on_step(k)))
+    k = next(i for i, (a, b) in enumerate(zip(recorded, replayed)) if a != b)
+    ra, rb = (np.frombuffer(x, "<f4") for x in (recorded[k], replayed[k]))
+    j = int(np.flatnonzero(ra != rb)[0])
+    return k, j + 1, float(ra[j]), float(rb[j])
+
+
+def test_check_reports_the_first_divergence_of_a_changed_gain(session):
+    path, _ = session
+    r = hil("replay", str(path), "--check", "--set", "controller.kp[2]=120", "--json")
+    assert r.returncode == 1, r.stderr
+    d = json.loads(r.stdout)["divergence"]
+    cfg = with_overrides(read_session(path).config, {"controller.kp": [100, 120, 80, 40, 30, 20]})
+    k, joint, recorded, replayed = _first_difference(path, cfg)
+    assert (d["tick"], d["joint"]) == (k, joint) == (k, 2)
+    assert d["recorded"] == pytest.approx(recorded) and d["replayed"] == pytest.approx(replayed)
+    text = hil("replay", str(path), "--check", "--set", "controller.kp[2]=120").stdout
+    assert text.startswith(f"first divergence at tick {k} (t = {k / 1000:.3f} s), joint 2: "
+                           f"recorded duty {recorded:+.9g}, replayed duty {replayed:+.9g}")
+
+
+def test_check_reports_the_first_divergence_of_an_injected_admin_request(session):
+    path, _ = session
+    req = {"cmd": "set", "kd": {"1": 2.0}}
+    r = hil("replay", str(path), "--check", "--inject", f"900:{json.dumps(req)}", "--json")
+    assert r.returncode == 1
+    d = json.loads(r.stdout)["divergence"]
+    holder = {}
+
+    def on_step(k):   # after tick 899, before tick 900, like the executive's admin drain
+        if k == 899:
+            holder["fw"].apply_admin(req)
+
+    import hil.inprocess as ip
+    real = ip.make_session
+
+    def make(cfg):
+        s = real(cfg)
+        holder["fw"] = s.firmware
+        return s
+    ip.make_session = make
+    try:
+        k, joint, _, _ = _first_difference(path, read_session(path).config, on_step)
+    finally:
+        ip.make_session = real
+    assert d["tick"] >= 900 and (d["tick"], d["joint"]) == (k, joint)
+
+
+def test_serve_streams_the_recorded_states_to_a_plain_socket_client(session):
+    path, _ = session
+    frames = read_session(path).wire[R.WIRE_STATE_SENT].frames
+    with Program("hil", "replay", str(path), "--serve", "--port", "0") as server:
+        server.wait_ready()
+        assert "wire=raw n=6 state 48B command 24B mode=lockstep frames=2002" in server.ready_line
+        s = socket.create_connection(("127.0.0.1", server.port), timeout=5)
+        got = []
+        for i in range(len(frames)):
+            buf = b""
+            while len(buf) < 48:
+                chunk = s.recv(48 - len(buf))
+                assert chunk, f"closed after {i} frames"
+                buf += chunk
+            got.append(buf)
+            s.sendall(struct.pack("<6f", *([0.0] * 6)))
+        assert s.recv(1) == b""      # the recording ended: the server closes
+        s.close()
+        assert server.wait(10) == 0
+    assert got == frames
+    assert struct.unpack("<12f", got[0])[:6] == pytest.approx([0, 0, -np.pi / 2, 0, 0, 0], abs=1e-6)
+    assert "served 2002 of 2002 state frames" in server.stderr
+
+
+def test_export_npz_and_csv(session, tmp_path):
+    path, _ = session
+    rec = read_session(path)
+    r = hil("replay", str(path), "--export", "npz", "--out", str(tmp_path / "s.npz"))
+    assert r.returncode == 0, r.stderr
+    z = np.load(tmp_path / "s.npz")
+    np.testing.assert_array_equal(z["plant/q"], rec.series["plant/q"].values)
+    np.testing.assert_array_equal(z["controller/q_ref@tick"], rec.series["controller/q_ref"].tick)
+    r = hil("replay", str(path), "--export", "csv", "--out", str(tmp_path / "s.csv"))
+    assert r.returncode == 0, r.stderr
+    lines = (tmp_path / "s.csv").read_text().splitlines()
+    head = lines[0].split(",")
+    assert head[:4] == ["source", "tick", "sim_time_s", "wall_time_s"] and "plant/q[1]" in head
+    assert len(lines) == 1 + 2002 + 2000
+    row = next(ln for ln in lines if ln.startswith("controller,1500,")).split(",")
+    assert float(row[head.index("controller/q_ref[2]")]) == rec.series["controller/q_ref"].values[1500, 1]
+
+
+def test_a_killed_controller_leaves_a_readable_recording_that_says_when(tmp_path):
+    """Both programs by hand (no hil up, so no merge: replay reads the parts); SIGKILL the
+    controller mid-session; the summary says cut short and when, and the recording reaches
+    to within about 100 ms of the kill."""
+    session = tmp_path / "k.rrd"
+    with plant("--record", str(session)) as p:
+        with Program("controller_target", "--connect", f"127.0.0.1:{p.port}", "--no-admin",
+                     "--duration", "600", "--record", str(session)) as c:
+            c.wait_ready()
+            c.wait_for_stderr("READY -> RUNNING")
+            time.sleep(1.0)
+            c.proc.send_signal(signal.SIGKILL)
+            killed_at = time.time()
+            c.proc.wait(5)
+        p.wait_for_stderr("disconnected")
+        assert p.stop(signal.SIGINT) == 0
+    r = hil("replay", str(session), "--json")
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    info = rep["recording"]
+    assert info["cut_short"] and info["cut_short_roles"] == ["controller"]
+    assert len(info["files"]) == 2
+    gap = killed_at - info["last_wall_time_s"]["controller"]
+    assert 0 <= gap <= 0.1, f"the recording ends {gap * 1e3:.0f} ms before the kill"
+    assert rep["exit"].startswith("cut short: the controller's recording ends at t = ")
+    assert rep["timing"]["ticks"] > 500 and rep["joints"][0]["rmse_rad"] > 0
+    text = hil("replay", str(session)).stdout
+    assert "recording cut short: the controller's part ends at t = " in text
+    assert hil("replay", str(session), "--check").returncode == 0  # up to where it ends
+
+
+def test_bad_input_is_one_line(tmp_path):
+    (tmp_path / "x.rrd").write_text("not a recording")
+    cases = [
+        (["replay", str(tmp_path / "x.rrd")], "is not a readable rerun recording"),
+        (["replay", str(tmp_path / "missing.rrd")], "no such recording"),
+        (["replay", str(tmp_path / "x.rrd"), "--export", "csv"], "--export needs --out FILE"),
+        (["up", "--viewer", "maybe", "--port", "0", "--admin-port", "0"],
+         "record.viewer = 'maybe': expected one of 'none', 'spawn', 'web'"),
+    ]
+    for args, message in cases:
+        r = hil(*args)
+        assert r.returncode == 2, (args, r.stderr)
+        assert message in r.stderr and "Traceback" not in r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_a_recording_without_controller_data(tmp_path):
+    session = tmp_path / "p.rrd"
+    with plant("--record", str(session)) as p:
+        s = socket.create_connection(("127.0.0.1", p.port), timeout=5)
+        s.recv(48)
+        s.close()
+        p.wait_for_stderr("disconnected")
+        p.stop(signal.SIGINT)
+    for mode in ([], ["--check"]):
+        r = hil("replay", str(session), *mode)
+        assert r.returncode == 2
+        assert "has no controller data (it holds: plant)" in r.stderr
+        assert "Traceback" not in r.stderr
+    assert hil("replay", str(session), "--export", "npz", "--out",
+               str(tmp_path / "p.npz")).returncode == 0
