@@ -20,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import os
 import socket
 import sys
 import threading
@@ -28,8 +29,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol import (CommandFrame, Decoder, FrameKind, HelloFrame, Mode, RefuseFrame,
-                      RemoteProtocolError, Role, StateFrame, Wire, check_hello, encode)
+from protocol import (CLOSED, NEED_DATA, CommandFrame, Decoder, FrameKind, HelloFrame, Mode,
+                      RefuseFrame, RemoteProtocolError, Role, StateFrame, Wire, check_hello,
+                      encode)
 from protocol.clock import RealClock, reduce_timer_slack
 from protocol.config import Config
 from protocol.stats import LatencyStats
@@ -88,6 +90,7 @@ class _Connection(asyncio.Protocol):
         self.hello_ok = server.wire is Wire.RAW
         self.closed = False
         self.close_reason = ""
+        self.realtime: _RealtimeStream | None = None
 
     # asyncio callbacks ------------------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -117,6 +120,8 @@ class _Connection(asyncio.Protocol):
                 self.server.on_command(self, frame)
             elif isinstance(frame, HelloFrame):
                 self.server.on_hello(self, frame)
+                if self.realtime is not None:
+                    return  # the physics thread owns the stream (and this decoder) now
             else:  # NEED_DATA (CLOSED cannot happen before eof_received)
                 return
 
@@ -142,11 +147,100 @@ class _Connection(asyncio.Protocol):
         if self.closed:
             return
         self.close_reason = reason
+        rt, self.realtime = self.realtime, None
+        if rt is not None:
+            self.server.detach_realtime(rt)
         if refuse and self.server.wire is Wire.FRAMED and self.transport is not None:
             self.transport.write(encode(RefuseFrame(reason), Wire.FRAMED))
         self.closed = True
         if self.transport is not None:
             self.transport.close()
+
+
+class _RealtimeStream:
+    """A realtime connection's data path, owned by the physics thread.
+
+    The physics thread reads the commands and writes the state frames itself, on a
+    duplicate of the connection's socket, without waking the event loop: handing every
+    frame across threads cost ~0.1-1 ms of GIL ping-pong per frame on a 2-core VM. The loop
+    keeps the connection (paused) for accepting, refusing and closing.
+    """
+
+    def __init__(self, conn: _Connection) -> None:
+        raw = conn.transport.get_extra_info("socket")
+        self.conn = conn
+        self.sock = socket.socket(fileno=os.dup(raw.fileno()))
+        self.sock.setblocking(False)
+        self.decoder = conn.decoder
+        self.out = bytearray()
+        self.lost: str | None = None
+        self.closed = False
+        self._buf = bytearray(65536)
+
+    def receive(self) -> list:
+        """Commands that arrived: a list of (frame, None) or (None, problem)."""
+        out: list = []
+        if self.lost is not None:
+            return out
+        while True:
+            try:
+                nbytes = self.sock.recv_into(self._buf)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:
+                self.lost = f"connection lost: {exc.strerror or exc}"
+                return out
+            if nbytes == 0:
+                self.lost = "controller closed the connection"
+                break
+            self.decoder.feed(self._buf[:nbytes])
+        while True:
+            try:
+                frame = self.decoder.next_frame()
+            except RemoteProtocolError as exc:
+                if self.decoder.skip_bad_frame():
+                    out.append((None, f"command rejected: {exc}"))
+                    continue
+                self.lost = f"undecodable data from the controller: {exc}"
+                return out
+            if frame.__class__ is CommandFrame:
+                out.append((frame, None))
+            elif frame is NEED_DATA or frame is CLOSED:
+                return out
+
+    def send(self, data: bytes) -> bool:
+        """Send a whole state frame, or drop it (latest value) if the client is behind."""
+        if self.out:  # a partial frame is still queued: finish it first
+            self._flush()
+            if self.out:
+                return False
+        try:
+            sent = self.sock.send(data)
+        except (BlockingIOError, InterruptedError):
+            return False
+        except OSError as exc:
+            self.lost = f"connection lost: {exc.strerror or exc}"
+            return False
+        if sent < len(data):
+            self.out += data[sent:]
+        return True
+
+    def _flush(self) -> None:
+        try:
+            sent = self.sock.send(self.out)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError as exc:
+            self.lost = f"connection lost: {exc.strerror or exc}"
+            return
+        del self.out[:sent]
+
+    def close(self) -> None:
+        self.closed = True
+        try:
+            self.sock.close()
+        except OSError:
+            pass
 
 
 class PlantServer:
@@ -176,7 +270,8 @@ class PlantServer:
         self._drive_reason = "no controller connected"
         self._physics: threading.Thread | None = None
         self._physics_stop = threading.Event()
-        self._state_lock = threading.Lock()
+        self._state_lock = threading.RLock()
+        self._rt: _RealtimeStream | None = None
         self.bound_port = port
 
     # ------------------------------------------------------------------ lifecycle
@@ -249,7 +344,24 @@ class PlantServer:
         if self.mode is Mode.LOCKSTEP:
             self._send_state(conn, self.plant.state)
             self._arm_step_timer(conn)
-        # realtime: the physics thread streams to self.active
+            return
+        # realtime: the physics thread takes the stream over (see _RealtimeStream)
+        conn.transport.pause_reading()
+        conn.realtime = _RealtimeStream(conn)
+        self._rt = conn.realtime
+
+    def detach_realtime(self, rt: "_RealtimeStream") -> None:
+        """Loop thread: the physics thread must stop using ``rt``; then close its socket."""
+        if self._rt is rt:
+            self._rt = None
+        with self._state_lock:  # the physics thread uses the stream under this lock
+            rt.close()
+
+    def _realtime_lost(self, rt: "_RealtimeStream") -> None:
+        """Loop thread, from the physics thread: the stream ended; close the connection."""
+        conn = rt.conn
+        if conn.realtime is rt and not conn.closed:
+            conn.close(rt.lost or "connection lost")
 
     def on_disconnect(self, conn: _Connection, reason: str) -> None:
         if conn is not self.active:
@@ -362,21 +474,28 @@ class PlantServer:
             deadline = t0 + k * h
             now = clock.sleep_until(deadline)
             lat.add(now - deadline)
-            conn = self.active
-            if (self.plant.drives_enabled and conn is not None
-                    and now - self._cmd_time > timeout):
-                self.stats.watchdog_trips += 1
-                why = (f"drive watchdog: no valid command for {(now - self._cmd_time) * 1e3:.0f} "
-                       f"ms (limit {timeout * 1e3:.0f} ms)")
-                self._event("watchdog", why)
-                self._set_drives_rt(False, why)
+            rt = self._rt
             with self._state_lock:
+                if rt is not None and not rt.closed:
+                    for frame, problem in rt.receive():
+                        self.on_command(rt.conn, frame, problem)
+                    if rt.lost is not None:
+                        self._rt = None
+                        self._loop.call_soon_threadsafe(self._realtime_lost, rt)  # type: ignore[union-attr]
+                        rt = None
+                if (self.plant.drives_enabled and self.active is not None
+                        and now - self._cmd_time > timeout):
+                    self.stats.watchdog_trips += 1
+                    why = (f"drive watchdog: no valid command for "
+                           f"{(now - self._cmd_time) * 1e3:.0f} ms (limit {timeout * 1e3:.0f} ms)")
+                    self._event("watchdog", why)
+                    self._set_drives_rt(False, why)
                 state = self.plant.step(self._cmd_duty, h)
+                if k % per_frame == 0 and rt is not None and self._rt is rt:
+                    self._send_rt(rt, state, deadline)
             self.stats.steps += 1
             if k % per_frame == 0 and self.recorder is not None:
                 self.recorder.plant_state(k // per_frame, state)
-            if k % per_frame == 0 and conn is not None and conn.hello_ok and not conn.closed:
-                self._loop.call_soon_threadsafe(self._send_rt, conn, state, deadline)  # type: ignore[union-attr]
             k += 1
             behind = clock.now() - (t0 + k * h)
             if behind > 10 * h:  # fell far behind (VM stall): skip deadlines, keep sim time honest
@@ -388,14 +507,17 @@ class PlantServer:
                         self.plant.step(self._cmd_duty, h)
                 k += skipped
 
-    def _send_rt(self, conn: _Connection, state, deadline: float) -> None:
-        if conn.closed or conn.transport is None:
-            return
-        if conn.transport.get_write_buffer_size() > 2 * self.active_frame_bytes():
+    def _send_rt(self, rt: "_RealtimeStream", state, deadline: float) -> None:
+        """Physics thread: one state frame, straight onto the socket (dropped if behind)."""
+        frame = self.endpoint.state_frame(state)
+        data = encode(frame, self.wire)
+        if not rt.send(data):
             self.stats.state_frames_dropped += 1
             return
         self.stats.send_lateness.add(time.perf_counter() - deadline)
-        self._send_state(conn, state)
+        self.stats.state_frames_sent += 1
+        if self.recorder is not None:
+            self.recorder.wire_frame("downstream", frame, frame.sim_time_s, data, frame.seq)
 
     def active_frame_bytes(self) -> int:
         from protocol import frame_size

@@ -259,13 +259,12 @@ class ScenarioConfig:
     name: str = _opt("default", "scenario name (shown in reports)")
     q0: Any = _opt("qs", "the plant's initial pose: a named pose or one angle per joint",
                    unit="rad", kind="pose")
-    waypoints: list = _opt(["qs", [0.6, 0.3, -1.2, 0.4, -0.6, 0.5], [-0.5, 0.6, -1.9, -0.3, 0.5, -0.4],
-                            "qs"],
+    waypoints: list = _opt([[0.6, 0.3, -1.2, 0.4, -0.6, 0.5], [-0.5, 0.6, -1.9, -0.3, 0.5, -0.4], "qs"],
                            "poses to visit, in order (named or joint vectors)", unit="rad",
                            kind="poses")
     move_s: Any = _opt(1.5, "jtraj duration of each move (one value or one per move)", unit="s",
                        kind="floats", gt=0.0)
-    hold_s: Any = _opt([0.5, 0.5, 0.5, 1.0], "hold time after each move (one value or one per "
+    hold_s: Any = _opt([0.5, 0.5, 1.0], "hold time after each move (one value or one per "
                        "move)", unit="s", kind="floats", ge=0.0)
     start_delay_s: float = _opt(0.2, "hold at the start before the first move", unit="s", ge=0.0)
     duration_s: float = _opt(0.0, "run length; 0 = until the last hold ends", unit="s", ge=0.0)

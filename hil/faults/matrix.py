@@ -193,8 +193,8 @@ STIFF = {"controller.kp": [1600.0, 2400.0, 1280.0, 640.0, 480.0, 320.0],
      "tracking degrades (the stiff loop goes unstable: e-stop, or RMSE > 2x); with the Smith "
      "predictor set to 20 ms it stays near the no-delay run (RMSE < 2x, no e-stop)")
 def row_latency(workdir: Path, cache: dict) -> Outcome:
-    base = {"scenario.duration_s": 2.5, "controller.safety.stale_ticks": TOLERANT_STALE_TICKS,
-            **STIFF}
+    base = {"scenario.duration_s": 2.4, "scenario.start_delay_s": 0.2,
+            "controller.safety.stale_ticks": TOLERANT_STALE_TICKS, **STIFF}
     runs = {}
     for label, extra, faults in (
             ("no delay", {}, ()),

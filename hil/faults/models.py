@@ -28,6 +28,8 @@ from dataclasses import dataclass
 from typing import Callable, Union
 
 import numpy as np
+import numpy.random  # noqa: F401  imported now: a lazy import on the first fault stalled the
+#                      proxy's data path for ~9 ms (long enough to trip a 5 ms stale watchdog)
 
 from protocol import FrameKind, Wire, frame_size
 from protocol.codec import CRC_SIZE, HEADER_SIZE, MAGIC
