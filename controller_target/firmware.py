@@ -99,7 +99,9 @@ class Firmware:
         dl = c.delays
         self.loop_delay_s = 2 * cfg.link.delay_ms * 1e-3 + (dl.sensor_us + dl.compute_us + dl.actuation_us) * 1e-6
         self._dyn = NominalDynamics.from_model(model, cfg.plant.coulomb_smoothing_rad_s)
-        self._set_smith(SmithParams.from_config(c.smith, self.T, self.loop_delay_s))
+        self._set_smith(SmithParams.from_config(c.smith, self.T, self.loop_delay_s,
+                                                substeps=c.smith.substeps,
+                                                drift_gain=c.smith.drift_gain))
         estop_ramp_ticks(c.safety.estop_ramp_ms, self.T)  # validates the ramp (<= 5 ms)
         sc = cfg.scenario
         self.waypoints = []
@@ -157,6 +159,7 @@ class Firmware:
         self.counts = np.zeros(n, dtype=np.int64)
         self.tick_k = 0
         self.t_s = 0.0
+        self._t_control: float | None = None
 
     def _set_smith(self, params: SmithParams) -> None:
         self.smith_p = params
@@ -210,6 +213,7 @@ class Firmware:
         elif state is State.READY:
             self.q_hold = self.q.copy()
             self.integral = pid_init(self.n)
+            self._t_control = None
             if self.smith is not None:
                 self.smith.reset()
         elif state is State.HOLD:
@@ -352,7 +356,14 @@ class Firmware:
             qd_ref = np.zeros(n)
         self.q_ref, self.qd_ref = q_ref, qd_ref
         if self.smith is not None:
+            # after missed ticks (realtime overruns) the arm moved on for every skipped period:
+            # run the model through them too, or its prediction falls behind the real delay
+            missed = min(int(round((self.t_s - self._t_control) / self.T)) - 1, 50) \
+                if self._t_control is not None else 0
+            for _ in range(max(0, missed)):
+                self.smith.update(self.q, self.qd, self.tau_sent)
             q_fb, qd_fb = self.smith.update(self.q, self.qd, self.tau_sent)
+            self._t_control = self.t_s
         else:
             q_fb, qd_fb = self.q, self.qd
         self.q_fb = q_fb
@@ -495,7 +506,8 @@ class Firmware:
     def report(self) -> dict:
         data = self.record.data
         n = self.n
-        joints = tracking_metrics(data[:, 0], data[:, 1:1 + n], data[:, 1 + n:])
+        joints = tracking_metrics(data[:, 0], data[:, 1:1 + n], data[:, 1 + n:],
+                                  lag_ticks=self.smith_p.delay_ticks)
         return {"joints": joints, "states": self.events, "gain_changes": self.gain_changes,
                 "refusals": [{"tick": r.tick, "state": r.state.value, "event": r.event.value,
                               "reason": r.reason} for r in self.sm.refusals],

@@ -25,8 +25,13 @@ MIN_STEP_RAD = 1e-4
 
 
 def tracking_metrics(t_s: np.ndarray, q_ref: np.ndarray, q: np.ndarray,
-                     ss_window_s: float = 0.2) -> list[dict]:
-    """Per-joint metrics; ``t_s`` (N,), ``q_ref`` and ``q`` (N, n). Empty input gives NaNs."""
+                     ss_window_s: float = 0.2, lag_ticks: int = 0) -> list[dict]:
+    """Per-joint metrics; ``t_s`` (N,), ``q_ref`` and ``q`` (N, n). Empty input gives NaNs.
+
+    ``lag_ticks`` > 0 (a modelled loop delay, e.g. the Smith predictor's) adds
+    ``rmse_lag_comp_rad``: the RMSE of q(k) against q_ref(k - lag), the tracking error left
+    once the delay itself (which no controller can remove) is taken out.
+    """
     t_s = np.asarray(t_s, dtype=float)
     q_ref = np.asarray(q_ref, dtype=float)
     q = np.asarray(q, dtype=float)
@@ -44,11 +49,18 @@ def tracking_metrics(t_s: np.ndarray, q_ref: np.ndarray, q: np.ndarray,
     window = t_s >= t_s[-1] - ss_window_s
     ss = np.mean(e[window], axis=0)
     ise = np.trapezoid(e * e, t_s, axis=0) if n_samples > 1 else np.zeros(n)
+    lagged = None
+    if 0 < lag_ticks < n_samples:
+        el = q_ref[:-lag_ticks] - q[lag_ticks:]
+        lagged = np.sqrt(np.mean(el * el, axis=0))
     out = []
     for j in range(n):
-        out.append(dict(joint=j + 1, rmse_rad=float(rmse[j]), max_abs_err_rad=float(max_abs[j]),
-                        ss_err_rad=float(ss[j]), ise=float(ise[j]),
-                        overshoot_pct=_overshoot(q_ref[:, j], q[:, j])))
+        row = dict(joint=j + 1, rmse_rad=float(rmse[j]), max_abs_err_rad=float(max_abs[j]),
+                   ss_err_rad=float(ss[j]), ise=float(ise[j]),
+                   overshoot_pct=_overshoot(q_ref[:, j], q[:, j]))
+        if lagged is not None:
+            row["rmse_lag_comp_rad"] = float(lagged[j])
+        out.append(row)
     return out
 
 

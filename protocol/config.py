@@ -174,6 +174,10 @@ class SmithConfig:
     enabled: bool = _opt(False, "compensate the loop delay with a Smith predictor")
     delay_s: Any = _opt("auto", "modelled delay, or 'auto' = 1.2 x the configured loop delay "
                         "(seed 002 section 6.2)", unit="s", kind="auto_float", ge=0.0)
+    substeps: int = _opt(2, "semi-implicit Euler steps of the internal model per control period "
+                         "(2 is stable for the PUMA560 at 1 kHz; each costs one ABA)", ge=1)
+    drift_gain: float = _opt(0.05, "per-tick pull of the model towards the measurement "
+                             "(0 = the textbook predictor)", ge=0.0, le=1.0)
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,7 @@ def test_latency(results):
     r = check(results, "latency")
     f = r.figures
     assert f["delay_estop"] or f["rmse_delay_rad"] > 2 * f["rmse_no_delay_rad"]
-    assert f["rmse_delay_smith_rad"] < 2 * f["rmse_no_delay_rad"]
+    assert f["rmse_delay_smith_rad"] < 1.5 * f["rmse_no_delay_rad"]
 
 
 def test_stall_downstream(results):
