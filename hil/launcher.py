@@ -162,7 +162,7 @@ class Launcher:
     """One session: plant first (wait ready), then the controller (wait ready), supervise."""
 
     def __init__(self, config_path: Path, workdir: Path, *, plant_args: list[str] = (),
-                 controller_args: list[str] = (), echo=None) -> None:
+                 controller_args: list[str] = (), echo=None, proxy_args: dict | None = None) -> None:
         self.config_path = config_path
         self.workdir = workdir
         self.plant_args = list(plant_args)
@@ -170,6 +170,8 @@ class Launcher:
         self.echo = echo
         self.plant: Child | None = None
         self.controller: Child | None = None
+        self.proxy_args = proxy_args
+        self.proxy = None
         self.plant_address: tuple[str, int] | None = None
         self.admin_address: tuple[str, int] | None = None
         self._interrupted = threading.Event()
@@ -190,6 +192,14 @@ class Launcher:
         line = self.plant.wait_ready()
         self.plant_address = address_of(line)
         target = connect or self.plant_address
+        if self.proxy_args is not None:
+            from .faults.process import ProxyProcess
+            try:
+                self.proxy = ProxyProcess(upstream=self.plant_address, **self.proxy_args)
+            except UserError:
+                self.plant.stop()
+                raise
+            target = self.proxy.listen
         self.controller = Child("controller", "controller_target",
                                 ["--config", str(self.config_path), "--connect",
                                  f"{target[0]}:{target[1]}", "--report", str(self.report_path),
@@ -227,6 +237,8 @@ class Launcher:
     def stop(self, failure: str | None = None) -> RunResult:
         """Controller first (drives off), then the plant; collect what they wrote."""
         c_code = self.controller.stop() if self.controller else None
+        if self.proxy is not None:
+            self.proxy.stop()
         p_code = self.plant.stop() if self.plant else None
         if failure is None and c_code not in (0, None) and not self._interrupted.is_set():
             failure = f"the controller exited with code {c_code}: {self.controller.last_error()}"
@@ -236,7 +248,7 @@ class Launcher:
                          list(self.controller.err) if self.controller else [])
 
     def kill(self) -> None:
-        for child in (self.controller, self.plant):
+        for child in (self.controller, self.proxy and self.proxy.child, self.plant):
             if child is not None:
                 child.kill()
 

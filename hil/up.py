@@ -40,6 +40,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="controller admin port (default 50002; 0 = free)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a config key, e.g. --set controller.kp[2]=120 (repeatable)")
+    p.add_argument("--via-proxy", action="store_true",
+                   help="put the fault proxy between plant and controller (ports link.proxy_port, "
+                        "link.proxy_control_port: 50011 and 8474); then hil fault add ...")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     p.add_argument("--workdir", metavar="DIR", help="keep the session files (effective config, "
                    "reports) in DIR instead of a temporary directory")
@@ -54,11 +57,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _joints(cfg) -> int:
+    from .session import robot_joint_defaults
+    return len(robot_joint_defaults(cfg)["controller.kp"])
+
+
 def _overrides(args: argparse.Namespace) -> dict:
     o = parse_set(args.set)
     flags = {"link.mode": args.mode, "scenario.duration_s": args.duration, "link.wire": args.wire,
              "link.port": args.port, "link.admin_port": args.admin_port,
-             "record.path": args.record, "record.viewer": args.viewer}
+             "record.path": args.record, "record.viewer": args.viewer,
+             "link.via_proxy": True if args.via_proxy else None}
     o.update({k: v for k, v in flags.items() if v is not None})
     return o
 
@@ -106,7 +115,19 @@ def run_session(cfg, workdir: Path, *, tty: bool, label: str = "") -> tuple[dict
         if port and (holder := port_holder(port)):
             raise UserError(f"port {port} ({what}) is in use by {holder}; stop it, or choose "
                             f"another port (--port / --admin-port, 0 = any free port)", exit_code=1)
-    launcher = Launcher(cfg_path, workdir)
+    proxy_args = None
+    if cfg.link.via_proxy:
+        host = cfg.link.host
+        proxy_args = dict(listen=(host, cfg.link.proxy_port),
+                          control=(host, cfg.link.proxy_control_port), n=_joints(cfg),
+                          wire=cfg.link.wire, seed=cfg.plant.seed)
+        for port, what in ((cfg.link.proxy_port, "fault proxy"),
+                           (cfg.link.proxy_control_port, "fault proxy control")):
+            if port and (holder := port_holder(port)):
+                raise UserError(f"port {port} ({what}) is in use by {holder}; stop it, or set "
+                                "link.proxy_port / link.proxy_control_port (0 = any free port)",
+                                exit_code=1)
+    launcher = Launcher(cfg_path, workdir, proxy_args=proxy_args)
     hits = {"n": 0}
 
     def on_sigint(signum, frame):
@@ -120,6 +141,11 @@ def run_session(cfg, workdir: Path, *, tty: bool, label: str = "") -> tuple[dict
     previous_term = signal.signal(signal.SIGTERM, on_sigint)
     try:
         launcher.start()
+        if launcher.proxy is not None:
+            c = launcher.proxy.control
+            print(f"hil up: fault proxy on {launcher.proxy.listen[0]}:{launcher.proxy.listen[1]}, "
+                  f"control {c[0]}:{c[1]} (hil fault add latency --ms 20 --stream downstream "
+                  f"--control {c[0]}:{c[1]})", file=sys.stderr)
         status = _Status(tty, launcher.admin_address)
         result = launcher.wait(on_poll=status.poll)
         status.clear()

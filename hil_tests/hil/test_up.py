@@ -143,3 +143,39 @@ def test_live_gain_change_in_realtime_changes_the_response(tmp_path, free_port):
         p.send_signal(signal.SIGINT)
         out, err = p.communicate(timeout=30)
     assert "gain change at t=" in out and "kp" in out
+
+
+def test_via_proxy_lockstep_session_is_unchanged_by_the_proxy():
+    args = ("up", "--duration", "1", "--json", "--port", "0", "--admin-port", "0")
+    direct = json.loads(hil(*args).stdout)
+    r = hil(*args, "--via-proxy", "--set", "link.proxy_port=0", "--set", "link.proxy_control_port=0")
+    assert r.returncode == 0, r.stderr
+    assert "fault proxy on 127.0.0.1:" in r.stderr
+    assert json.loads(r.stdout)["joints"] == direct["joints"]
+
+
+def test_hil_fault_add_latency_changes_a_live_session(tmp_path):
+    p = subprocess.Popen([sys.executable, "-m", "hil", "up", "--mode", "realtime", "--duration", "0",
+                          "--port", "0", "--admin-port", "0", "--via-proxy", "--set",
+                          "link.proxy_port=0", "--set", "link.proxy_control_port=0", "--set",
+                          "scenario.hold_s=30", "--json", "--workdir", str(tmp_path)], cwd=REPO,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        # hil up prints the proxy's addresses before the run: read stderr until that line
+        line = ""
+        while "fault proxy on" not in line:
+            line = p.stderr.readline()
+            assert line, "hil up ended before the proxy was up"
+        control = line.split("control ")[1].split()[0]
+        time.sleep(1.5)
+        r = hil("fault", "add", "latency", "--ms", "20", "--stream", "downstream", "--control", control)
+        assert r.returncode == 0, r.stderr
+        time.sleep(1.0)
+    finally:
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=30)
+    rep = json.loads(out)
+    # 20 ms of extra latency opens a 20 ms gap in the state frames: the 5 ms stale-data watchdog
+    # trips (the seed's e-stop), visibly, in the live session's report
+    trips = [s for s in rep["states"] if s["event"] == "stale_data" and s["t_s"] > 1.0]
+    assert trips, rep["states"]
