@@ -141,7 +141,9 @@ class AdminServer:
     def drain(self, apply) -> None:
         """Executive thread, at a tick boundary: apply every pending request in order."""
         q = self.requests
-        while True:
+        # only what was pending at this boundary: a request sent after seeing a reply from
+        # this drain waits for the next tick, so that it sees that tick's effect
+        for _ in range(q.qsize()):
             try:
                 req, fut = q.get_nowait()
             except queue.Empty:

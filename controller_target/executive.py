@@ -280,7 +280,7 @@ class Executive:
             duty, enable = self.fw.tick(k, t_s, frame)
             compute = clock.now() - now
             self.stats.compute.add(compute)
-            if self.link.connected:
+            if self.link.connected and (enable or not self._silent_when_off()):
                 # sensor + compute + actuation latency inside the period, on the wall clock
                 send_at = now + self.latency_s + delay_s
                 ack = frame.seq if frame is not None else 0
@@ -305,6 +305,13 @@ class Executive:
                                 "cycle(s) skipped (%d so far)", k - missed, late * 1e6, missed,
                                 self.stats.overruns)
         return self.exit_reason
+
+    def _silent_when_off(self) -> bool:
+        """Realtime, raw wire, SAFE_STOP: send nothing, so that the plant's drive watchdog
+        disables the drives and engages the brakes (the raw wire has no drives-off flag; a
+        stream of zero duties would keep the drives on at zero torque and let the arm fall).
+        The framed wire sends its drives-off flag instead; lockstep must keep stepping."""
+        return self.link.wire.value == "raw" and self.fw.state.value == "SAFE_STOP"
 
     def _send_due(self, outbox: deque, now: float) -> None:
         while outbox and outbox[0][0] <= now + 1e-6:

@@ -31,6 +31,7 @@ from robot_model import RobotModel
 
 from .control.feedforward import coulomb_feedforward, rne_nominal
 from .control.pd import pd_gravity
+from .hal import ParameterError
 from .control.pid import PidParams, pid_init, pid_step
 from .control.smith import NominalDynamics, SmithParams, SmithPredictor
 from .gains import default_gains
@@ -38,7 +39,7 @@ from .hal.encoder import EncoderParams, EncoderReader, counter_value
 from .hal.pwm import PwmParams, duty_to_torque, torque_to_duty
 from .hal.velocity import VelocityParams, velocity_init, velocity_step
 from .metrics import tracking_metrics
-from .reference import ReferencePlan
+from .reference import CartesianTarget, ReferencePlan
 from .safety import (DRIVES_ON, Event, SafetyMachine, SafetyParams, State, check_soft_limits,
                      check_stale, check_temperature, check_torque, estop_duty,
                      estop_ramp_ticks)
@@ -107,7 +108,11 @@ class Firmware:
         self.waypoints = []
         for i, w in enumerate(sc.waypoints):
             try:
-                self.waypoints.append(model.pose(w))
+                if isinstance(w, dict):
+                    # {line = POSE}: a Cartesian straight line to POSE's tool frame (ctraj + IK)
+                    self.waypoints.append(CartesianTarget(model.fkine(model.pose(w["line"]))))
+                else:
+                    self.waypoints.append(model.pose(w))
             except ValueError as exc:
                 raise ConfigError(f"scenario.waypoints[{i + 1}] = {w!r}: {exc}") from None
         for key in ("move_s", "hold_s"):
@@ -219,13 +224,18 @@ class Firmware:
         elif state is State.HOLD:
             self.q_hold = self.q_ref.copy()
         elif state is State.RUNNING:
-            self._plan_from_here()
+            try:
+                self._plan_from_here()
+            except ParameterError as exc:  # e.g. a Cartesian line through a singularity
+                self.plan = None
+                self.plan_done = True
+                self.handle(Event.STOP, f"trajectory refused: {exc}")
 
     def _plan_from_here(self) -> None:
         sc = self.cfg.scenario
         if self.plan is None:
             self.plan = ReferencePlan(self.q, self.waypoints, self.move_s, self.hold_s,
-                                      sc.start_delay_s, sample_period_s=self.T)
+                                      sc.start_delay_s, sample_period_s=self.T, model=self.model)
         else:  # resume: from where the arm is, to the waypoints not reached yet
             idx = self.plan.segment_index(self.t_s - self.plan_t0)
             self.plan = self.plan.remaining_from(idx, self.q)

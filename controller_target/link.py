@@ -26,6 +26,9 @@ from protocol import (CLOSED, NEED_DATA, CommandFrame, Decoder, FrameKind, Hello
 from .lockstep import command_frame
 
 
+SPIN_S = 1e-3  # lockstep: busy-poll this long for the plant's answer before blocking
+
+
 class LinkError(ConnectionError):
     """Could not (re)connect to the plant; the message says where and why."""
 
@@ -63,6 +66,7 @@ class PlantLink:
         self.on_wire = None  # optional callback(direction, frame[, bytes sent]) for the recorder
         self._out = bytearray()
         self.send_stalls = 0
+        self.spin_s = SPIN_S if self.mode is Mode.LOCKSTEP else 0.0
         self._last_state_seq: int | None = None
         self.states_duplicated = 0   # framed wire: a state seq seen twice (dropped here)
         self.states_missing = 0      # framed wire: gaps in the state seq
@@ -160,12 +164,13 @@ class PlantLink:
         sock = self.sock
         if sock is None:
             raise LinkLost("not connected")
-        if timeout_s is not None:
-            r, _, _ = select.select([sock], [], [], max(0.0, timeout_s))
-            if not r:
-                return
         try:
-            nbytes = sock.recv_into(self._buf, len(self._buf), socket.MSG_DONTWAIT)
+            if timeout_s is not None:
+                nbytes = self._spin_recv(sock, timeout_s)
+                if nbytes is None:
+                    return
+            else:
+                nbytes = sock.recv_into(self._buf, len(self._buf), socket.MSG_DONTWAIT)
         except BlockingIOError:
             return
         except OSError as exc:
@@ -174,6 +179,25 @@ class PlantLink:
             raise LinkLost(f"link to the plant lost: {reason}", "link_lost") from None
         self.bytes_in += nbytes
         self.decoder.feed(memoryview(self._buf)[:nbytes] if nbytes else b"")  # type: ignore[union-attr]
+
+    def _spin_recv(self, sock: socket.socket, timeout_s: float) -> int | None:
+        """Wait for data: poll without sleeping for up to ``spin_s`` (lockstep), then block.
+
+        On a virtual machine an idle vCPU halts, and waking it costs tens of microseconds at
+        every lockstep step; the plant answers within ~0.3 ms, so a short busy poll keeps the
+        core awake and roughly doubles lockstep throughput. Returns bytes read or None."""
+        end = time.perf_counter() + min(self.spin_s, timeout_s)
+        buf = self._buf
+        while True:
+            try:
+                return sock.recv_into(buf, len(buf), socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                if time.perf_counter() >= end:
+                    break
+        r, _, _ = select.select([sock], [], [], max(0.0, timeout_s - self.spin_s))
+        if not r:
+            return None
+        return sock.recv_into(buf, len(buf), socket.MSG_DONTWAIT)
 
     def _next(self):
         try:

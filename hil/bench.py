@@ -210,7 +210,7 @@ def bench_realtime(quick: bool, workdir: Path) -> dict:
 
 # ----------------------------------------------------------------------------- scaling
 def chain_urdf(n: int) -> str:
-    """A serial chain of ``n`` revolute joints (alternating y and z axes), 1 kg links."""
+    """A planar serial chain of ``n`` revolute pitch joints (y axes), 1 kg links, 1.5 m long."""
     length = 1.5 / n
     links = ['<link name="base"/>']
     joints = []
@@ -220,7 +220,7 @@ def chain_urdf(n: int) -> str:
 </inertial></link>''')
         parent = "base" if i == 0 else f"l{i - 1}"
         z = 0.0 if i == 0 else length
-        axis = "0 1 0" if i % 2 else "0 0 1"
+        axis = "0 1 0"
         joints.append(f'''<joint name="j{i}" type="revolute"><parent link="{parent}"/><child link="l{i}"/>
 <origin xyz="0 0 {z}"/><axis xyz="{axis}"/><limit lower="-3" upper="3" effort="200" velocity="10"/>
 </joint>''')
@@ -293,9 +293,9 @@ def plot_scaling(result: dict, path: Path) -> None:
 
 
 # ----------------------------------------------------------------------------- others
-def bench_dynamics(quick: bool) -> dict:
+def bench_dynamics(quick: bool, rtb_python: str | None = None) -> dict:
     from robot_model.bench import run_dynamics_bench
-    return run_dynamics_bench(repeats=3 if quick else 9)
+    return run_dynamics_bench(repeats=3 if quick else 9, rtb_python=rtb_python)
 
 
 def bench_recording(quick: bool) -> dict:
@@ -340,6 +340,9 @@ def add_parser(sub) -> None:
     p.add_argument("--only", nargs="+", metavar="NAME", choices=BENCHMARKS,
                    help=f"run only these: {', '.join(BENCHMARKS)}")
     p.add_argument("--plot", metavar="PNG", help="write the scaling curves to PNG (needs scaling)")
+    p.add_argument("--rtb-python", metavar="PYTHON",
+                   help="an interpreter with roboticstoolbox-python installed, to measure it side "
+                        "by side in the dynamics benchmark (it is not a dependency)")
     p.set_defaults(func=run)
 
 
@@ -349,7 +352,7 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="hil-bench-") as tmp:
         work = Path(tmp)
         table = {
-            "dynamics": lambda: bench_dynamics(args.quick),
+            "dynamics": lambda: bench_dynamics(args.quick, args.rtb_python),
             "codec": lambda: bench_codec(args.quick),
             "inprocess": lambda: bench_inprocess(args.quick),
             "lockstep_tcp": lambda: bench_lockstep_tcp(args.quick, work),

@@ -45,12 +45,15 @@ def plant(port_file: str) -> None:
     qd = [0.0] * N
     cmd = bytearray(COMMAND.size)
     conn.sendall(STATE.pack(*q, *qd))
-    while _read_exact(conn, cmd):
-        duty = COMMAND.unpack(cmd)
-        for i in range(N):
-            q[i] += T * qd[i]
-            qd[i] += T * duty[i]
-        conn.sendall(STATE.pack(*q, *qd))
+    try:
+        while _read_exact(conn, cmd):
+            duty = COMMAND.unpack(cmd)
+            for i in range(N):
+                q[i] += T * qd[i]
+                qd[i] += T * duty[i]
+            conn.sendall(STATE.pack(*q, *qd))
+    except (ConnectionResetError, BrokenPipeError):
+        pass  # the client is done
     conn.close()
 
 

@@ -116,9 +116,10 @@ async def _serve(cfg, args, model, plant, host, recorder, result: dict) -> int:
              "%d refused", stats["steps"], stats["commands"], stats["rejected_commands"],
              stats["watchdog_trips"], stats["connections"], stats["refused"])
     if args.stats:
+        stats["failure"] = server.failure
         with open(args.stats, "w", encoding="utf-8") as f:
             json.dump(stats, f, indent=1)
-    return 0
+    return 1 if server.failure else 0
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -104,6 +104,38 @@ class PlantParams:
         )
 
 
+def _stable_stops(params: "PlantParams", model: RobotModel, h: float) -> "PlantParams":
+    """Soften the end stops of joints too light for them at this step size.
+
+    An explicit integrator is stable for a spring K on an inertia I while sqrt(K/I) h < 2 and
+    for a damper D while D h / I < 2; the stops are limited to half of that (0.5 and 1.0)
+    using each joint's smallest effective inertia 1/(M^-1)_jj at the zero pose. The PUMA560's
+    stops are far inside these limits and unchanged; a light URDF wrist gets softer stops
+    instead of a simulation that blows up when it reaches one.
+    """
+    import dataclasses
+
+    try:
+        minv = np.linalg.inv(model.inertia(np.zeros(model.n)))
+        i_eff = 1.0 / np.diag(minv)
+    except (np.linalg.LinAlgError, ValueError):  # pragma: no cover - degenerate model
+        return params
+    st = params.stops
+    k = np.minimum(st.stiffness_nm_rad, (0.5 / h) ** 2 * i_eff)
+    d = np.minimum(st.damping_nms_rad, 1.0 * i_eff / h)
+    if np.all(k == st.stiffness_nm_rad) and np.all(d == st.damping_nms_rad):
+        return params
+    return dataclasses.replace(params, stops=dataclasses.replace(st, stiffness_nm_rad=k,
+                                                                 damping_nms_rad=d))
+
+
+class PlantDiverged(ValueError):
+    """The simulation left the physical range (a joint angle beyond 1000 rad or not finite)."""
+
+
+MAX_ABS_Q_RAD = 1e3
+
+
 @dataclass(frozen=True)
 class PlantState:
     """Everything the plant knows after a step; arrays have shape ``(n,)``."""
@@ -136,6 +168,7 @@ class Plant:
             raise ValueError(f"integrator {params.integrator!r}: expected 'semi_implicit_euler' or 'rk4'")
         self._substep = self._euler if params.integrator == "semi_implicit_euler" else self._rk4
         self._fast = params.integrator == "semi_implicit_euler" and params.friction.model != "lugre"
+        self.p = _stable_stops(params, model, self.h)
         self.drives_enabled = False
         self.q = np.zeros(self.n)
         self.v = np.zeros(self.n)
@@ -214,8 +247,18 @@ class Plant:
             fric_sum += self._substep(tau, h, stops)
         self.t_s += dt_s
         self._thermal(i2_sum / n_sub, dt_s)
+        self._check_finite()
         self._last = self._state(tau_sum / n_sub, fric_sum / n_sub)
         return self._last
+
+    def _check_finite(self) -> None:
+        if not np.abs(self.q).max() < MAX_ABS_Q_RAD or not np.isfinite(self.v).all():
+            j = int(np.argmax(~(np.abs(self.q) < MAX_ABS_Q_RAD) | ~np.isfinite(self.v)))
+            raise PlantDiverged(
+                f"the simulation diverged at t = {self.t_s:.4f} s: joint {j + 1} q = {self.q[j]:.3g} "
+                f"rad, qd = {self.v[j]:.3g} rad/s; the physics step (1/{self.p.physics_rate_hz:g} s) "
+                "is too long for this model or the commanded torques: raise plant.physics_rate_hz "
+                "or lower the gains")
 
     def _step_fast(self, duty: np.ndarray, dt_s: float, n_sub: int, h: float, switch: int
                    ) -> PlantState:
@@ -240,6 +283,7 @@ class Plant:
             q += h * v
             fric_sum += f
         self.t_s += dt_s
+        self._check_finite()
         w_old = sw / n_sub
         i2_mean = w_old * i2_old + (1.0 - w_old) * act.current_a * act.current_a
         self._thermal(i2_mean, dt_s)

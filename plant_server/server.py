@@ -21,6 +21,7 @@ import asyncio
 import logging
 import math
 import os
+import select
 import socket
 import sys
 import threading
@@ -36,12 +37,13 @@ from protocol.clock import RealClock, reduce_timer_slack
 from protocol.config import Config
 from protocol.stats import LatencyStats
 
-from .core import Plant
+from .core import Plant, PlantDiverged
 from .endpoint import PlantEndpoint
 
 log = logging.getLogger("plant")
 
 GIL_SWITCH_INTERVAL_S = 100e-6
+LOCKSTEP_SPIN_S = 1e-3  # lockstep: busy-poll this long for the next command before blocking
 
 
 @dataclass
@@ -208,6 +210,36 @@ class _RealtimeStream:
             elif frame is NEED_DATA or frame is CLOSED:
                 return out
 
+    def wait(self, timeout_s: float, spin_s: float) -> bool:
+        """Lockstep: wait for bytes, busy-polling ``spin_s`` first (an idle vCPU halts and
+        takes tens of microseconds to wake at every step), then blocking. True if readable."""
+        end = time.perf_counter() + min(spin_s, timeout_s)
+        fd = self.sock
+        while True:
+            r, _, _ = select.select([fd], [], [], 0)
+            if r:
+                return True
+            if time.perf_counter() >= end:
+                break
+        r, _, _ = select.select([fd], [], [], max(0.0, timeout_s - spin_s))
+        return bool(r)
+
+    def send_all(self, data: bytes, timeout_s: float) -> None:
+        """Lockstep: every state frame must arrive; wait (bounded) for buffer space."""
+        view = memoryview(data)
+        end = time.perf_counter() + timeout_s
+        while view and self.lost is None:
+            try:
+                sent = self.sock.send(view)
+                view = view[sent:]
+            except (BlockingIOError, InterruptedError):
+                if time.perf_counter() > end:
+                    self.lost = f"the controller has not read its state frames for {timeout_s:g} s"
+                    return
+                select.select([], [self.sock], [], 0.01)
+            except OSError as exc:
+                self.lost = f"connection lost: {exc.strerror or exc}"
+
     def send(self, data: bytes) -> bool:
         """Send a whole state frame, or drop it (latest value) if the client is behind."""
         if self.out:  # a partial frame is still queued: finish it first
@@ -263,7 +295,6 @@ class PlantServer:
         self._stopping = asyncio.Event()
         self._hello = HelloFrame(self.n, self.period_s, self.mode, Role.PLANT)
         self.endpoint = PlantEndpoint(cfg, plant)
-        self._step_timer: asyncio.TimerHandle | None = None
         # realtime shared state (physics thread <-> loop thread); single assignments only
         self._cmd_duty = np.zeros(self.n)
         self._cmd_time = -math.inf
@@ -272,6 +303,7 @@ class PlantServer:
         self._physics_stop = threading.Event()
         self._state_lock = threading.RLock()
         self._rt: _RealtimeStream | None = None
+        self.failure: str | None = None
         self.bound_port = port
 
     # ------------------------------------------------------------------ lifecycle
@@ -290,6 +322,13 @@ class PlantServer:
 
     async def wait_closed(self) -> None:
         await self._stopping.wait()
+
+    def fail(self, why: str) -> None:
+        """The simulation cannot go on (it diverged): say why, drives off, stop (exit 1)."""
+        log.error("%s", why)
+        self.failure = why
+        self._event("failure", why)
+        self.request_stop("simulation failed")
 
     def request_stop(self, why: str) -> None:
         """Orderly shutdown: stop accepting, drives off, close the controller, stop physics."""
@@ -341,14 +380,45 @@ class PlantServer:
             self._start_streaming(conn)
 
     def _start_streaming(self, conn: _Connection) -> None:
-        if self.mode is Mode.LOCKSTEP:
-            self._send_state(conn, self.plant.state)
-            self._arm_step_timer(conn)
-            return
-        # realtime: the physics thread takes the stream over (see _RealtimeStream)
+        # A data-path thread takes the stream over (see _RealtimeStream): the physics thread
+        # in realtime, a lockstep thread per connection in lockstep.
         conn.transport.pause_reading()
         conn.realtime = _RealtimeStream(conn)
         self._rt = conn.realtime
+        if self.mode is Mode.LOCKSTEP:
+            threading.Thread(target=self._lockstep_loop, args=(conn.realtime,), name="lockstep",
+                             daemon=True).start()
+
+    def _lockstep_loop(self, rt: "_RealtimeStream") -> None:
+        """Lockstep data path: state k out, wait for command k, step, state k + 1 out."""
+        timeout = self.cfg.plant.step_timeout_s
+        with self._state_lock:
+            if self._rt is not rt or rt.closed:
+                return
+            self._send(rt.conn, self.endpoint.state_frame(self.plant.state), self.plant.state)
+        while self._rt is rt and rt.lost is None:
+            if not rt.wait(timeout, LOCKSTEP_SPIN_S):
+                if self._rt is rt:
+                    reason = (f"no command for {timeout:g} s in lockstep (step timeout after "
+                              f"state {self.endpoint.seq - 1}); closing the connection, the plant "
+                              "keeps its state")
+                    log.warning(reason)
+                    self._loop.call_soon_threadsafe(self._stream_close, rt, reason)  # type: ignore[union-attr]
+                return
+            with self._state_lock:
+                if self._rt is not rt or rt.closed:
+                    return
+                for frame, problem in rt.receive():
+                    self.on_command(rt.conn, frame, problem)
+                if self.failure is not None:
+                    return
+        if rt.lost is not None and self._rt is rt:
+            self._rt = None
+            self._loop.call_soon_threadsafe(self._realtime_lost, rt)  # type: ignore[union-attr]
+
+    def _stream_close(self, rt: "_RealtimeStream", reason: str) -> None:
+        if rt.conn.realtime is rt and not rt.conn.closed:
+            rt.conn.close(reason, refuse=True)
 
     def detach_realtime(self, rt: "_RealtimeStream") -> None:
         """Loop thread: the physics thread must stop using ``rt``; then close its socket."""
@@ -367,7 +437,6 @@ class PlantServer:
         if conn is not self.active:
             return
         self.active = None
-        self._cancel_step_timer()
         self.plant.set_drives(False)
         self._drive_reason = "no controller connected"
         self._cmd_time = -math.inf
@@ -386,13 +455,17 @@ class PlantServer:
         if frame is not None and self.recorder is not None:
             self.recorder.wire_frame("upstream", frame, self.plant.t_s, tick=self.endpoint.seq - 1)
         if self.mode is Mode.LOCKSTEP:
-            state_frame, problem = self.endpoint.lockstep(frame, problem)
+            try:
+                state_frame, problem = self.endpoint.lockstep(frame, problem)
+            except PlantDiverged as exc:
+                self.failure = str(exc)
+                self._loop.call_soon_threadsafe(self.fail, str(exc))  # type: ignore[union-attr]
+                return
             self._seq_stats()
             if state_frame is None:
                 return  # a duplicated command (framed wire): ignored, counted
             self.stats.steps += 1
             self._send(conn, state_frame, self.plant.state)
-            self._arm_step_timer(conn)
         else:
             duplicate = self.endpoint.duplicate(frame)
             self._seq_stats()
@@ -415,24 +488,6 @@ class PlantServer:
         self.stats.commands_duplicated = self.endpoint.commands_duplicated
         self.stats.commands_missing = self.endpoint.commands_missing
 
-    def _arm_step_timer(self, conn: _Connection) -> None:
-        self._cancel_step_timer()
-        assert self._loop is not None
-        self._step_timer = self._loop.call_later(self.cfg.plant.step_timeout_s, self._step_timeout, conn)
-
-    def _cancel_step_timer(self) -> None:
-        if self._step_timer is not None:
-            self._step_timer.cancel()
-            self._step_timer = None
-
-    def _step_timeout(self, conn: _Connection) -> None:
-        if conn is self.active and not conn.closed:
-            reason = (f"no command for {self.cfg.plant.step_timeout_s:g} s in lockstep (step timeout "
-                      f"after state {self.endpoint.seq - 1}); closing the connection, the plant "
-                      "keeps its state")
-            log.warning(reason)
-            conn.close(reason, refuse=True)
-
     def _send_state(self, conn: _Connection, state) -> None:
         # realtime: the physics thread records every state sample itself
         self._send(conn, self.endpoint.state_frame(state),
@@ -440,7 +495,10 @@ class PlantServer:
 
     def _send(self, conn: _Connection, frame: StateFrame, state=None) -> None:
         data = encode(frame, self.wire)
-        conn.send(data)
+        if conn.realtime is not None:
+            conn.realtime.send_all(data, self.cfg.plant.step_timeout_s)
+        else:
+            conn.send(data)
         self.stats.state_frames_sent += 1
         if self.recorder is not None:
             self.recorder.wire_frame("downstream", frame, frame.sim_time_s, data, frame.seq)
@@ -490,7 +548,11 @@ class PlantServer:
                            f"{(now - self._cmd_time) * 1e3:.0f} ms (limit {timeout * 1e3:.0f} ms)")
                     self._event("watchdog", why)
                     self._set_drives_rt(False, why)
-                state = self.plant.step(self._cmd_duty, h)
+                try:
+                    state = self.plant.step(self._cmd_duty, h)
+                except PlantDiverged as exc:
+                    self._loop.call_soon_threadsafe(self.fail, str(exc))  # type: ignore[union-attr]
+                    return
                 if k % per_frame == 0 and rt is not None and self._rt is rt:
                     self._send_rt(rt, state, deadline)
             self.stats.steps += 1

@@ -19,8 +19,8 @@ import numpy as np
 class StopParams:
     q_min_rad: np.ndarray
     q_max_rad: np.ndarray
-    stiffness_nm_rad: float = 2.0e4
-    damping_nms_rad: float = 400.0
+    stiffness_nm_rad: float | np.ndarray = 2.0e4
+    damping_nms_rad: float | np.ndarray = 400.0
 
 
 def stop_torque(q: np.ndarray, v: np.ndarray, p: StopParams) -> np.ndarray | None:
@@ -29,9 +29,7 @@ def stop_torque(q: np.ndarray, v: np.ndarray, p: StopParams) -> np.ndarray | Non
     under = q - p.q_min_rad
     if over.max() <= 0.0 and under.min() >= 0.0:
         return None
-    tau = np.zeros_like(q)
-    hi = over > 0.0
-    lo = under < 0.0
-    tau[hi] = -p.stiffness_nm_rad * over[hi] - p.damping_nms_rad * np.maximum(v[hi], 0.0)
-    tau[lo] = -p.stiffness_nm_rad * under[lo] - p.damping_nms_rad * np.minimum(v[lo], 0.0)
-    return tau
+    # per-joint K and D (light joints get softer stops: core._stable_stops)
+    k = np.where(over > 0.0, over, np.where(under < 0.0, under, 0.0))
+    vin = np.where(over > 0.0, np.maximum(v, 0.0), np.where(under < 0.0, np.minimum(v, 0.0), 0.0))
+    return -p.stiffness_nm_rad * k - p.damping_nms_rad * vin

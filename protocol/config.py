@@ -269,7 +269,8 @@ class ScenarioConfig:
     q0: Any = _opt("qs", "the plant's initial pose: a named pose or one angle per joint",
                    unit="rad", kind="pose")
     waypoints: list = _opt([[0.6, 0.3, -1.2, 0.4, -0.6, 0.5], [-0.5, 0.6, -1.9, -0.3, 0.5, -0.4], "qs"],
-                           "poses to visit, in order (named or joint vectors)", unit="rad",
+                           "poses to visit, in order: named poses, joint vectors, or {line = POSE} "
+                           "for a Cartesian straight line to that pose's tool frame", unit="rad",
                            kind="poses")
     move_s: Any = _opt(1.5, "jtraj duration of each move (one value or one per move)", unit="s",
                        kind="floats", gt=0.0)
@@ -402,6 +403,11 @@ def _convert(key: str, value: Any, default: Any, meta: dict) -> Any:
 
 
 def _pose(key: str, value: Any) -> Any:
+    if isinstance(value, dict):
+        if set(value) != {"line"}:
+            raise ConfigError(f"{key} = {value!r}: a table waypoint must be {{line = POSE}} "
+                              "(a Cartesian straight line to POSE's tool frame)")
+        return {"line": _pose(f"{key}.line", value["line"])}
     if isinstance(value, str):
         if not value:
             raise ConfigError(f"{key} = '': expected a pose name or a list of joint angles")
@@ -486,6 +492,8 @@ def to_dict(cfg: Any) -> dict:
 def _plain(v: Any) -> Any:
     if isinstance(v, tuple):
         return [_plain(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
     return v
 
 
@@ -580,6 +588,8 @@ def _toml_value(v: Any) -> str:
         return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
     raise TypeError(v)  # pragma: no cover
 
 

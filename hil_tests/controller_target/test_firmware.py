@@ -110,3 +110,36 @@ def test_admin_set_validates_and_applies_atomically():
     assert ok["applied"]["kp"] == {"old": before.tolist(), "new": [100, 120, 80, 40, 30, 20]}
     assert fw.kd.tolist() == [15.0] * 6
     assert fw.gain_changes[-1]["tick"] == 0
+
+
+def test_a_line_waypoint_moves_the_tool_in_a_straight_line():
+    from hil.inprocess import run_lockstep
+    from robot_model import RobotModel
+    target = [0.4, 0.9, -2.6, 0.3, 0.9, 0.2]
+    cfg = from_dict({"scenario": {"q0": "qn", "waypoints": [{"line": target}], "move_s": 1.0,
+                                  "hold_s": 0.3, "start_delay_s": 0.0},
+                     "plant": {"friction": "none"},
+                     "controller": {"kp": [1600, 2400, 1280, 640, 480, 320],
+                                    "kd": [40, 48, 32, 20, 16, 12]}})
+    s = run_lockstep(cfg)
+    data = s.firmware.record.data
+    m = RobotModel.puma560()
+    p0, p1 = m.fkine(m.pose("qn"))[:3, 3], m.fkine(np.array(target))[:3, 3]
+    # every reference sample's tool position lies on the segment p0 -> p1
+    d = (p1 - p0) / np.linalg.norm(p1 - p0)
+    for row in data[::50]:
+        p = m.fkine(row[1:7])[:3, 3]
+        off = (p - p0) - np.dot(p - p0, d) * d
+        assert np.linalg.norm(off) < 1e-4
+    np.testing.assert_allclose(m.fkine(data[-1, 1:7])[:3, 3], p1, atol=1e-6)
+
+
+def test_an_infeasible_line_is_refused_and_the_arm_holds():
+    from hil.inprocess import run_lockstep
+    cfg = from_dict({"scenario": {"q0": "qn", "waypoints": [{"line": "qr"}], "move_s": 1.0,
+                                  "hold_s": 0.3, "duration_s": 0.5}})
+    s = run_lockstep(cfg)
+    rep = s.firmware.report()
+    hold = [e for e in rep["states"] if e["state"] == "HOLD"]
+    assert hold and "trajectory refused: Cartesian move to waypoint 1 is not feasible" in hold[0]["cause"]
+    assert "near a singularity" in hold[0]["cause"]

@@ -154,9 +154,9 @@ def test_via_proxy_lockstep_session_is_unchanged_by_the_proxy():
     assert json.loads(r.stdout)["joints"] == direct["joints"]
 
 
-def test_hil_fault_add_latency_changes_a_live_session(tmp_path):
+def test_hil_fault_add_latency_changes_a_live_session(tmp_path, free_port):
     p = subprocess.Popen([sys.executable, "-m", "hil", "up", "--mode", "realtime", "--duration", "0",
-                          "--port", "0", "--admin-port", "0", "--via-proxy", "--set",
+                          "--port", "0", "--admin-port", str(free_port), "--via-proxy", "--set",
                           "link.proxy_port=0", "--set", "link.proxy_control_port=0", "--set",
                           "scenario.hold_s=30", "--json", "--workdir", str(tmp_path)], cwd=REPO,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -168,6 +168,19 @@ def test_hil_fault_add_latency_changes_a_live_session(tmp_path):
             assert line, "hil up ended before the proxy was up"
         control = line.split("control ")[1].split()[0]
         time.sleep(1.5)
+        # a VM stall longer than the 5 ms stale limit may have tripped the session already:
+        # bring it back to RUNNING first, so that what we see is the fault's doing
+        from hil.admin_client import request  # in-process: no extra Python on a busy CPU
+        address = ("127.0.0.1", free_port)
+        for _ in range(5):
+            st = request(address, {"cmd": "status"})
+            if st["state"] == "RUNNING":
+                break
+            request(address, {"cmd": "reset"})
+            time.sleep(0.2)
+            request(address, {"cmd": "start"})
+            time.sleep(0.2)
+        t_fault = st["t_s"]
         r = hil("fault", "add", "latency", "--ms", "20", "--stream", "downstream", "--control", control)
         assert r.returncode == 0, r.stderr
         time.sleep(1.0)
@@ -177,5 +190,5 @@ def test_hil_fault_add_latency_changes_a_live_session(tmp_path):
     rep = json.loads(out)
     # 20 ms of extra latency opens a 20 ms gap in the state frames: the 5 ms stale-data watchdog
     # trips (the seed's e-stop), visibly, in the live session's report
-    trips = [s for s in rep["states"] if s["event"] == "stale_data" and s["t_s"] > 1.0]
-    assert trips, rep["states"]
+    trips = [s for s in rep["states"] if s["event"] == "stale_data" and s["t_s"] >= t_fault]
+    assert trips, str([(s["t_s"], s["state"], s["event"]) for s in rep["states"]] + [t_fault])

@@ -1,0 +1,42 @@
+"""`hil bench --quick --json`: a smoke test of the benchmark harness (the shape of the JSON,
+not the speed: speed is never asserted in tests)."""
+
+import json
+import subprocess
+import sys
+
+from hil.bench import BENCHMARKS, chain_urdf
+from hil_tests.programs import REPO
+
+
+def test_quick_bench_runs_every_benchmark_and_prints_json():
+    r = subprocess.run([sys.executable, "-m", "hil", "bench", "--quick", "--json"], cwd=REPO,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout)
+    assert set(out) == {"machine", *BENCHMARKS}
+    assert out["machine"]["cpus"] >= 1
+    for name in ("codec", "inprocess", "lockstep_tcp"):
+        figures = [v for v in out[name].values() if isinstance(v, dict)]
+        assert figures and all({"median", "min", "max", "runs", "unit"} <= set(f) for f in figures)
+    assert out["lockstep_tcp"]["raw_ratio_to_baseline"] > 0
+    assert out["dynamics"]["robot_model"]["rne_us"] > 0
+    assert out["realtime"]["ticks"] > 0 and "p99" in out["realtime"]["release_lateness_us"]
+    sizes = [r["joints"] for r in out["scaling"]["per_joint_count"]]
+    assert sizes[0] == 6 and sizes == sorted(sizes)
+    assert out["recording"]["bytes_per_sim_minute"] > 0
+    assert out["proxy"]["added_us"]["p99"] is not None
+    assert out["sweep"]["runs"] > 0
+
+
+def test_bad_benchmark_name_is_a_usage_error():
+    r = subprocess.run([sys.executable, "-m", "hil", "bench", "--only", "nope"], cwd=REPO,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "invalid choice: 'nope'" in r.stderr
+
+
+def test_chain_urdf_loads_with_the_requested_joint_count(tmp_path):
+    from robot_model import RobotModel
+    p = tmp_path / "c.urdf"
+    p.write_text(chain_urdf(12))
+    assert RobotModel.from_urdf(p).n == 12
