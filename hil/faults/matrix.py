@@ -644,7 +644,8 @@ def row_intruders(workdir: Path, cache: dict) -> Outcome:
 
 # ====================================================================== running
 def run_rows(names: list[str] | None = None, workdir: Path | None = None,
-             on_result: Callable[[Outcome], None] | None = None) -> list[Outcome]:
+             on_result: Callable[[Outcome], None] | None = None,
+             controller_cmd: str | None = None) -> list[Outcome]:
     names = list(ROWS) if not names else names
     unknown = [n for n in names if n not in ROWS]
     if unknown:
@@ -655,6 +656,13 @@ def run_rows(names: list[str] | None = None, workdir: Path | None = None,
         workdir = Path(tmp.name)
     cache: dict = {}
     out = []
+    if controller_cmd:
+        from .foreign import run_foreign
+        try:
+            return run_foreign(controller_cmd, names, Path(workdir), Outcome, ROWS, on_result)
+        finally:
+            if tmp is not None:
+                tmp.cleanup()
     try:
         for name in names:
             fault, expected, fn = ROWS[name]
@@ -695,6 +703,11 @@ def add_parser(sub) -> None:
     m.add_argument("--only", nargs="+", metavar="ROW", help=f"rows to run: {', '.join(ROWS)}")
     m.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     m.add_argument("--workdir", metavar="DIR", help="keep the rows' session files in DIR")
+    m.add_argument("--controller-cmd", metavar="CMD",
+                   help="test another controller: a command line with {host} {port} (the proxy "
+                        "to connect to) and {config} (the session TOML); rows are then judged "
+                        "from the plant's side, and rows that need our admin port are listed as "
+                        "not judged")
     m.set_defaults(func=_run_matrix)
 
 
@@ -703,7 +716,8 @@ def _run_matrix(args) -> int:
     results = run_rows(args.only, Path(args.workdir) if args.workdir else None,
                        on_result=None if args.json else
                        (lambda r: print(f"{'pass' if r.passed else 'FAIL'}  {r.row}: {r.outcome}",
-                                        file=sys.stderr)))
+                                        file=sys.stderr)),
+                       controller_cmd=args.controller_cmd)
     if args.json:
         print(json.dumps({"rows": [r.as_dict() for r in results],
                           "passed": all(r.passed for r in results)}, indent=1))

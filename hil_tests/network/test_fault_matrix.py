@@ -105,3 +105,18 @@ def test_slow_close(results):
 
 def test_intruders(results):
     assert check(results, "intruders").figures["refused"] >= 2
+
+
+def test_a_foreign_controller_is_judged_from_the_plant_side(tmp_path):
+    """--controller-cmd: a plain-socket controller; plant-side rows are judged, the others
+    are listed as not judged."""
+    import sys
+    from hil_tests.programs import REPO
+    cmd = f"{sys.executable} {REPO / 'hil_tests' / 'network' / 'foreign_controller.py'} {{host}} {{port}}"
+    rows = run_rows(["stall_upstream", "byte_swap_upstream", "reset_peer", "intruders",
+                     "stall_downstream"], tmp_path, controller_cmd=cmd)
+    by = {r.row: r for r in rows}
+    for name in ("stall_upstream", "byte_swap_upstream", "reset_peer", "intruders"):
+        assert by[name].passed, f"{name}: {by[name].outcome}"
+    assert by["stall_downstream"].figures.get("skipped")
+    assert "not judged" in by["stall_downstream"].outcome
