@@ -13,6 +13,7 @@ the peer sent bad bytes: ``byte_order``, ``non_finite``, ``crc``, ...) or, when 
 from __future__ import annotations
 
 import errno
+import os
 import select
 import socket
 import time
@@ -194,6 +195,7 @@ class PlantLink:
             except BlockingIOError:
                 if time.perf_counter() >= end:
                     break
+                os.sched_yield()  # give the core to anything runnable (other sessions, our writer)
         r, _, _ = select.select([sock], [], [], max(0.0, timeout_s - self.spin_s))
         if not r:
             return None

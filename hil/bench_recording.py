@@ -7,7 +7,8 @@
   firmware state, the writer thread idle (its own core in practice: it runs between ticks);
 * ``lockstep``: steps per second of ``hil up --mode lockstep`` (two processes, TCP) with
   and without ``--record`` (see :func:`lockstep_rates`); ``overhead_pct`` = how much slower
-  recording makes it (target <= 15);
+  recording makes the control loop (target <= 15), ``session_overhead_pct`` the same
+  including the flush and merge at the end;
 * ``bytes_per_sim_minute``: size of the merged recording per simulated minute at 1 kHz;
 * ``check_ticks_per_s``: ``hil replay --check`` speed on that recording.
 
@@ -87,12 +88,19 @@ def _hil_up(duration_s: float, record: Path | None) -> tuple[dict, float]:
 def lockstep_rates(short_s: float, long_s: float, pairs: int, workdir: Path) -> dict:
     """Steps per second with and without recording, from ``pairs`` alternating pairs of runs.
 
-    Two figures, because the machine may be shared: ``steps_per_s`` from the wall clock
-    (``(ticks_long - ticks_short) / (wall_long - wall_short)``, start-up cancels out) and
-    the typical step from the controller's own medians (``p50 compute + p50 round trip``: a
-    lockstep tick is exactly its compute time plus the round trip to the plant), which
-    background load barely moves. Overheads are medians over the pairs.
+    Three figures, medians over the pairs:
+
+    * ``steps_per_s``: the control loop's own rate, ticks / the controller's loop wall time
+      (``timing.wall_s`` of the long run): what recording costs while the session runs;
+    * ``session_steps_per_s``: from the process wall clock of ``hil up``, ``(ticks_long -
+      ticks_short) / (wall_long - wall_short)`` (start-up cancels out; the end-of-session
+      flush and the merge of the two processes' recordings, which grow with the length,
+      are included);
+    * the typical step from the controller's medians (``p50 compute + p50 round trip``: a
+      lockstep tick is its compute time plus the round trip to the plant), which
+      background load barely moves.
     """
+    loop = {"plain": [], "recorded": []}
     wall = {"plain": [], "recorded": []}
     typical = {"plain": [], "recorded": []}
     for _ in range(pairs):
@@ -102,19 +110,27 @@ def lockstep_rates(short_s: float, long_s: float, pairs: int, workdir: Path) -> 
                 path = workdir / f"bench-{dur:g}.rrd" if label == "recorded" else None
                 runs.append(_hil_up(dur, path))
             (t1, w1), (t2, w2) = runs
+            loop[label].append(t2["ticks"] / t2["wall_s"])
             wall[label].append((t2["ticks"] - t1["ticks"]) / (w2 - w1) if w2 > w1 else float("nan"))
             typical[label].append(t2["compute_us"]["p50"] + t2["rtt_us"]["p50"])
-    over_wall = [100.0 * (1.0 - r / p) for p, r in zip(wall["plain"], wall["recorded"])]
+
+    def slower(d: dict) -> list[float]:
+        return [100.0 * (1.0 - r / p) for p, r in zip(d["plain"], d["recorded"])]
+
+    over_loop, over_wall = slower(loop), slower(wall)
     over_typ = [100.0 * (r / p - 1.0) for p, r in zip(typical["plain"], typical["recorded"])]
     med = statistics.median
-    return {"steps_per_s": round(med(wall["plain"]), 1),
-            "steps_per_s_recorded": round(med(wall["recorded"]), 1),
-            "overhead_pct": round(med(over_wall), 1),
+    return {"steps_per_s": round(med(loop["plain"]), 1),
+            "steps_per_s_recorded": round(med(loop["recorded"]), 1),
+            "overhead_pct": round(med(over_loop), 1),
+            "overhead_pct_each": [round(x, 1) for x in over_loop],
+            "session_steps_per_s": round(med(wall["plain"]), 1),
+            "session_steps_per_s_recorded": round(med(wall["recorded"]), 1),
+            "session_overhead_pct": round(med(over_wall), 1),
             "typical_step_us": round(med(typical["plain"]), 1),
             "typical_step_us_recorded": round(med(typical["recorded"]), 1),
             "typical_overhead_pct": round(med(over_typ), 1),
-            "runs_s": [short_s, long_s], "pairs": pairs,
-            "overhead_pct_each": [round(x, 1) for x in over_wall]}
+            "runs_s": [short_s, long_s], "pairs": pairs}
 
 
 def run_recording_bench(quick: bool = False, workdir: str | Path | None = None) -> dict:
@@ -146,8 +162,7 @@ def run_recording_bench(quick: bool = False, workdir: str | Path | None = None) 
         out["read_s"] = round(time.perf_counter() - t0, 3)
         out["check_ticks_per_s"] = result["ticks_per_s"]
         out["target_overhead_pct"] = 15.0
-        out["meets_target"] = bool(min(out["lockstep"]["overhead_pct"],
-                                       out["lockstep"]["typical_overhead_pct"]) <= 15.0)
+        out["meets_target"] = bool(out["lockstep"]["overhead_pct"] <= 15.0)  # wall-clock figure
         out["machine"] = {"cpus": os.cpu_count(), "python": sys.version.split()[0],
                           "numpy": np.__version__}
         return out

@@ -221,6 +221,7 @@ class _RealtimeStream:
                 return True
             if time.perf_counter() >= end:
                 break
+            os.sched_yield()  # give the core to anything runnable (other sessions, our writer)
         r, _, _ = select.select([fd], [], [], max(0.0, timeout_s - spin_s))
         return bool(r)
 

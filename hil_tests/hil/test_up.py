@@ -134,6 +134,9 @@ def test_live_gain_change_in_realtime_changes_the_response(tmp_path, free_port):
         r = hil("tune", "--kp", "2=600", "--admin", f"127.0.0.1:{admin}")
         assert r.returncode == 0, r.stderr
         assert "kp [100.0, 150.0, 80.0, 40.0, 30.0, 20.0] -> [100.0, 600.0" in r.stdout
+        bad = hil("tune", "--kp", "9=100", "--admin", f"127.0.0.1:{admin}")
+        assert bad.returncode != 0 and "Traceback" not in bad.stderr
+        assert "9" in bad.stderr and "6" in bad.stderr, bad.stderr
         time.sleep(3.0)
         st = status()
         sag_after = st["q_ref_rad"][1] - st["q_rad"][1]
@@ -192,3 +195,14 @@ def test_hil_fault_add_latency_changes_a_live_session(tmp_path, free_port):
     # trips (the seed's e-stop), visibly, in the live session's report
     trips = [s for s in rep["states"] if s["event"] == "stale_data" and s["t_s"] >= t_fault]
     assert trips, str([(s["t_s"], s["state"], s["event"]) for s in rep["states"]] + [t_fault])
+
+
+def test_tune_without_a_controller_says_so():
+    with socket.socket() as s:          # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    r = hil("tune", "--show", "--admin", f"127.0.0.1:{port}", timeout=30)
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert f"127.0.0.1:{port}" in r.stderr, r.stderr
+    r = hil("tune", "--kp", "2=abc", "--admin", f"127.0.0.1:{port}", timeout=30)
+    assert r.returncode != 0 and "'2=abc'" in r.stderr and "Traceback" not in r.stderr
