@@ -232,7 +232,11 @@ class Executive:
     def _run_realtime(self, duration_s: float) -> str:
         reduce_timer_slack()
         sys.setswitchinterval(100e-6)  # the admin thread gets the GIL within 0.1 ms
-        clock = RealClock(spin_s=100e-6)
+        # On a VM an idle vCPU halts; waking it costs hundreds of microseconds of lateness
+        # (sometimes ms) and makes the next tick 2-3x slower; controller.wake_spin_s >=
+        # the period keeps the core awake (docs/benchmarks.md). The spin yields the core
+        # to anything runnable until 50 us before the release.
+        clock = RealClock(spin_s=self.cfg.controller.wake_spin_s, yield_until_s=50e-6)
         T = self.period_s
         delay_s = self.transport_ticks * T
         inbox: deque = deque()   # (release_time, frame) when a transport delay is set

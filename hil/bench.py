@@ -29,7 +29,7 @@ import numpy as np
 from .errors import UserError
 from .launcher import Child, address_of
 
-BENCHMARKS = ("dynamics", "codec", "inprocess", "lockstep_tcp", "realtime", "scaling",
+BENCHMARKS = ("dynamics", "plant", "codec", "inprocess", "lockstep_tcp", "realtime", "scaling",
               "recording", "proxy", "sweep")
 
 
@@ -93,6 +93,41 @@ def bench_codec(quick: bool) -> dict:
 
     out["raw_stream_frames_mb_s"] = _spread(_repeat(drain_frames, runs), "MB/s (next_frame)", 1)
     out["raw_stream_batch_mb_s"] = _spread(_repeat(batch_mb_s, runs), "MB/s (next_batch)", 1)
+    return out
+
+
+# ----------------------------------------------------------------------------- plant core
+def bench_plant(quick: bool) -> dict:
+    """Physics substeps per second of the plant core for the PUMA560: the duties of a
+    closed-loop run of the default scenario (the arm moving, drives on) replayed into a
+    fresh plant, one substep per call as the realtime physics thread steps and one 1 ms
+    control period (5 substeps) per call as lockstep steps; both integrators."""
+    from protocol.config import from_dict
+    from .inprocess import make_session, run_lockstep
+    runs = 3 if quick else 7
+    duration_s = 0.5 if quick else 2.0
+    out: dict[str, Any] = {}
+    for integ in ("semi_implicit_euler", "rk4"):
+        cfg = from_dict({"plant": {"integrator": integ}})
+        duties: list[np.ndarray] = []
+        run_lockstep(cfg, duration_s, on_step=lambda k, frame, cmd: duties.append(cmd.duty))
+        T = cfg.controller.period_s
+        h = 1.0 / cfg.plant.physics_rate_hz
+        per = int(round(T / h))
+        for label, dt, calls in (("per_substep", h, per), ("per_period", T, 1)):
+            def one() -> float:
+                plant = make_session(cfg).plant
+                plant.set_drives(True)
+                step = plant.step
+                t = time.perf_counter()
+                for d in duties:
+                    for _ in range(calls):
+                        step(d, dt)
+                return len(duties) * per / (time.perf_counter() - t)
+            out[f"{integ}_{label}_substeps_per_s"] = _spread(_repeat(one, runs), "substeps/s", 0)
+    out["target_substeps_per_s"] = 50_000
+    out["note"] = ("per_period: one Plant.step per 1 ms control period (lockstep); per_substep: one "
+                   "call per 1/5000 s substep (the realtime physics thread)")
     return out
 
 
@@ -193,19 +228,30 @@ def bench_lockstep_tcp(quick: bool, workdir: Path) -> dict:
     return out
 
 
-def bench_realtime(quick: bool, workdir: Path) -> dict:
-    duration = 2.0 if quick else 10.0
+def _realtime_once(duration: float, workdir: Path, extra: dict) -> dict:
     rep = _session({"link.mode": "realtime", "link.wire": "framed", **EVERYTHING_ON,
-                    "controller.safety.stale_ticks": 1000}, workdir / "realtime", duration)
+                    "controller.safety.stale_ticks": 1000, **extra}, workdir, duration)
     t, p = rep["timing"], rep["plant"]
-    return {"duration_s": duration, "ticks": t["ticks"], "overruns": t["overruns"],
+    return {"overrides": extra, "ticks": t["ticks"], "overruns": t["overruns"],
             "release_lateness_us": t["lateness_us"], "compute_us": t["compute_us"],
             "loop_latency_us": t["rtt_us"],
             "plant_physics_lateness_us": p.get("physics_lateness_us"),
             "plant_state_send_lateness_us": p.get("send_lateness_us"),
-            "state_frames_dropped": p.get("state_frames_dropped"),
-            "note": "loop latency = command sent -> first state frame whose ack shows it applied "
-                    "(framed wire); lateness = release time - deadline"}
+            "state_frames_dropped": p.get("state_frames_dropped")}
+
+
+def bench_realtime(quick: bool, workdir: Path) -> dict:
+    """The default pacing (the plant's physics thread keeps its core, the controller sleeps
+    to 100 us before each release), then the controller keeping its core as well."""
+    duration = 2.0 if quick else 10.0
+    out: dict[str, Any] = {"duration_s": duration}
+    out.update(_realtime_once(duration, workdir / "realtime", {}))
+    out["controller_keeps_core"] = _realtime_once(duration, workdir / "realtime_spin",
+                                                  {"controller.wake_spin_s": 1e-3})
+    out["note"] = ("loop latency = command sent -> first state frame whose ack shows it applied "
+                   "(framed wire); lateness = release time - deadline; the stale-data limit is "
+                   "raised so that a VM stall does not end the measurement in SAFE_STOP")
+    return out
 
 
 # ----------------------------------------------------------------------------- scaling
@@ -353,6 +399,7 @@ def run(args: argparse.Namespace) -> int:
         work = Path(tmp)
         table = {
             "dynamics": lambda: bench_dynamics(args.quick, args.rtb_python),
+            "plant": lambda: bench_plant(args.quick),
             "codec": lambda: bench_codec(args.quick),
             "inprocess": lambda: bench_inprocess(args.quick),
             "lockstep_tcp": lambda: bench_lockstep_tcp(args.quick, work),

@@ -522,7 +522,7 @@ class PlantServer:
 
     def _physics_loop(self) -> None:
         reduce_timer_slack()
-        clock = RealClock(spin_s=30e-6)
+        clock = RealClock(spin_s=self.cfg.plant.wake_spin_s, yield_until_s=50e-6)
         h = 1.0 / self.plant.p.physics_rate_hz
         per_frame = max(1, int(round(self.plant.p.physics_rate_hz / self.cfg.plant.state_rate_hz)))
         timeout = self.cfg.plant.cmd_timeout_s

@@ -12,6 +12,7 @@ must not import each other.
 from __future__ import annotations
 
 import ctypes
+import os
 import sys
 import time
 
@@ -32,6 +33,9 @@ def reduce_timer_slack(ns: int = 1000) -> bool:
         return False
 
 
+_yield = getattr(os, "sched_yield", lambda: time.sleep(0))
+
+
 class RealClock:
     """Wall-clock time in seconds from an arbitrary origin (``time.perf_counter``).
 
@@ -41,20 +45,30 @@ class RealClock:
     never used for pacing: its timers round to a millisecond.
     """
 
-    def __init__(self, spin_s: float = 100e-6) -> None:
+    def __init__(self, spin_s: float = 100e-6, yield_until_s: float = 0.0) -> None:
         self.spin_s = spin_s
+        self.yield_until_s = yield_until_s
         self._perf = time.perf_counter
 
     def now(self) -> float:
         return self._perf()
 
     def sleep_until(self, t: float) -> float:
-        """Return at ``t`` or just after; returns the time of return."""
+        """Return at ``t`` or just after; returns the time of return.
+
+        With ``yield_until_s`` > 0 the spin calls ``sched_yield`` until that long before
+        ``t`` (anything runnable on this core gets it; with nothing runnable the call returns
+        at once and the core stays awake), then spins without yielding."""
         perf = self._perf
         remaining = t - perf() - self.spin_s
         if remaining > 0:
             time.sleep(remaining)
         now = perf()
+        if self.yield_until_s > 0.0:
+            soft = t - self.yield_until_s
+            while now < soft:
+                _yield()
+                now = perf()
         while now < t:
             now = perf()
         return now

@@ -112,6 +112,11 @@ class PlantConfig:
 
     physics_rate_hz: float = _opt(5000.0, "physics integration rate", unit="Hz", gt=0.0)
     state_rate_hz: float = _opt(1000.0, "state-frame rate in realtime mode", unit="Hz", gt=0.0)
+    wake_spin_s: float = _opt(1e-3, "realtime: the physics thread busy-waits (yielding the "
+                              "core to anything runnable) this long before each substep "
+                              "instead of sleeping; >= the substep keeps its core (a sleeping "
+                              "thread on a VM wakes 2-10 ms late several times a second, see "
+                              "docs/benchmarks.md)", unit="s", ge=0.0)
     integrator: str = _opt("semi_implicit_euler", "integration scheme",
                            choices=("semi_implicit_euler", "rk4"))
     friction: str = _opt("viscous_coulomb", "friction model",
@@ -212,6 +217,11 @@ class ControllerConfig:
     """The firmware: period, control law, gains, HAL, safety."""
 
     period_s: float = _opt(0.001, "control period (the timer interrupt)", unit="s", gt=0.0)
+    wake_spin_s: float = _opt(1e-4, "realtime: busy-wait (yielding the core to anything "
+                              "runnable until 50 us before) this long before each release "
+                              "instead of sleeping; >= period_s keeps the core as firmware owns "
+                              "its MCU (lateness p99 of a few us, but on 2 cores it starves the "
+                              "plant, see docs/benchmarks.md)", unit="s", ge=0.0)
     law: str = _opt("pd", "feedback law", choices=("pd", "pid"))
     kp: Any = _opt(None, "proportional gain (PUMA560 default: seed 000)", unit="N m/rad",
                    kind="joints", ge=0.0)

@@ -21,6 +21,7 @@ def test_quick_bench_runs_every_benchmark_and_prints_json():
         assert figures and all({"median", "min", "max", "runs", "unit"} <= set(f) for f in figures)
     assert out["lockstep_tcp"]["raw_ratio_to_baseline"] > 0
     assert out["dynamics"]["robot_model"]["rne_us"] > 0
+    assert out["plant"]["semi_implicit_euler_per_period_substeps_per_s"]["median"] > 0
     assert out["realtime"]["ticks"] > 0 and "p99" in out["realtime"]["release_lateness_us"]
     sizes = [r["joints"] for r in out["scaling"]["per_joint_count"]]
     assert sizes[0] == 6 and sizes == sorted(sizes)
