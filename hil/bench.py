@@ -317,9 +317,18 @@ def plot_scaling(result: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
     pj = result["per_joint_count"]
-    a.plot([r["joints"] for r in pj], [r["median"] for r in pj], "o-")
+    urdf = [r for r in pj if r["model"] != "puma560"]
+    a.plot([r["joints"] for r in urdf], [r["median"] for r in urdf], "o-",
+           label="URDF arms (0.3 rad move)")
     for r in pj:
         a.annotate(r["model"], (r["joints"], r["median"]), textcoords="offset points", xytext=(4, 4))
+    puma = [r for r in pj if r["model"] == "puma560"]
+    if puma:
+        a.plot([puma[0]["joints"]], [puma[0]["median"]], "s", color="C3",
+               label="built-in PUMA560 (default scenario)")
+    a.set_xlim(left=0)
+    a.set_ylim(bottom=0)
+    a.legend(loc="lower right")
     a.set_xlabel("joints")
     a.set_ylabel("us per control step (in-process)")
     a.set_title("cost per step vs joint count")
