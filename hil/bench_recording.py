@@ -162,7 +162,7 @@ def run_recording_bench(quick: bool = False, workdir: str | Path | None = None) 
         out["read_s"] = round(time.perf_counter() - t0, 3)
         out["check_ticks_per_s"] = result["ticks_per_s"]
         out["target_overhead_pct"] = 15.0
-        out["meets_target"] = bool(out["lockstep"]["overhead_pct"] <= 15.0)  # wall-clock figure
+        out["meets_target"] = bool(out["lockstep"]["overhead_pct"] <= 15.0)  # the loop's own rate
         out["machine"] = {"cpus": os.cpu_count(), "python": sys.version.split()[0],
                           "numpy": np.__version__}
         return out

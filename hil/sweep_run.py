@@ -2,7 +2,8 @@
 
 A run is a deterministic in-process lockstep session (``hil.inprocess.run_lockstep``: the
 plant and firmware cores through the wire codec, no sockets) of the base config with the
-run's overrides. It returns the ``hil up --json`` report of that session, or the error that
+run's overrides; with ``link.faults`` set it is a simulated-realtime session through the
+fault models (``hil.inprocess_rt``). It returns the ``hil up --json`` report of that session, or the error that
 stopped it: nothing a run does raises out of :func:`execute`, so one bad run never stops a
 sweep. Everything here is plain data so that it pickles to any worker that has this package.
 """
@@ -88,12 +89,19 @@ def session_report(session, ticks: int) -> dict:
     rep["duration_s"] = round(fw.t_s + cfg.controller.period_s, 6) if ticks else 0.0
     rep["exit"] = "ok"
     rep["exit_detail"] = "duration reached" if cfg.scenario.duration_s > 0 else "scenario done"
-    return R.merge(rep, None, mode="lockstep", scenario=cfg.scenario.name)
+    link = getattr(session, "link_stats", None)
+    out = R.merge(rep, None, mode="lockstep" if link is None else "realtime-sim",
+                  scenario=cfg.scenario.name)
+    if link is not None:   # link.faults: a simulated-realtime run through the fault models
+        from dataclasses import asdict
+        out["link"] = {"faults": list(cfg.link.faults), **asdict(link)}
+        out["timing"]["watchdog_trips"] = link.watchdog_trips
+    return out
 
 
 def execute(task: RunTask) -> RunResult:
     """Run one task; never raises (except KeyboardInterrupt / SystemExit)."""
-    from .inprocess import run_lockstep
+    from .inprocess_rt import run_session
 
     t0 = time.perf_counter()
     deadline = None if not task.timeout_s else t0 + task.timeout_s
@@ -109,7 +117,7 @@ def execute(task: RunTask) -> RunResult:
     try:
         cfg = run_config(task)
         period = cfg.controller.period_s
-        session = run_lockstep(cfg, on_step=on_step)
+        session = run_session(cfg, on_step=on_step)
         rep = session_report(session, ticks)
     except Exception as exc:  # noqa: BLE001 - a run's failure is data, not a crash
         return RunResult(task.run_id, "failed", describe(exc), time.perf_counter() - t0)

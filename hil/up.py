@@ -116,11 +116,17 @@ def run_session(cfg, workdir: Path, *, tty: bool, label: str = "") -> tuple[dict
             raise UserError(f"port {port} ({what}) is in use by {holder}; stop it, or choose "
                             f"another port (--port / --admin-port, 0 = any free port)", exit_code=1)
     proxy_args = None
+    if cfg.link.faults and not cfg.link.via_proxy:
+        raise UserError(f"link.faults = {list(cfg.link.faults)!r} needs the fault proxy between "
+                        "the two programs: add --via-proxy (or set link.via_proxy = true); "
+                        "faults can also be added live with hil fault add")
     if cfg.link.via_proxy:
         host = cfg.link.host
+        from .inprocess_rt import fault_set
+        fault_set(cfg, allow_closing=True)   # a bad spec: one message now, not a proxy that fails to start
         proxy_args = dict(listen=(host, cfg.link.proxy_port),
                           control=(host, cfg.link.proxy_control_port), n=_joints(cfg),
-                          wire=cfg.link.wire, seed=cfg.plant.seed)
+                          wire=cfg.link.wire, seed=cfg.plant.seed, faults=tuple(cfg.link.faults))
         for port, what in ((cfg.link.proxy_port, "fault proxy"),
                            (cfg.link.proxy_control_port, "fault proxy control")):
             if port and (holder := port_holder(port)):

@@ -43,6 +43,7 @@ from .endpoint import PlantEndpoint
 log = logging.getLogger("plant")
 
 GIL_SWITCH_INTERVAL_S = 100e-6
+IDLE_SPIN_S = 30e-6  # realtime, no controller connected: sleep to this before a substep
 LOCKSTEP_SPIN_S = 1e-3  # lockstep: busy-poll this long for the next command before blocking
 
 
@@ -522,7 +523,8 @@ class PlantServer:
 
     def _physics_loop(self) -> None:
         reduce_timer_slack()
-        clock = RealClock(spin_s=self.cfg.plant.wake_spin_s, yield_until_s=50e-6)
+        spin = self.cfg.plant.wake_spin_s
+        clock = RealClock(spin_s=spin, yield_until_s=50e-6)
         h = 1.0 / self.plant.p.physics_rate_hz
         per_frame = max(1, int(round(self.plant.p.physics_rate_hz / self.cfg.plant.state_rate_hz)))
         timeout = self.cfg.plant.cmd_timeout_s
@@ -531,6 +533,8 @@ class PlantServer:
         lat = self.stats.physics_lateness
         while not self._physics_stop.is_set():
             deadline = t0 + k * h
+            # busy-wait only while a controller is connected: an idle plant sleeps
+            clock.spin_s = spin if self._rt is not None else min(spin, IDLE_SPIN_S)
             now = clock.sleep_until(deadline)
             lat.add(now - deadline)
             rt = self._rt

@@ -112,11 +112,12 @@ class PlantConfig:
 
     physics_rate_hz: float = _opt(5000.0, "physics integration rate", unit="Hz", gt=0.0)
     state_rate_hz: float = _opt(1000.0, "state-frame rate in realtime mode", unit="Hz", gt=0.0)
-    wake_spin_s: float = _opt(1e-3, "realtime: the physics thread busy-waits (yielding the "
-                              "core to anything runnable) this long before each substep "
-                              "instead of sleeping; >= the substep keeps its core (a sleeping "
-                              "thread on a VM wakes 2-10 ms late several times a second, see "
-                              "docs/benchmarks.md)", unit="s", ge=0.0)
+    wake_spin_s: float = _opt(1e-3, "realtime, while a controller is connected: the physics "
+                              "thread busy-waits (yielding the core to anything runnable) this "
+                              "long before each substep instead of sleeping; >= the substep "
+                              "keeps its core (a sleeping thread on a VM wakes 2-10 ms late "
+                              "several times a second, see docs/benchmarks.md)", unit="s",
+                              ge=0.0)
     integrator: str = _opt("semi_implicit_euler", "integration scheme",
                            choices=("semi_implicit_euler", "rk4"))
     friction: str = _opt("viscous_coulomb", "friction model",
@@ -220,8 +221,8 @@ class ControllerConfig:
     wake_spin_s: float = _opt(1e-4, "realtime: busy-wait (yielding the core to anything "
                               "runnable until 50 us before) this long before each release "
                               "instead of sleeping; >= period_s keeps the core as firmware owns "
-                              "its MCU (lateness p99 of a few us, but on 2 cores it starves the "
-                              "plant, see docs/benchmarks.md)", unit="s", ge=0.0)
+                              "its MCU (lateness p99 ~15 us here, but on 2 cores it starves "
+                              "the plant, see docs/benchmarks.md)", unit="s", ge=0.0)
     law: str = _opt("pd", "feedback law", choices=("pd", "pid"))
     kp: Any = _opt(None, "proportional gain (PUMA560 default: seed 000)", unit="N m/rad",
                    kind="joints", ge=0.0)
@@ -258,6 +259,10 @@ class LinkConfig:
     mode: str = _opt("lockstep", "pacing", choices=("lockstep", "realtime"))
     delay_ms: float = _opt(0.0, "extra transport delay in each direction, emulated by the "
                            "controller (round trip = 2 x delay_ms)", unit="ms", ge=0.0)
+    faults: Any = _opt((), "fault models on the link, as hil proxy --fault specs (e.g. "
+                       "['latency:downstream,ms=20']): hil sweep runs such a config as "
+                       "simulated realtime through them (docs/sweeps.md); hil up needs "
+                       "--via-proxy and starts the proxy with them", kind="strings")
     connect_timeout_s: float = _opt(10.0, "controller: give up connecting after this long",
                                     unit="s", gt=0.0)
     connect_backoff_s: float = _opt(0.05, "controller: first reconnect delay (doubles)", unit="s",
@@ -361,6 +366,11 @@ def _convert(key: str, value: Any, default: Any, meta: dict) -> Any:
         for v in items:
             _check_bounds(key, float(v), meta)
         return float(value) if not isinstance(value, (list, tuple)) else tuple(float(v) for v in items)
+    if kind == "strings":
+        items = [value] if isinstance(value, str) else value
+        if not isinstance(items, (list, tuple)) or not all(isinstance(v, str) for v in items):
+            raise ConfigError(f"{key} = {value!r}: expected a list of strings")
+        return tuple(v for v in items if v.strip())
     if kind == "vec3":
         if not (isinstance(value, (list, tuple)) and len(value) == 3 and all(map(_is_number, value))):
             raise ConfigError(f"{key} = {value!r}: expected a list of 3 numbers [x, y, z]")

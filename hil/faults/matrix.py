@@ -43,9 +43,18 @@ class Outcome:
     recovery_ms: float | None = None
     figures: dict = field(default_factory=dict)
 
+    @property
+    def skipped(self) -> bool:
+        """Not judged (a foreign controller: the outcome lives inside it)."""
+        return bool(self.figures.get("skipped"))
+
+    @property
+    def verdict(self) -> str:
+        return "skip" if self.skipped else ("pass" if self.passed else "FAIL")
+
     def as_dict(self) -> dict:
         return {"row": self.row, "fault": self.fault, "expected": self.expected,
-                "outcome": self.outcome, "passed": self.passed,
+                "outcome": self.outcome, "passed": self.passed, "verdict": self.verdict,
                 "detection_ms": None if self.detection_ms is None else round(self.detection_ms, 2),
                 "recovery_ms": None if self.recovery_ms is None else round(self.recovery_ms, 2),
                 "figures": self.figures}
@@ -698,7 +707,7 @@ def render(results: list[Outcome]) -> str:
         det = "-" if r.detection_ms is None else f"{r.detection_ms:.1f} ms"
         rec = "-" if r.recovery_ms is None else f"{r.recovery_ms:.0f} ms"
         lines.append(f"| {r.row} | {r.fault} | {r.expected} | {r.outcome} | {det} | {rec} | "
-                     f"{'pass' if r.passed else 'FAIL'} |")
+                     f"{r.verdict} |")
     return "\n".join(lines)
 
 
@@ -715,9 +724,9 @@ def add_parser(sub) -> None:
     m.add_argument("--workdir", metavar="DIR", help="keep the rows' session files in DIR")
     m.add_argument("--controller-cmd", metavar="CMD",
                    help="test another controller: a command line with {host} {port} (the proxy "
-                        "to connect to) and {config} (the session TOML); rows are then judged "
-                        "from the plant's side, and rows that need our admin port are listed as "
-                        "not judged")
+                        "to connect to; the TOML's link.port is 0) and {config} (the session "
+                        "TOML: n, period, wire, mode); rows are then judged from the plant's "
+                        "side, and rows that need our admin port are listed as skip")
     m.set_defaults(func=_run_matrix)
 
 
@@ -725,12 +734,17 @@ def _run_matrix(args) -> int:
     import sys
     results = run_rows(args.only, Path(args.workdir) if args.workdir else None,
                        on_result=None if args.json else
-                       (lambda r: print(f"{'pass' if r.passed else 'FAIL'}  {r.row}: {r.outcome}",
-                                        file=sys.stderr)),
+                       (lambda r: print(f"{r.verdict}  {r.row}: {r.outcome}", file=sys.stderr)),
                        controller_cmd=args.controller_cmd)
+    judged = [r for r in results if not r.skipped]
+    passed = bool(judged) and all(r.passed for r in judged)
     if args.json:
-        print(json.dumps({"rows": [r.as_dict() for r in results],
-                          "passed": all(r.passed for r in results)}, indent=1))
+        print(json.dumps({"rows": [r.as_dict() for r in results], "passed": passed,
+                          "judged": len(judged), "skipped": len(results) - len(judged)},
+                         indent=1))
     else:
         print(render(results))
-    return 0 if all(r.passed for r in results) else 1
+        if len(judged) < len(results):
+            print(f"\n{len(judged)} row(s) judged, {len(results) - len(judged)} not judged",
+                  file=sys.stderr)
+    return 0 if passed else 1

@@ -118,5 +118,16 @@ def test_a_foreign_controller_is_judged_from_the_plant_side(tmp_path):
     by = {r.row: r for r in rows}
     for name in ("stall_upstream", "byte_swap_upstream", "reset_peer", "intruders"):
         assert by[name].passed, f"{name}: {by[name].outcome}"
-    assert by["stall_downstream"].figures.get("skipped")
+    assert by["stall_downstream"].verdict == "skip" and not by["stall_downstream"].passed
     assert "not judged" in by["stall_downstream"].outcome
+
+
+def test_a_bad_controller_command_is_one_clear_error(tmp_path):
+    import subprocess
+    import sys
+    from hil_tests.programs import REPO
+    r = subprocess.run([sys.executable, "-m", "hil", "faults", "matrix", "--only", "stall_upstream",
+                        "--controller-cmd", "my_ctrl --connect {hots}:{port}"], cwd=REPO,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and "Traceback" not in r.stderr
+    assert "{host}" in r.stderr and "'hots'" in r.stderr, r.stderr
