@@ -180,7 +180,25 @@ def plan(spec: Spec, *, config: str | None = None, scenario: str | None = None,
         ov = {**by_name.get(variant, {}), **ov}
         tasks.append(RunTask(r.run_id, base_dict, ov, timeout or None))
         values[r.run_id] = dict(r.values)
+    _check_link_faults(tasks)
     return Plan(spec, cfg, n, tasks, values, by_name)
+
+
+def _check_link_faults(tasks: list[RunTask]) -> None:
+    """A bad ``link.faults`` spec is one message before anything runs, not a failed run each."""
+    from .inprocess_rt import check_faults
+    from .sweep_run import run_config
+    seen: set = set()
+    for t in tasks:
+        faults = t.overrides.get("link.faults", t.base.get("link", {}).get("faults"))
+        key = repr(faults)
+        if not faults or key in seen:
+            continue
+        seen.add(key)
+        try:
+            check_faults(run_config(t))
+        except C.ConfigError as exc:
+            raise UserError(f"run {t.run_id}: {exc}") from None
 
 
 def _same(a: Any, b: Any) -> bool:

@@ -88,7 +88,8 @@ def session_report(session, ticks: int) -> dict:
                      "stale_ticks": fw.stale_ticks, "reconnects": 0}
     rep["duration_s"] = round(fw.t_s + cfg.controller.period_s, 6) if ticks else 0.0
     rep["exit"] = "ok"
-    rep["exit_detail"] = "duration reached" if cfg.scenario.duration_s > 0 else "scenario done"
+    rep["exit_detail"] = getattr(session, "exit_detail", "") or (
+        "duration reached" if cfg.scenario.duration_s > 0 else "scenario done")
     link = getattr(session, "link_stats", None)
     out = R.merge(rep, None, mode="lockstep" if link is None else "realtime-sim",
                   scenario=cfg.scenario.name)

@@ -543,7 +543,10 @@ class PlantServer:
                     for frame, problem in rt.receive():
                         self.on_command(rt.conn, frame, problem)
                     if rt.lost is not None:
-                        self._rt = None
+                        # a new controller's stream may already be installed (the loop
+                        # thread sets _rt without this lock): clear only our own
+                        if self._rt is rt:
+                            self._rt = None
                         self._loop.call_soon_threadsafe(self._realtime_lost, rt)  # type: ignore[union-attr]
                         rt = None
                 if (self.plant.drives_enabled and self.active is not None

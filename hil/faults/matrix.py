@@ -111,7 +111,16 @@ class Rig:
                 break
             time.sleep(0.02)
         raise RowFailed(f"controller did not reach {'/'.join(states)} within {timeout_s:g} s "
-                        f"(last state {st.get('state')}, t = {st.get('t_s')})")
+                        f"(last state {st.get('state')}, t = {st.get('t_s')}); {self.log_tails()}")
+
+    def log_tails(self, lines: int = 3) -> str:
+        """The last lines each process logged, for a row that failed."""
+        parts = []
+        for name, child in (("plant", self.plant), ("proxy", self.proxy.child),
+                            ("controller", self.controller)):
+            tail = [x.strip() for x in list(child.err)[-lines:] if x.strip()]
+            parts.append(f"{name}: " + (" | ".join(tail) if tail else "(nothing)"))
+        return "; ".join(parts)
 
     def inject(self, spec: FaultSpec) -> float:
         """Add a fault now; returns the controller's time (t_s) at injection."""

@@ -15,9 +15,10 @@ from hil_tests.programs import REPO
 from protocol.config import ConfigError, from_dict
 
 
-def report(faults, duration_s=3.0, **extra):
-    cfg = from_dict({"link": {"faults": faults}, **extra})
-    s = run_realtime_sim(cfg, duration_s)
+def report(faults, duration_s=3.0, on_step=None, **extra):
+    link = {"faults": faults, **extra.pop("link", {})}
+    cfg = from_dict({"link": link, **extra})
+    s = run_realtime_sim(cfg, duration_s, on_step=on_step)
     return session_report(s, s.firmware.tick_k), s
 
 
@@ -32,26 +33,34 @@ def test_the_same_faults_and_seed_give_the_same_run():
     assert a["joints"] == b["joints"] and a["states"] == b["states"] and a["link"] == b["link"]
 
 
-def test_without_faults_it_tracks_like_lockstep():
-    """The same cores on both runners: the realtime semantics (commands applied at the
-    substep after their release) change the tracking by little."""
+def test_without_faults_it_commands_what_lockstep_commands():
+    """The same cores on both runners; lockstep applies a command after the firmware's
+    latency inside the period (switch substeps), the simulated-realtime plant at the first
+    substep after it arrives: the same instant. The duty traces agree to float noise (mean
+    |difference| 2e-4); a one-substep shift gives 1e-3, a one-tick shift 2e-3."""
+    import numpy as np
     cfg = from_dict({})
-    lock = run_lockstep(cfg, 3.0)
+    lock_duty, sim_duty = [], []
+    lock = run_lockstep(cfg, 3.0, on_step=lambda k, f, c: lock_duty.append(c.duty.copy()))
     lrep = session_report(lock, lock.firmware.tick_k)
-    rrep, s = report([], 3.0)
+    rrep, s = report([], 3.0, on_step=lambda k, f, c: sim_duty.append(c.duty.copy()))
     assert s.link_stats.state_frames_received == 3000 and s.link_stats.watchdog_trips == 0
     assert not estops(rrep)
+    assert np.abs(np.array(lock_duty) - np.array(sim_duty)).mean() < 5e-4
     for a, b in zip(lrep["joints"], rrep["joints"]):
-        assert b["rmse_rad"] == pytest.approx(a["rmse_rad"], rel=0.1, abs=2e-3)
+        assert b["rmse_rad"] == pytest.approx(a["rmse_rad"], rel=1e-3)
 
 
 def test_a_downstream_stall_trips_the_stale_data_estop_after_5_ms():
     rep, s = report(["stall:downstream,ms=50,start_s=1"], 1.5)
     (t, event), *_ = estops(rep)
     assert event == "stale_data"
-    # the last frame before the stall is the one of t = 1.000 s; the seed's limit is 5 ms
-    assert 1.005 <= t <= 1.0065
+    # the stall holds the frame of t = 1.000 s on: the last one arrives at 0.999 s, and the
+    # seed's 5 ms limit trips on the sixth tick without a new frame
+    assert t == pytest.approx(1.005, abs=1e-9)
     assert rep["final_state"] == "SAFE_STOP"
+    # raw wire, SAFE_STOP: the firmware falls silent, the plant's watchdog brakes the arm
+    assert s.link_stats.watchdog_trips == 1
 
 
 def test_an_upstream_stall_trips_the_plants_drive_watchdog_after_50_ms():
@@ -81,8 +90,37 @@ def test_dropped_state_frames_are_counted_and_tolerated():
     assert not estops(rep)
 
 
+def test_a_byte_swapped_plant_is_diagnosed_and_the_link_dropped():
+    rep, s = report(["byte_swap:downstream"], 0.2)
+    assert ("ESTOP", "byte_order") in [(x["state"], x["event"]) for x in rep["states"]]
+    assert s.link_stats.link_losses >= 1 and s.link_stats.undecodable >= 1
+    assert rep["final_state"] in ("SAFE_STOP", "INIT_CHECK")
+    assert s.link_stats.state_frames_received == 0
+
+
+def test_corrupted_framed_data_ends_the_connection_and_the_link_recovers():
+    """Framed wire: a CRC error closes the connection (either end) as over TCP; the
+    controller reconnects and passes INIT_CHECK -> READY again."""
+    for stream in ("downstream", "upstream"):
+        rep, s = report([f"corrupt:{stream},probability=0.0005,start_s=0.5"], 1.5,
+                        link={"wire": "framed"})
+        L = s.link_stats
+        assert L.link_losses >= 1 and L.reconnects >= 1 and L.undecodable >= 1, stream
+        seq = [x["state"] for x in rep["states"]]
+        assert seq.count("READY") >= 2, (stream, seq)   # back to READY after a reconnect
+
+
+def test_duration_zero_ends_when_nothing_can_leave_safe_stop():
+    cfg = from_dict({"link": {"faults": ["stall:downstream,ms=30,start_s=1"]},
+                     "scenario": {"duration_s": 0.0}})
+    s = run_realtime_sim(cfg)
+    rep = session_report(s, s.firmware.tick_k)
+    assert rep["final_state"] == "SAFE_STOP" and "stuck in SAFE_STOP" in s.exit_detail
+    assert 1.005 + 2.0 <= rep["duration_s"] <= 1.005 + 2.01
+
+
 def test_closing_faults_and_bad_specs_are_refused_with_a_reason():
-    with pytest.raises(UserError, match="reconnect"):
+    with pytest.raises(UserError, match="close handshake"):
         run_session(from_dict({"link": {"faults": ["reset_peer:downstream"]}}), 0.1)
     with pytest.raises(UserError, match=r"link.faults\[1\] = 'latency:sideways,ms=1'"):
         run_session(from_dict({"link": {"faults": ["latency:sideways,ms=1"]}}), 0.1)
