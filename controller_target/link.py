@@ -13,7 +13,6 @@ the peer sent bad bytes: ``byte_order``, ``non_finite``, ``crc``, ...) or, when 
 from __future__ import annotations
 
 import errno
-import os
 import select
 import socket
 import time
@@ -23,6 +22,7 @@ import numpy as np
 from protocol import (CLOSED, NEED_DATA, CommandFrame, Decoder, FrameKind, HelloFrame, Mode,
                       RefuseFrame, RemoteProtocolError, Role, StateFrame, Wire, check_hello,
                       encode)
+from protocol.clock import yield_cpu
 
 from .lockstep import command_frame
 
@@ -195,7 +195,7 @@ class PlantLink:
             except BlockingIOError:
                 if time.perf_counter() >= end:
                     break
-                os.sched_yield()  # give the core to anything runnable (other sessions, our writer)
+                yield_cpu()  # give the core to anything runnable (other sessions, our writer)
         r, _, _ = select.select([sock], [], [], max(0.0, timeout_s - self.spin_s))
         if not r:
             return None

@@ -134,9 +134,51 @@ class _Link:
                  t0: float) -> None:
         self.down = _Direction(faults, "downstream", n, wire, delay_s, seed, connection, t0)
         self.up = _Direction(faults, "upstream", n, wire, delay_s, seed, connection, t0)
+        self.framed = wire == "framed"
         self.dec_state = Decoder(FrameKind.STATE, n, wire)
         self.dec_cmd = Decoder(FrameKind.COMMAND, n, wire)
         self.last_state_seq: int | None = None
+        self.lost: str | None = None      # the plant closed it (bad command data)
+
+    def receive_state(self, t: float, stats: "LinkStats") -> StateFrame | None:
+        """Controller side at ``t``: the newest state frame that has arrived (framed-wire
+        repeats dropped, as ``PlantLink``), or None; RemoteProtocolError on bad bytes."""
+        frame = None
+        for chunk in self.down.due(t):
+            self.dec_state.feed(chunk)
+            while (got := self.dec_state.next_frame()) is not NEED_DATA:
+                if not isinstance(got, StateFrame):
+                    continue
+                if self.framed and self.last_state_seq == got.seq:
+                    stats.states_duplicated += 1
+                    continue
+                self.last_state_seq = got.seq
+                frame = got
+                stats.state_frames_received += 1
+        return frame
+
+    def receive_commands(self, ts: float, stats: "LinkStats") -> list:
+        """Plant side at ``ts``: ``[(CommandFrame | None, problem | None)]`` as the server's
+        ``_RealtimeStream.receive``: a NaN/Inf command is rejected and skipped, any other
+        bad byte sets ``lost`` (the plant closes the connection)."""
+        out: list = []
+        for chunk in self.up.due(ts):
+            self.dec_cmd.feed(chunk)
+            while True:
+                try:
+                    got = self.dec_cmd.next_frame()
+                except RemoteProtocolError as exc:
+                    stats.undecodable += 1
+                    if self.dec_cmd.skip_bad_frame():
+                        out.append((None, f"command rejected: {exc}"))
+                        continue
+                    self.lost = f"undecodable data from the controller: {exc}"
+                    return out
+                if got is NEED_DATA:
+                    break
+                if isinstance(got, CommandFrame):
+                    out.append((got, None))
+        return out
 
 
 def run_realtime_sim(cfg: Config, duration_s: float | None = None, *, on_step=None,
@@ -213,29 +255,15 @@ def run_realtime_sim(cfg: Config, duration_s: float | None = None, *, on_step=No
         # the controller ticks with the newest frame that has arrived
         frame = None
         if link is not None:
-            for chunk in link.down.due(t):
-                link.dec_state.feed(chunk)
-                try:
-                    while True:
-                        got = link.dec_state.next_frame()
-                        if got is NEED_DATA:
-                            break
-                        if not isinstance(got, StateFrame):
-                            continue
-                        if wire == "framed" and link.last_state_seq == got.seq:
-                            stats.states_duplicated += 1
-                            continue
-                        link.last_state_seq = got.seq
-                        frame = got
-                        stats.state_frames_received += 1
-                except RemoteProtocolError as exc:   # the controller drops the connection
-                    stats.undecodable += 1
-                    stats.link_losses += 1
-                    link, frame = None, None
-                    plant.set_drives(False)
-                    cmd_time = -np.inf
-                    fw.link_event(exc.code, f"bad data from the plant: {exc}")
-                    break
+            try:
+                frame = link.receive_state(t, stats)
+            except RemoteProtocolError as exc:   # the controller drops the connection
+                stats.undecodable += 1
+                stats.link_losses += 1
+                link, frame = None, None
+                plant.set_drives(False)
+                cmd_time = -np.inf
+                fw.link_event(exc.code, f"bad data from the plant: {exc}")
         duty, enable = fw.tick(k, t, frame)
         cmd = None
         silent = wire == "raw" and fw.state is State.SAFE_STOP
@@ -253,35 +281,19 @@ def run_realtime_sim(cfg: Config, duration_s: float | None = None, *, on_step=No
             if i and (k * n_sub + i) % per_frame == 0:
                 publish(ts)
             if link is not None:
-                for chunk in link.up.due(ts):
-                    link.dec_cmd.feed(chunk)
-                    while link is not None:
-                        problem = None
-                        try:
-                            got = link.dec_cmd.next_frame()
-                        except RemoteProtocolError as exc:
-                            if not link.dec_cmd.skip_bad_frame():
-                                stats.undecodable += 1
-                                plant_closes(f"undecodable data from the controller: {exc}")
-                                break
-                            stats.undecodable += 1
-                            got, problem = None, f"command rejected: {exc}"
-                        if got is NEED_DATA:
-                            break
-                        if got is not None and not isinstance(got, CommandFrame):
-                            continue
-                        if endpoint.duplicate(got):
-                            continue
-                        new_duty, en, problem = endpoint.decide(got, problem)
-                        if new_duty is not None:
-                            cmd_duty, cmd_time = new_duty, ts
-                            stats.commands_applied += 1
-                        else:
-                            stats.commands_rejected += 1
-                        if en != plant.drives_enabled:
-                            plant.set_drives(en)
-                    if link is None:
-                        break
+                for got, problem in link.receive_commands(ts, stats):
+                    if endpoint.duplicate(got):
+                        continue
+                    new_duty, en, problem = endpoint.decide(got, problem)
+                    if new_duty is not None:
+                        cmd_duty, cmd_time = new_duty, ts
+                        stats.commands_applied += 1
+                    else:
+                        stats.commands_rejected += 1
+                    if en != plant.drives_enabled:
+                        plant.set_drives(en)
+                if link.lost is not None:
+                    plant_closes(link.lost)
             if plant.drives_enabled and ts - cmd_time > timeout + 1e-12:
                 plant.set_drives(False)
                 stats.watchdog_trips += 1

@@ -33,7 +33,7 @@ import numpy as np
 from protocol import (CLOSED, NEED_DATA, CommandFrame, Decoder, FrameKind, HelloFrame, Mode,
                       RefuseFrame, RemoteProtocolError, Role, StateFrame, Wire, check_hello,
                       encode)
-from protocol.clock import RealClock, reduce_timer_slack
+from protocol.clock import RealClock, reduce_timer_slack, yield_cpu
 from protocol.config import Config
 from protocol.stats import LatencyStats
 
@@ -222,7 +222,7 @@ class _RealtimeStream:
                 return True
             if time.perf_counter() >= end:
                 break
-            os.sched_yield()  # give the core to anything runnable (other sessions, our writer)
+            yield_cpu()  # give the core to anything runnable (other sessions, our writer)
         r, _, _ = select.select([fd], [], [], max(0.0, timeout_s - spin_s))
         return bool(r)
 

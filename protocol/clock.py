@@ -33,7 +33,8 @@ def reduce_timer_slack(ns: int = 1000) -> bool:
         return False
 
 
-_yield = getattr(os, "sched_yield", lambda: time.sleep(0))
+# give the core to anything runnable; returns at once when nothing is (the core stays awake)
+yield_cpu = getattr(os, "sched_yield", lambda: time.sleep(0))
 
 
 class RealClock:
@@ -67,7 +68,7 @@ class RealClock:
         if self.yield_until_s > 0.0:
             soft = t - self.yield_until_s
             while now < soft:
-                _yield()
+                yield_cpu()
                 now = perf()
         while now < t:
             now = perf()
