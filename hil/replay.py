@@ -89,6 +89,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--set and --inject apply to --check only")
     if not (args.speed > 0 and math.isfinite(args.speed)):
         raise UserError(f"--speed {args.speed!r}: expected a positive factor, e.g. 2 (twice as fast)")
+    if not 0 <= args.port <= 65535:
+        raise UserError(f"--port {args.port}: expected a TCP port 0..65535 (0 = any free port)")
     rec = _read(args.session)
     if args.view:
         return view(rec, web=args.web, web_port=args.web_port, grpc_port=args.grpc_port)
@@ -100,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
         return serve(rec, host=args.host, port=args.port, speed=args.speed)
     if args.export:
         out = export(rec, args.export, Path(args.out))
-        print(f"exported {out['rows']} rows of {len(out['series'])} series to {args.out}")
+        print(f"exported {out['rows']} rows of {len(out['series'])} series to {out['path']}")
         return 0
     rep = summary(rec)
     print(json.dumps(rep, indent=1) if args.json else render_summary(rep))
@@ -562,10 +564,17 @@ def export(rec: SessionRecording, fmt: str, out: Path) -> dict:
             arrays[f"{name}@tick"] = s.tick
             arrays[f"{name}@sim_time_s"] = s.sim_time_s
             arrays[f"{name}@wall_time_s"] = s.wall_time_s
-        np.savez_compressed(out, **arrays)
-    else:
-        _write_csv(rec, series, out)
-    return {"series": list(series), "rows": rows}
+        if out.suffix != ".npz":
+            out = out.with_name(out.name + ".npz")   # what numpy would write anyway
+    try:
+        if fmt == "npz":
+            np.savez_compressed(out, **arrays)
+        else:
+            _write_csv(rec, series, out)
+    except OSError as exc:
+        raise UserError(f"cannot write {out}: {exc.strerror or exc}; choose another --out "
+                        "(its directory must exist)", exit_code=1) from None
+    return {"series": list(series), "rows": rows, "path": str(out)}
 
 
 def _write_csv(rec: SessionRecording, series: dict, out: Path) -> None:

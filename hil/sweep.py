@@ -185,19 +185,18 @@ def plan(spec: Spec, *, config: str | None = None, scenario: str | None = None,
 
 
 def _check_link_faults(tasks: list[RunTask]) -> None:
-    """A bad ``link.faults`` spec is one message before anything runs, not a failed run each."""
-    from .inprocess_rt import check_faults
-    from .sweep_run import run_config
+    """A bad ``link.faults`` spec is one message before anything runs, not a failed run each
+    (only that key is checked here: another bad swept value fails just its own runs)."""
+    from .inprocess_rt import fault_set
     seen: set = set()
     for t in tasks:
         faults = t.overrides.get("link.faults", t.base.get("link", {}).get("faults"))
-        key = repr(faults)
-        if not faults or key in seen:
+        if not faults or repr(faults) in seen:
             continue
-        seen.add(key)
+        seen.add(repr(faults))
         try:
-            check_faults(run_config(t))
-        except C.ConfigError as exc:
+            fault_set(C.from_dict({"link": {"faults": faults}}))
+        except (UserError, C.ConfigError) as exc:
             raise UserError(f"run {t.run_id}: {exc}") from None
 
 
@@ -277,7 +276,7 @@ def run_plan(p: Plan, out: Path, *, workers: int | None = None, dask: str | None
     where = "nothing"
     backend = None
     if todo:
-        n = workers or default_workers()
+        n = default_workers() if workers is None else workers
         backend = DaskCluster(dask, n) if dask else LocalPool(min(n, len(todo)))
         where = backend.describe()
     previous = signal.signal(signal.SIGTERM, _sigterm) if _main_thread() else None
@@ -391,6 +390,8 @@ def run(args: argparse.Namespace) -> int:
         _report(rows, T.axis_columns(cols), args, _figures(args, DEFAULT_FIGURE, cols),
                 _title(Path(args.out).stem, None), {})
         return 0
+    if args.workers is not None and args.workers < 1:
+        raise UserError(f"--workers {args.workers}: expected at least 1 (default: the core count)")
     if args.samples is not None and args.samples < 1:
         raise UserError(f"--samples {args.samples}: expected at least 1")
     if args.run_timeout is not None and args.run_timeout < 0:
@@ -409,7 +410,7 @@ def run(args: argparse.Namespace) -> int:
         from .sweep_plot import check_plottable
         check_plottable(spec.axes)
     if args.dry_run:
-        print(f"sweep {spec.name}: {len(p.tasks)} runs ({spec.kind}) of scenario "
+        print(f"{spec.name}: {len(p.tasks)} run(s) ({spec.kind}) of scenario "
               f"{p.cfg.scenario.name!r}")
         for t in p.tasks:
             print(f"  run {t.run_id}: " + " ".join(T.overrides_text(p.values[t.run_id])))

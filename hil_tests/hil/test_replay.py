@@ -170,6 +170,15 @@ def test_export_npz_and_csv(session, tmp_path):
     assert len(lines) == 1 + 2002 + 2000
     row = next(ln for ln in lines if ln.startswith("controller,1500,")).split(",")
     assert float(row[head.index("controller/q_ref[2]")]) == rec.series["controller/q_ref"].values[1500, 1]
+    # npz: numpy adds the suffix; the message names the file that was written
+    r = hil("replay", str(path), "--export", "npz", "--out", str(tmp_path / "t.data"))
+    assert r.returncode == 0 and str(tmp_path / "t.data.npz") in r.stdout, r.stdout
+    # an --out that cannot be written, a port out of range: one line, no traceback
+    for args, message, code in (
+            (["--export", "csv", "--out", str(tmp_path / "no" / "x.csv")], "cannot write", 1),
+            (["--serve", "--port", "99999"], "--port 99999: expected a TCP port 0..65535", 2)):
+        r = hil("replay", str(path), *args)
+        assert r.returncode == code and message in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
 def test_a_killed_controller_leaves_a_readable_recording_that_says_when(tmp_path):

@@ -136,7 +136,7 @@ def test_live_gain_change_in_realtime_changes_the_response(tmp_path, free_port):
         assert "kp [100.0, 150.0, 80.0, 40.0, 30.0, 20.0] -> [100.0, 600.0" in r.stdout
         bad = hil("tune", "--kp", "9=100", "--admin", f"127.0.0.1:{admin}")
         assert bad.returncode != 0 and "Traceback" not in bad.stderr
-        assert "9" in bad.stderr and "6" in bad.stderr, bad.stderr
+        assert "joint 9 is out of range; joints are 1..6" in bad.stderr, bad.stderr
         time.sleep(3.0)
         st = status()
         sag_after = st["q_ref_rad"][1] - st["q_rad"][1]
