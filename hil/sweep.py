@@ -410,7 +410,7 @@ def run(args: argparse.Namespace) -> int:
         from .sweep_plot import check_plottable
         check_plottable(spec.axes)
     if args.dry_run:
-        print(f"{spec.name}: {len(p.tasks)} run(s) ({spec.kind}) of scenario "
+        print(f"{spec.name}: {len(p.tasks)} runs ({spec.kind}) of scenario "
               f"{p.cfg.scenario.name!r}")
         for t in p.tasks:
             print(f"  run {t.run_id}: " + " ".join(T.overrides_text(p.values[t.run_id])))
