@@ -53,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--admin-host", metavar="HOST", help="admin address (default 127.0.0.1; others warn)")
     p.add_argument("--admin-port", type=int, metavar="PORT", help="admin JSON-lines port (default 50002; 0 = any)")
     p.add_argument("--no-admin", action="store_true", help="do not open the admin endpoint")
+    p.add_argument("--admin-token-file", metavar="FILE",
+                   help="write the admin session token here (mode 0600; default "
+                        "<runtime dir>/admin-<port>.token); changes need it, estop does not")
     p.add_argument("--connect-timeout", type=float, metavar="S",
                    help="give up connecting to the plant after S seconds (default 10)")
     p.add_argument("--duration", type=float, metavar="S",
@@ -67,6 +70,7 @@ def config_from_args(args: argparse.Namespace):
     cfg = load(args.config)
     flags = {"link.mode": args.mode, "link.wire": args.wire, "controller.period_s": args.period,
              "link.admin_port": args.admin_port, "link.admin_host": args.admin_host,
+             "link.admin_token_file": args.admin_token_file,
              "scenario.duration_s": args.duration, "link.connect_timeout_s": args.connect_timeout,
              "record.path": args.record, "record.viewer": args.viewer}
     if args.connect:

@@ -2,49 +2,110 @@
 
 One request per line, one reply per line::
 
-    {"cmd": "status"}
-    {"cmd": "set", "kp": {"2": 120}, "kd": 15}        # joint keys are 1-based; a bare number = all
-    {"cmd": "set", "smith_delay_s": 0.024, "friction_comp_kf": [0, 5, 2, 0, 0, 0]}
-    {"cmd": "estop"} | {"cmd": "reset"} | {"cmd": "start"} | {"cmd": "stop"}
+    {"cmd": "status"}                                   # no token needed
+    {"cmd": "trace", "since": 0}                        # decimated samples; no token needed
+    {"cmd": "estop"}                                    # always accepted, like the red button
+    {"cmd": "set", "token": "...", "kp": {"2": 120}, "kd": 15}
+    {"cmd": "set", "token": "...", "smith_delay_s": 0.024, "friction_comp_kf": [0, 5, 2, 0, 0, 0]}
+    {"cmd": "reset", "token": "..."} | {"cmd": "start", ...} | {"cmd": "stop", ...}
 
-Replies are ``{"ok": true, "tick": k, ...}`` with what was applied (old -> new), or
-``{"ok": false, "error": "..."}``. Requests are validated here (shape, JSON types) and by the
-firmware (bounds, known joints); changes are applied by the executive at the next tick
-boundary, atomically, never half a gain vector. The server runs its own asyncio loop in a
-background thread so that nothing it does can stall the control loop; malformed, oversized
-or slow clients only ever get an error reply or a closed connection.
+Replies are ``{"ok": true, "tick": k, ...}`` or ``{"ok": false, "error": "..."}``.
+
+Nothing here runs on the control thread but :meth:`AdminServer.service`, called once per
+tick boundary, whose work is bounded: it publishes a snapshot when one was asked for (at
+most one per tick, whatever the number of requests; copies of fixed-size arrays) and applies the changes that were pending
+at that boundary (already parsed and validated here, off the loop: a swap of a few small
+vectors each). ``status`` and ``trace`` are answered from the latest snapshot and the trace
+ring on the admin thread, so a flood of them costs the loop one snapshot per tick at most.
+
+Access control (docs/architecture.md, "Admin access"): every request that changes the
+controller (``set``, ``start``, ``stop``, ``reset``) must carry the session's token, a random
+string the controller writes to a file only its user can read (mode 0600, see
+``controller_target.token``). ``estop`` is always accepted, as a physical e-stop button is:
+stopping the arm must never depend on finding a secret. Anything that looks like HTTP is
+refused and the connection closed before its body is read (a browser page cannot post
+JSON lines here); connections are capped (``MAX_CLIENTS``; one more may still send an
+``estop`` line), idle ones closed after ``IDLE_TIMEOUT_S``, lines limited to
+``MAX_LINE_BYTES`` and JSON nesting to ``MAX_DEPTH``, stored strings truncated.
 """
 
 from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import hmac
 import json
 import logging
 import queue
+import re
 import threading
+import time
+
+from .admin_requests import RequestError, parse_request
 
 log = logging.getLogger("controller")
 
-MAX_LINE_BYTES = 16 * 1024
+MAX_LINE_BYTES = 4096
+MAX_DEPTH = 4                 # {"cmd": "set", "kp": {"2": 1}} is depth 2
+MAX_CLIENTS = 8
+MAX_EXTRA_CLIENTS = 16        # over the cap: served one estop line, then closed
+EXTRA_CLIENT_GRACE_S = 1.0
+IDLE_TIMEOUT_S = 30.0
 REPLY_TIMEOUT_S = 3.0
-COMMANDS = ("status", "set", "estop", "reset", "start", "stop")
+SNAPSHOT_WAIT_S = 0.25        # a status waits this long for the next tick boundary, then is
+                              # served the newest snapshot with its age (the loop is blocked)
+MUTATING = ("set", "start", "stop", "reset")
+_HTTP = re.compile(rb"^(GET|POST|PUT|HEAD|OPTIONS|DELETE|PATCH|CONNECT|TRACE|PRI) \S+ HTTP/|^HTTP/")
+
+
+def json_depth_ok(line: bytes, limit: int = MAX_DEPTH) -> bool:
+    """True if the JSON text nests objects/arrays at most ``limit`` deep (strings skipped)."""
+    depth = 0
+    in_str = esc = False
+    for b in line:
+        if in_str:
+            if esc:
+                esc = False
+            elif b == 0x5C:
+                esc = True
+            elif b == 0x22:
+                in_str = False
+        elif b == 0x22:
+            in_str = True
+        elif b in (0x5B, 0x7B):
+            depth += 1
+            if depth > limit:
+                return False
+        elif b in (0x5D, 0x7D):
+            depth -= 1
+    return True
 
 
 class AdminServer:
-    """Accepts admin clients; hands validated requests to the executive through ``requests``."""
+    """Accepts admin clients on its own thread; the executive calls :meth:`service`."""
 
-    def __init__(self, host: str, port: int) -> None:
+    def __init__(self, host: str, port: int, *, n: int, period_s: float, token: str | None = None,
+                 trace=None) -> None:
         self.host, self.port = host, port
-        self.requests: queue.SimpleQueue = queue.SimpleQueue()  # (dict, Future)
+        self.n, self.period_s = n, period_s
+        self.token = token
+        self.trace = trace
+        self.requests: queue.SimpleQueue = queue.SimpleQueue()  # (Request, Future)
         self.bound_port = port
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._ready = threading.Event()
         self._error: BaseException | None = None
         self._server: asyncio.base_events.Server | None = None
-        self.clients = 0
+        self.clients = 0            # open now
+        self.extra_clients = 0
+        self.connections = 0        # ever accepted
         self.bad_requests = 0
+        self.refused_clients = 0
+        # snapshot hand-over: the admin thread asks, the control thread publishes
+        self.snapshot_wanted = False
+        self._snapshot: tuple[float, dict] | None = None   # (perf_counter, snapshot)
+        self._waiters: list = []    # admin-loop futures waiting for the next snapshot
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -83,52 +144,107 @@ class AdminServer:
 
     # ------------------------------------------------------------------ clients
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        self.clients += 1
+        self.connections += 1
+        extra = self.clients >= MAX_CLIENTS
+        if extra and self.extra_clients >= MAX_EXTRA_CLIENTS:
+            self.refused_clients += 1
+            await self._reply(writer, {"ok": False, "error": f"too many admin connections "
+                                       f"({self.clients} open, limit {MAX_CLIENTS}); close idle "
+                                       "clients and retry"})
+            writer.close()
+            return
+        if extra:
+            self.extra_clients += 1
+        else:
+            self.clients += 1
         try:
-            while True:
-                try:
-                    line = await reader.readuntil(b"\n")
-                except asyncio.IncompleteReadError as exc:
-                    if exc.partial.strip():
-                        await self._reply(writer, {"ok": False, "error": "request not terminated by "
-                                                   "a newline before the connection closed"})
-                    return
-                except asyncio.LimitOverrunError:
-                    self.bad_requests += 1
-                    await self._reply(writer, {"ok": False, "error": f"request longer than "
-                                               f"{MAX_LINE_BYTES} bytes; closing"})
-                    return
-                if not line.strip():
-                    continue
-                reply = await self._handle(line)
-                await self._reply(writer, reply)
+            await self._serve(reader, writer, extra)
         except (ConnectionError, OSError):
             return
         finally:
+            if extra:
+                self.extra_clients -= 1
+            else:
+                self.clients -= 1
             writer.close()
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
+                     extra: bool) -> None:
+        first = True
+        while True:
+            timeout = EXTRA_CLIENT_GRACE_S if extra else IDLE_TIMEOUT_S
+            try:
+                line = await asyncio.wait_for(reader.readuntil(b"\n"), timeout)
+            except asyncio.TimeoutError:
+                if not extra:
+                    await self._reply(writer, {"ok": False, "error": f"idle for {timeout:g} s; "
+                                               "closing (reconnect to send more)"})
+                return
+            except asyncio.IncompleteReadError as exc:
+                if exc.partial.strip():
+                    await self._reply(writer, {"ok": False, "error": "request not terminated by "
+                                               "a newline before the connection closed"})
+                return
+            except asyncio.LimitOverrunError:
+                self.bad_requests += 1
+                await self._reply(writer, {"ok": False, "error": f"request longer than "
+                                           f"{MAX_LINE_BYTES} bytes; closing"})
+                return
+            if first and _HTTP.match(line):
+                self.bad_requests += 1
+                log.warning("admin: refused an HTTP request (%r); the admin port speaks JSON lines",
+                            line[:60])
+                await self._reply(writer, {"ok": False, "error": "this is the controller's admin "
+                                           "port: it speaks JSON lines, not HTTP; use hil tune "
+                                           "(or hil dash for a web page)"})
+                return
+            first = False
+            if not line.strip():
+                continue
+            reply = await self._handle(line, extra)
+            await self._reply(writer, reply)
+            if extra:
+                return
 
     async def _reply(self, writer: asyncio.StreamWriter, reply: dict) -> None:
         writer.write(json.dumps(reply, separators=(",", ":")).encode() + b"\n")
         try:
             await asyncio.wait_for(writer.drain(), timeout=REPLY_TIMEOUT_S)
-        except asyncio.TimeoutError:
+        except (asyncio.TimeoutError, ConnectionError, OSError):
             writer.transport.abort()
 
-    async def _handle(self, line: bytes) -> dict:
+    def _bad(self, error: str) -> dict:
+        self.bad_requests += 1
+        return {"ok": False, "error": error}
+
+    async def _handle(self, line: bytes, extra: bool = False) -> dict:
+        if not json_depth_ok(line):
+            return self._bad(f"request nests JSON deeper than {MAX_DEPTH} levels; send a flat "
+                             'object such as {"cmd": "set", "kp": {"2": 120}}')
         try:
-            req = json.loads(line)
-        except (ValueError, UnicodeDecodeError) as exc:
-            self.bad_requests += 1
-            return {"ok": False, "error": f"request is not valid JSON ({exc}); send one JSON object "
-                                          'per line, e.g. {"cmd": "status"}'}
-        if not isinstance(req, dict) or not isinstance(req.get("cmd"), str):
-            self.bad_requests += 1
-            return {"ok": False, "error": 'request must be a JSON object with a "cmd" string, one of '
-                                          + ", ".join(COMMANDS)}
-        if req["cmd"] not in COMMANDS:
-            self.bad_requests += 1
-            return {"ok": False, "error": f"unknown cmd {req['cmd']!r}; expected one of "
-                                          + ", ".join(COMMANDS)}
+            raw = json.loads(line)
+        except (ValueError, UnicodeDecodeError, RecursionError) as exc:
+            return self._bad(f"request is not valid JSON ({str(exc)[:120]}); send one JSON object "
+                             'per line, e.g. {"cmd": "status"}')
+        try:
+            req = parse_request(raw, self.n, self.period_s)
+        except RequestError as exc:
+            return self._bad(str(exc))
+        if extra and req.cmd != "estop":
+            self.refused_clients += 1
+            return {"ok": False, "error": f"too many admin connections ({self.clients} open, "
+                                          f"limit {MAX_CLIENTS}): only estop is served on this one; "
+                                          "close idle clients and retry"}
+        if req.cmd in MUTATING:
+            problem = self._check_token(raw.get("token"), req.cmd)
+            if problem is not None:
+                return self._bad(problem)
+        if req.cmd == "status":
+            return await self._status()
+        if req.cmd == "trace":
+            if self.trace is None:
+                return {"ok": False, "error": "this controller keeps no trace"}
+            return {"ok": True, **self.trace.since(req.since)}
         fut: concurrent.futures.Future = concurrent.futures.Future()
         self.requests.put((req, fut))
         try:
@@ -137,25 +253,79 @@ class AdminServer:
             return {"ok": False, "error": f"the controller did not reach a tick boundary within "
                                           f"{REPLY_TIMEOUT_S:g} s (is it waiting for the plant?)"}
 
-    # ------------------------------------------------------------------ executive side
-    def drain(self, apply) -> None:
-        """Executive thread, at a tick boundary: apply every pending request in order."""
+    def _check_token(self, given, cmd: str) -> str | None:
+        if self.token is None:
+            return None
+        if not isinstance(given, str) or not given:
+            return (f"{cmd} needs the session token (\"token\" in the request); hil tune/start/"
+                    "stop/reset read it from the token file the controller printed at start. "
+                    "estop needs none")
+        if not hmac.compare_digest(given.encode(), self.token.encode()):
+            return f"{cmd} refused: wrong session token (is it from another session?)"
+        return None
+
+    async def _status(self) -> dict:
+        """Serve the newest snapshot, asking the control thread for a fresh one if needed."""
+        from .status import status_reply
+        # the state at the next tick boundary (as if the request were applied there); one
+        # snapshot serves every status that arrived before it
+        fut = asyncio.get_running_loop().create_future()
+        self._waiters.append(fut)
+        self.snapshot_wanted = True
+        try:
+            await asyncio.wait_for(fut, SNAPSHOT_WAIT_S)
+        except asyncio.TimeoutError:
+            pass
+        snap = self._snapshot
+        if snap is None:
+            return {"ok": False, "error": "the controller has not published its state yet "
+                                          "(still starting?); retry"}
+        reply = status_reply(snap[1])
+        age = time.perf_counter() - snap[0]
+        if age >= SNAPSHOT_WAIT_S:
+            reply["snapshot_age_s"] = round(age, 3)  # the loop is not ticking (waiting for the plant)
+        return {"ok": True, **reply}
+
+    def _wake_waiters(self) -> None:
+        waiters, self._waiters = self._waiters, []
+        for fut in waiters:
+            if not fut.done():
+                fut.set_result(None)
+
+    # ------------------------------------------------------------------ control-thread side
+    def service(self, apply, snapshot) -> None:
+        """Executive thread, at a tick boundary: publish a snapshot if one was asked for,
+        then apply every change that was pending at this boundary, in order."""
         q = self.requests
+        if q.empty():
+            if self.snapshot_wanted:
+                self._publish(snapshot)
+            return
         # only what was pending at this boundary: a request sent after seeing a reply from
         # this drain waits for the next tick, so that it sees that tick's effect
+        done = []
         for _ in range(q.qsize()):
             try:
                 req, fut = q.get_nowait()
             except queue.Empty:
-                return
+                break
             if fut.done():  # the client gave up
                 continue
             try:
                 reply = apply(req)
             except Exception as exc:  # a bug must not kill the control loop
                 log.exception("admin request %r failed", req)
-                reply = {"ok": False, "error": f"internal error applying {req.get('cmd')}: {exc}"}
+                reply = {"ok": False, "error": f"internal error applying {req.cmd}: {exc}"}
+            done.append((fut, reply))
+        self._publish(snapshot)   # before the replies: a status sent after one sees the change
+        for fut, reply in done:
             try:
                 fut.set_result(reply)
             except concurrent.futures.InvalidStateError:
                 pass  # the client timed out meanwhile
+
+    def _publish(self, snapshot) -> None:
+        self.snapshot_wanted = False
+        self._snapshot = (time.perf_counter(), snapshot())
+        if self._waiters and self._loop is not None:
+            self._loop.call_soon_threadsafe(self._wake_waiters)

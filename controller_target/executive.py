@@ -30,7 +30,7 @@ import numpy as np
 
 from protocol.clock import RealClock, reduce_timer_slack
 from protocol.config import Config
-from protocol.stats import LatencyStats
+from protocol.stats import BoundedLog, LatencyStats
 
 from .link import LinkError, LinkLost, LinkMismatch, PlantLink
 from .lockstep import LockstepController, transport_ticks
@@ -46,14 +46,15 @@ class TickStats:
     compute: LatencyStats = field(default_factory=LatencyStats)
     rtt: LatencyStats = field(default_factory=LatencyStats)
     reconnects: int = 0
-    link_losses: list = field(default_factory=list)
+    link_losses: BoundedLog = field(default_factory=BoundedLog)
     wall_s: float = 0.0           # wall-clock time of the run loop (steps per second = ticks / wall_s)
 
     def as_dict(self) -> dict:
         return {"ticks": self.ticks, "overruns": self.overruns,
                 "lateness_us": self.lateness.summary_us(), "compute_us": self.compute.summary_us(),
                 "rtt_us": self.rtt.summary_us(), "reconnects": self.reconnects,
-                "link_losses": self.link_losses[-50:]}
+                "link_losses": self.link_losses[-50:],
+                "link_losses_total": self.link_losses.total}
 
 
 class FirmwareTap:
@@ -73,12 +74,14 @@ class FirmwareTap:
 
 
 class Executive:
-    def __init__(self, cfg: Config, firmware, link: PlantLink, admin=None, recorder=None) -> None:
+    def __init__(self, cfg: Config, firmware, link: PlantLink, admin=None, recorder=None,
+                 trace=None) -> None:
         self.cfg = cfg
         self.fw = firmware
         self.link = link
         self.admin = admin
         self.recorder = recorder  # protocol.record.ControllerRecorder (or None)
+        self.trace = trace        # controller_target.trace.TraceRing (or None)
         self.period_s = cfg.controller.period_s
         self.stats = TickStats()
         d = cfg.controller.delays
@@ -87,6 +90,8 @@ class Executive:
         self.stop_requested = False
         self.exit_reason = "running"
         self._sent_at: dict[int, float] = {}
+        self._t_start = 0.0
+        self.open_ended = False   # realtime with duration 0: runs until stopped
         self._last_warn = -math.inf
 
     # ------------------------------------------------------------------ helpers
@@ -98,15 +103,26 @@ class Executive:
 
     def _drain_admin(self) -> None:
         if self.admin is not None:
-            self.admin.drain(self._apply_admin)
+            self.admin.service(self._apply_admin, self._snapshot)
 
-    def _apply_admin(self, req: dict) -> dict:
+    def _apply_admin(self, req) -> dict:
+        """Control thread: a parsed, validated change (never status: the admin thread
+        serves that from the snapshot)."""
         reply = self.fw.apply_admin(req)
-        if req.get("cmd") == "status":
-            reply["timing"] = self.timing()
-        elif self.recorder is not None:
-            self.recorder.admin(req, reply)
+        if self.recorder is not None:
+            self.recorder.admin(req.as_dict(), reply)
         return reply
+
+    def _snapshot(self) -> dict:
+        """Control thread, when a status was asked for: copies of fixed-size state only."""
+        s = self.stats
+        timing = {"ticks": s.ticks, "overruns": s.overruns, "lateness": s.lateness.copy(),
+                  "compute": s.compute.copy(), "rtt": s.rtt.copy(), "reconnects": s.reconnects,
+                  "wall_s": time.perf_counter() - self._t_start if self._t_start else 0.0,
+                  "states_duplicated": self.link.states_duplicated,
+                  "states_missing": self.link.states_missing,
+                  "send_stalls": self.link.send_stalls}
+        return {"firmware": self.fw.snapshot(), "timing": timing}
 
     def timing(self) -> dict:
         s = self.stats
@@ -150,8 +166,11 @@ class Executive:
             self.request_stop("duration reached")
             return True
         if duration_s <= 0 and self.fw.scenario_done():
-            self.request_stop("scenario done")
-            return True
+            if not self.open_ended:
+                self.request_stop("scenario done")
+                return True
+            if self.cfg.scenario.when_done == "repeat":
+                self.fw.restart_scenario("scenario repeats (scenario.when_done = repeat)")
         return self.stop_requested
 
     def shutdown(self) -> None:
@@ -169,7 +188,7 @@ class Executive:
     # ------------------------------------------------------------------ lockstep
     def run_lockstep(self, duration_s: float) -> str:
         """Run until ``duration_s`` of simulated time (0: until the scenario is done)."""
-        t_start = time.perf_counter()
+        t_start = self._t_start = time.perf_counter()
         try:
             return self._run_lockstep(duration_s)
         finally:
@@ -211,6 +230,9 @@ class Executive:
                 sent_at = time.perf_counter()
                 if rec is not None:
                     rec.tick(k, fw_in.t_s, fw_in.frame, fw_in.out, self.fw, math.nan, compute, rtt)
+                if self.trace is not None:
+                    self.trace.maybe_add(k, self.fw.t_s, self.fw.state, self.fw.q_ref, self.fw.q,
+                                         self.fw.duty)
             except LinkLost as exc:
                 self._lost(exc)
                 continue
@@ -223,7 +245,8 @@ class Executive:
     # ------------------------------------------------------------------ realtime
     def run_realtime(self, duration_s: float) -> str:
         """Run on the wall clock for ``duration_s`` (0: until the scenario is done)."""
-        t_start = time.perf_counter()
+        t_start = self._t_start = time.perf_counter()
+        self.open_ended = duration_s <= 0
         try:
             return self._run_realtime(duration_s)
         finally:
@@ -284,7 +307,10 @@ class Executive:
             duty, enable = self.fw.tick(k, t_s, frame)
             compute = clock.now() - now
             self.stats.compute.add(compute)
-            if self.link.connected and (enable or not self._silent_when_off()):
+            if self.link.connected:
+                # every tick, drives on or off: outside READY/RUNNING/HOLD and the e-stop
+                # ramp the duty is exactly zero, which the plant answers with its brakes
+                # (docs/protocol.md, "Safe states"); silence would read as a dead controller
                 # sensor + compute + actuation latency inside the period, on the wall clock
                 send_at = now + self.latency_s + delay_s
                 ack = frame.seq if frame is not None else 0
@@ -294,6 +320,8 @@ class Executive:
                 self._send_due(outbox, clock.now())
             if self.recorder is not None:
                 self.recorder.tick(k, t_s, frame, (duty, enable), self.fw, late, compute, rtt)
+            if self.trace is not None:
+                self.trace.maybe_add(k, t_s, self.fw.state, self.fw.q_ref, self.fw.q, duty)
             self.stats.ticks += 1
             k += 1
             if self._finished(t_s, duration_s):
@@ -309,13 +337,6 @@ class Executive:
                                 "cycle(s) skipped (%d so far)", k - missed, late * 1e6, missed,
                                 self.stats.overruns)
         return self.exit_reason
-
-    def _silent_when_off(self) -> bool:
-        """Realtime, raw wire, SAFE_STOP: send nothing, so that the plant's drive watchdog
-        disables the drives and engages the brakes (the raw wire has no drives-off flag; a
-        stream of zero duties would keep the drives on at zero torque and let the arm fall).
-        The framed wire sends its drives-off flag instead; lockstep must keep stepping."""
-        return self.link.wire.value == "raw" and self.fw.state.value == "SAFE_STOP"
 
     def _send_due(self, outbox: deque, now: float) -> None:
         while outbox and outbox[0][0] <= now + 1e-6:

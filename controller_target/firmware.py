@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from protocol.config import Config, ConfigError, joint_vector
+from protocol.stats import BoundedLog
 from robot_model import RobotModel
 
 from .control.feedforward import coulomb_feedforward, rne_nominal
@@ -35,10 +36,12 @@ from .hal import ParameterError
 from .control.pid import PidParams, pid_init, pid_step
 from .control.smith import NominalDynamics, SmithParams, SmithPredictor
 from .gains import default_gains
+from .hal.delay import delay_ticks
 from .hal.encoder import EncoderParams, EncoderReader, counter_value
 from .hal.pwm import PwmParams, duty_to_torque, torque_to_duty
 from .hal.velocity import VelocityParams, velocity_init, velocity_step
-from .metrics import tracking_metrics
+from .admin_requests import Request, RequestError, parse_request
+from .metrics import TrackingAccumulator
 from .reference import CartesianTarget, ReferencePlan
 from .safety import (DRIVES_ON, Event, SafetyMachine, SafetyParams, State, check_soft_limits,
                      check_stale, check_temperature, check_torque, estop_duty,
@@ -48,7 +51,6 @@ from .thermal import ThermalParams, derating_factor, thermal_init, thermal_step
 log = logging.getLogger("controller")
 
 INIT_FRAMES = 3           # valid frames INIT_CHECK wants before READY
-GAIN_MAX = 1e5            # admin bound on kp, kd, ki (N m/rad and friends)
 LINK_EVENTS = {"link_lost": Event.LINK_LOST, "stale": Event.STALE_DATA,
                "stalled": Event.LINK_LOST, "refused": Event.LINK_LOST,
                "byte_order": Event.BYTE_ORDER, "non_finite": Event.NON_FINITE}
@@ -75,7 +77,7 @@ class _Series:
 class Firmware:
     """The controller as it would run on the MCU. ``model`` is the NOMINAL robot."""
 
-    def __init__(self, cfg: Config, model: RobotModel) -> None:
+    def __init__(self, cfg: Config, model: RobotModel, *, keep_history: bool = False) -> None:
         c = cfg.controller
         self.cfg = cfg
         self.model = model
@@ -100,6 +102,10 @@ class Firmware:
         dl = c.delays
         self.loop_delay_s = 2 * cfg.link.delay_ms * 1e-3 + (dl.sensor_us + dl.compute_us + dl.actuation_us) * 1e-6
         self._dyn = NominalDynamics.from_model(model, cfg.plant.coulomb_smoothing_rad_s)
+        # tracking metrics as running sums (bounded, whatever the run length); the whole
+        # per-tick series only when asked for (tests, offline analysis)
+        self.tracking = TrackingAccumulator(n, self.T)
+        self.record = _Series(1 + 2 * n) if keep_history else None  # t, q_ref, q (drives on)
         self._set_smith(SmithParams.from_config(c.smith, self.T, self.loop_delay_s,
                                                 substeps=c.smith.substeps,
                                                 drift_gain=c.smith.drift_gain))
@@ -122,9 +128,8 @@ class Firmware:
                                   "waypoints: give one value or one per waypoint")
         self.move_s, self.hold_s = sc.move_s, sc.hold_s
         self.sm = SafetyMachine()
-        self.events: list[dict] = []          # transitions, refusals, gain changes (report)
-        self.gain_changes: list[dict] = []
-        self.record = _Series(1 + 2 * n)      # t, q_ref, q (while the drives are on)
+        self.events = BoundedLog()            # transitions (report); first and newest kept
+        self.gain_changes = BoundedLog()
         self.on_event = None                  # optional callback(kind, text, tick, t_s)
         self.stale_ticks = 0
         self._pending_link_up: str | None = None
@@ -169,6 +174,7 @@ class Firmware:
     def _set_smith(self, params: SmithParams) -> None:
         self.smith_p = params
         self.smith = SmithPredictor(self._dyn, params) if params.delay_ticks > 0 else None
+        self.tracking.lag_ticks = params.delay_ticks
 
     @property
     def state(self) -> State:
@@ -282,8 +288,12 @@ class Firmware:
                 self.handle(stale.event, stale.message, stale.value)
             elif frame is not None:
                 self._check_drive_feedback(frame)
-        elif state is State.INIT_CHECK and frame is not None:
-            self._init_check()
+        elif state is State.INIT_CHECK:
+            if frame is not None:
+                self._init_check()
+            if sm.state is State.INIT_CHECK and \
+                    sm.ticks_in_state(k) * self.T >= self.cfg.controller.safety.init_timeout_s:
+                self._init_timeout()
         state = sm.state
         if state in DRIVES_ON:
             duty = self._control(t_s)
@@ -335,6 +345,14 @@ class Firmware:
         self.q, self.qd = q, qd
         self.have_q = True
 
+    def _init_timeout(self) -> None:
+        limit = self.cfg.controller.safety.init_timeout_s
+        why = (f"{self.init_frames} valid state frame(s) of the {INIT_FRAMES} needed"
+               if self.init_frames < INIT_FRAMES else "the checks kept failing")
+        self.handle(Event.INIT_FAILED, f"INIT_CHECK has not passed after {limit:g} s ({why}; "
+                                       "limit controller.safety.init_timeout_s): drives stay "
+                                       "off, state SAFE_STOP; check the plant, then reset")
+
     def _init_check(self) -> None:
         self.init_frames += 1
         if self.init_frames < INIT_FRAMES:
@@ -342,6 +360,7 @@ class Firmware:
         fault = (check_soft_limits(self.q, self.safety_p.qlim_rad, self.safety_p.soft_limit_margin_rad)
                  or check_temperature(self.temp_c, self.thermal_p.temp_limit_c))
         if fault is not None:
+            self.init_frames = INIT_FRAMES  # keep counting time, not frames, to the timeout
             self.handle(Event.INIT_FAILED, f"initialisation check failed: {fault.message}")
             return
         self.handle(Event.FRAMES_OK, f"{self.init_frames} valid frames, q inside the soft "
@@ -397,24 +416,44 @@ class Firmware:
         fault = (check_torque(tau_unsat, self.safety_p.torque_assert_nm)
                  or check_soft_limits(self.q, self.safety_p.qlim_rad, self.safety_p.soft_limit_margin_rad)
                  or check_temperature(self.temp_c, self.thermal_p.temp_limit_c))
-        self.record.append(np.concatenate(((t_s,), q_ref, self.q)))
+        self.tracking.add(t_s, q_ref, self.q)
+        if self.record is not None:
+            self.record.append(np.concatenate(((t_s,), q_ref, self.q)))
         if fault is not None:
             self.handle(fault.event, fault.message, fault.value)
             return estop_duty(self.duty, 0, self.cfg.controller.safety.estop_ramp_ms, self.T)
         return torque_to_duty(tau, self.pwm).duty
 
     # ------------------------------------------------------------------ admin
-    def apply_admin(self, req: dict) -> dict:
-        """Apply one admin request at a tick boundary; return the reply."""
-        cmd = req["cmd"]
+    def restart_scenario(self, cause: str) -> bool:
+        """HOLD at the end of the trajectory: run it again from where the arm is."""
+        if not self.scenario_done():
+            return False
+        self.plan = None
+        self.plan_done = False
+        return self.handle(Event.START, cause)
+
+    def apply_admin(self, req: "dict | Request") -> dict:
+        """Apply one admin request at a tick boundary; return the reply. ``req`` is a parsed
+        :class:`~controller_target.admin_requests.Request` (the admin thread parses), or a
+        raw dict (in-process callers), parsed here."""
+        if isinstance(req, dict):
+            try:
+                req = parse_request(req, self.n, self.T)
+            except RequestError as exc:
+                return {"ok": False, "error": str(exc)}
+        cmd = req.cmd
         if cmd == "status":
-            return {"ok": True, **self.status()}
+            from .status import status_reply
+            return {"ok": True, **status_reply({"firmware": self.snapshot()})}
         if cmd == "set":
             return self._set(req)
+        if cmd == "trace":
+            return {"ok": False, "error": "trace is served by the admin endpoint"}
         event = {"estop": Event.ESTOP_REQUEST, "reset": Event.RESET, "start": Event.START,
                  "stop": Event.STOP}[cmd]
         before = self.sm.state
-        cause = req.get("cause") or f"admin {cmd}"
+        cause = req.cause or f"admin {cmd}"
         if cmd == "start" and self.plan_done:
             self.plan = None  # a finished scenario starts again from the beginning
             self.plan_done = False
@@ -426,100 +465,58 @@ class Firmware:
         return {"ok": False, "tick": self.tick_k, "state": self.sm.state.value,
                 "error": f"{cmd} refused in {self.sm.state.value}: {reason}"}
 
-    def status(self) -> dict:
-        data = self.record.data
-        joints = tracking_metrics(data[:, 0], data[:, 1:1 + self.n], data[:, 1 + self.n:]) if len(data) else []
-        return {"tick": self.tick_k, "t_s": round(self.t_s, 6), "state": self.sm.state.value,
-                "gains": {"kp": self.kp.tolist(), "kd": self.kd.tolist(), "ki": self.ki.tolist()},
-                "law": self.law, "friction_comp_kf": self.kf.tolist(),
+    def snapshot(self) -> dict:
+        """What ``status`` reports, as copies taken at a tick boundary (O(1): fixed-size
+        arrays); :func:`controller_target.status.status_reply` formats it on another thread."""
+        last = self.events[-1] if self.events else None
+        return {"tick": self.tick_k, "t_s": self.t_s, "state": self.sm.state.value,
+                "last_transition": last, "kp": self.kp.copy(), "kd": self.kd.copy(),
+                "ki": self.ki.copy(), "law": self.law, "kf": self.kf.copy(),
                 "smith_delay_s": self.smith_p.delay_ticks * self.T,
-                "q_rad": self.q.tolist(), "q_ref_rad": self.q_ref.tolist(),
-                "rmse_rad": [j["rmse_rad"] for j in joints],
-                "max_abs_err_rad": [j["max_abs_err_rad"] for j in joints],
-                "temperature_c": self.temp_c.tolist()}
+                "q": self.q.copy(), "q_ref": self.q_ref.copy(), "duty": self.duty.copy(),
+                "temperature_c": self.temp_c.copy(), "tracking": self.tracking.snapshot(),
+                "gain_changes": self.gain_changes.total, "stale_ticks": self.stale_ticks}
 
-    _VECTORS = ("kp", "kd", "ki", "friction_comp_kf")
-
-    def _set(self, req: dict) -> dict:
-        unknown = [k for k in req if k not in ("cmd", "cause", "smith_delay_s") + self._VECTORS]
-        if unknown:
-            return {"ok": False, "error": f"unknown setting(s) {', '.join(map(repr, unknown))}; "
-                                          "expected kp, kd, ki, friction_comp_kf, smith_delay_s"}
-        new: dict[str, np.ndarray] = {}
+    def _set(self, req: Request) -> dict:
         attr = {"kp": "kp", "kd": "kd", "ki": "ki", "friction_comp_kf": "kf"}
-        for key in self._VECTORS:
-            if key not in req:
-                continue
-            try:
-                new[key] = self._vector_update(key, getattr(self, attr[key]), req[key])
-            except ValueError as exc:
-                return {"ok": False, "error": str(exc)}
-        smith = None
-        if "smith_delay_s" in req:
-            v = req["smith_delay_s"]
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) \
-                    or not 0 <= v <= 10.0:
-                return {"ok": False, "error": f"smith_delay_s = {v!r}: expected seconds in [0, 10] "
-                                              "(0 turns the predictor off)"}
-            smith = SmithParams(int(round(v / self.T)), self.T, self.smith_p.substeps,
-                                self.smith_p.drift_gain)
-        if not new and smith is None:
-            return {"ok": False, "error": "set needs at least one of kp, kd, ki, friction_comp_kf, "
-                                          "smith_delay_s"}
         applied = {}
-        for key, vec in new.items():   # all validated: now swap atomically
+        for key, pairs in req.patch.items():   # all validated: now swap each vector at once
             old = getattr(self, attr[key])
+            vec = old.copy()
+            for j, v in pairs:
+                vec[j] = v
             applied[key] = {"old": old.tolist(), "new": vec.tolist()}
             setattr(self, attr[key], vec)
-        if self.pid is not None and new.keys() & {"kp", "kd", "ki"}:
+        if self.pid is not None and req.patch.keys() & {"kp", "kd", "ki"}:
             self.pid = PidParams(self.kp, self.ki, self.kd, anti_windup=self.anti_windup)
-        if smith is not None:
+        if req.smith_delay_s is not None:
+            smith = SmithParams(delay_ticks(req.smith_delay_s, self.T), self.T,
+                                self.smith_p.substeps, self.smith_p.drift_gain)
             applied["smith_delay_s"] = {"old": self.smith_p.delay_ticks * self.T,
                                         "new": smith.delay_ticks * self.T}
             self._set_smith(smith)
+        request = {k: [list(p) for p in v] for k, v in req.patch.items()}
+        if req.smith_delay_s is not None:
+            request["smith_delay_s"] = req.smith_delay_s
         change = {"tick": self.tick_k, "t_s": round(self.t_s, 6), "applied": applied,
-                  "request": {k: v for k, v in req.items() if k != "cmd"}}
+                  "request": request}
+        if req.cause:
+            change["cause"] = req.cause
         self.gain_changes.append(change)
         for key, ch in applied.items():
             log.info("tick %d: %s %s -> %s", self.tick_k, key, ch["old"], ch["new"])
             self._emit("gain", f"tick {self.tick_k}: {key} {ch['old']} -> {ch['new']}")
         return {"ok": True, "tick": self.tick_k, "applied": applied}
 
-    def _vector_update(self, key: str, current: np.ndarray, value: Any) -> np.ndarray:
-        n = self.n
-        vec = current.copy()
-        if isinstance(value, dict):
-            items = value.items()
-        elif isinstance(value, list):
-            if len(value) != n:
-                raise ValueError(f"{key} has {len(value)} values, expected {n} (one per joint) "
-                                 "or a single number for all joints")
-            items = ((str(j + 1), v) for j, v in enumerate(value))
-        else:
-            items = ((str(j + 1), value) for j in range(n))
-        for joint, v in items:
-            try:
-                j = int(joint)
-            except (TypeError, ValueError):
-                raise ValueError(f"{key}: joint {joint!r} is not a joint number; joints are "
-                                 f"1..{n}") from None
-            if not 1 <= j <= n:
-                raise ValueError(f"{key}: joint {j} is out of range; joints are 1..{n}")
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
-                raise ValueError(f"{key}[{j}] = {v!r}: expected a finite number")
-            if not 0 <= v <= GAIN_MAX:
-                raise ValueError(f"{key}[{j}] = {v!r}: expected a value in [0, {GAIN_MAX:g}]")
-            vec[j - 1] = float(v)
-        return vec
-
     # ------------------------------------------------------------------ report
     def report(self) -> dict:
-        data = self.record.data
-        n = self.n
-        joints = tracking_metrics(data[:, 0], data[:, 1:1 + n], data[:, 1 + n:],
-                                  lag_ticks=self.smith_p.delay_ticks)
-        return {"joints": joints, "states": self.events, "gain_changes": self.gain_changes,
+        joints = self.tracking.metrics()
+        return {"joints": joints, "states": self.events.as_list(),
+                "states_dropped": self.events.dropped,
+                "gain_changes": self.gain_changes.as_list(),
+                "gain_changes_total": self.gain_changes.total,
                 "refusals": [{"tick": r.tick, "state": r.state.value, "event": r.event.value,
                               "reason": r.reason} for r in self.sm.refusals],
+                "refusals_total": self.sm.refusals.total,
                 "stale_ticks": self.stale_ticks, "final_state": self.sm.state.value,
-                "samples": int(len(data))}
+                "samples": int(self.tracking.samples)}

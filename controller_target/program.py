@@ -10,10 +10,12 @@ from protocol.config import Config, dumps
 from protocol.record import ControllerRecorder, destination, open_recorder
 from robot_model import RobotModel
 
+from . import token as session_token
 from .admin import AdminServer
 from .executive import Executive
 from .firmware import Firmware
 from .link import LinkRefused, PlantLink
+from .trace import TraceRing
 
 log = logging.getLogger("controller")
 
@@ -46,22 +48,33 @@ class Program:
             self.link.on_wire = self.recorder.wire_frame
             log.info("recording to %s", destination(self.recorder, self.viewer))
         self.admin = None
+        self.token: str | None = None
+        self.token_path = None
+        self.trace = TraceRing(self.model.n, cfg.controller.period_s)
         if admin:
             if lc.admin_host not in LOOPBACK:
-                log.warning("admin endpoint on %s: anyone who can reach it can change gains and "
-                            "e-stop the arm", lc.admin_host)
-            self.admin = AdminServer(lc.admin_host, lc.admin_port)
+                log.warning("admin endpoint on %s: anyone who can reach it can e-stop the arm "
+                            "(changes need the session token)", lc.admin_host)
+            self.token = session_token.new_token()
+            self.admin = AdminServer(lc.admin_host, lc.admin_port, n=self.model.n,
+                                     period_s=cfg.controller.period_s, token=self.token,
+                                     trace=self.trace)
             try:
                 self.admin.start()
+                path = lc.admin_token_file or session_token.default_token_path(self.admin.bound_port)
+                self.token_path = session_token.write_token(path, self.token)
             except OSError:
+                self.admin.stop()
                 self.close_recording({"exit": "admin port unavailable"})
                 raise
-        self.executive = Executive(cfg, self.firmware, self.link, self.admin, self.recorder)
+        self.executive = Executive(cfg, self.firmware, self.link, self.admin, self.recorder,
+                                   trace=self.trace)
 
     def ready_line(self) -> str:
         lc = self.cfg.link
         admin = f"{lc.admin_host}:{self.admin.bound_port}" if self.admin else "off"
-        return (f"controller_target ready: admin {admin} plant {lc.host}:{lc.port} "
+        token = f" token-file {self.token_path}" if self.token_path else ""
+        return (f"controller_target ready: admin {admin}{token} plant {lc.host}:{lc.port} "
                 f"wire={lc.wire} n={self.model.n} "
                 f"{describe_sizes(self.model.n, lc.wire).replace(', ', ' ').replace(' B', 'B')} "
                 f"mode={lc.mode} period={self.cfg.controller.period_s * 1e3:g}ms")
@@ -84,6 +97,8 @@ class Program:
                 ex.shutdown()
                 if self.admin is not None:
                     self.admin.stop()
+                if self.token_path is not None:
+                    session_token.remove_token(self.token_path, self.token)
             finally:
                 report = self.report(ex.exit_reason if reason is None else reason)
                 self.close_recording(report)
@@ -105,9 +120,10 @@ class Program:
         # the time the run covered: up to the end of the last tick's period
         ticks = self.executive.stats.ticks
         rep["duration_s"] = round(self.firmware.t_s + self.cfg.controller.period_s, 6) if ticks else 0.0
-        rep["link_losses"] = self.executive.stats.link_losses
+        rep["link_losses"] = self.executive.stats.link_losses.as_list()
         if self.admin is not None:
             rep["admin_bad_requests"] = self.admin.bad_requests
+            rep["admin_refused_clients"] = self.admin.refused_clients
         return rep
 
     def print_summary(self, rep: dict) -> None:

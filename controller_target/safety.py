@@ -47,6 +47,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from protocol.stats import BoundedLog
+
 from .hal import ParameterError, joint_array, set_frozen, whole_number
 
 
@@ -198,8 +200,8 @@ class SafetyMachine:
     def __init__(self, state: State = State.BOOT, tick: int = 0) -> None:
         self.state = State(state)
         self.entered_tick = int(tick)
-        self.log: list[Transition] = []
-        self.refusals: list[Refusal] = []
+        self.log = BoundedLog()        # transitions: the first and the newest kept
+        self.refusals = BoundedLog()
 
     @property
     def drives_allowed(self) -> bool:

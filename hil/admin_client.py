@@ -3,11 +3,28 @@
 from __future__ import annotations
 
 import json
+import os
 import socket
+from pathlib import Path
+
+from controller_target.admin import MUTATING
+from controller_target.token import ENV_TOKEN, TokenError, default_token_path, read_token
 
 from .errors import UserError
 
 DEFAULT_ADMIN = ("127.0.0.1", 50002)
+
+
+def find_token(address: tuple[str, int], token_file: str | os.PathLike | None = None) -> str:
+    """The session token for the controller at ``address``: ``token_file`` if given, else
+    ``$HIL_ADMIN_TOKEN``, else the file the controller wrote for that port."""
+    if token_file is None and os.environ.get(ENV_TOKEN):
+        return os.environ[ENV_TOKEN]
+    path = Path(token_file) if token_file is not None else default_token_path(address[1])
+    try:
+        return read_token(path)
+    except TokenError as exc:
+        raise UserError(f"{exc}", exit_code=1) from None
 
 
 def parse_address(text: str, default_port: int) -> tuple[str, int]:
@@ -19,9 +36,13 @@ def parse_address(text: str, default_port: int) -> tuple[str, int]:
     return host or "127.0.0.1", int(port)
 
 
-def request(address: tuple[str, int], req: dict, timeout_s: float = 5.0) -> dict:
-    """Send one request, return the reply (a dict with ``ok``)."""
+def request(address: tuple[str, int], req: dict, timeout_s: float = 5.0,
+            token_file: str | os.PathLike | None = None) -> dict:
+    """Send one request, return the reply (a dict with ``ok``). Requests that change the
+    controller get the session token (see :func:`find_token`) unless they carry one."""
     host, port = address
+    if req.get("cmd") in MUTATING and "token" not in req:
+        req = {**req, "token": find_token(address, token_file)}
     try:
         with socket.create_connection((host, port), timeout=timeout_s) as s:
             s.sendall(json.dumps(req).encode() + b"\n")

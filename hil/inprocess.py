@@ -39,7 +39,7 @@ def make_session(cfg: Config) -> Session:
     true, nominal = build_models(cfg)
     plant = Plant(true, PlantParams.from_config(cfg, true))
     plant.reset(true.pose(cfg.scenario.q0), seed=cfg.plant.seed)
-    fw = Firmware(cfg, nominal)
+    fw = Firmware(cfg, nominal, keep_history=True)  # a bounded in-process run: keep the series
     return Session(cfg, plant, PlantEndpoint(cfg, plant), fw, LockstepController(cfg, fw))
 
 

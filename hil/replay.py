@@ -149,7 +149,7 @@ def _need_controller(rec: SessionRecording, what: str) -> None:
 # ---------------------------------------------------------------- summary
 def summary(rec: SessionRecording) -> dict:
     """The ``hil up`` report recomputed from the recording, plus a ``recording`` section."""
-    from controller_target.metrics import tracking_metrics
+    from controller_target.metrics import streamed_tracking_metrics
     from protocol.stats import LatencyStats
 
     _need_controller(rec, "the summary")
@@ -167,9 +167,10 @@ def summary(rec: SessionRecording) -> dict:
     keep = rows >= 0
     n = int(rec.info[REC.CONTROLLER]["n"])
     if q is not None and keep.any():
-        joints = tracking_metrics(t_s[sampled][keep], q_ref.values[rows[keep]], q.values[rows[keep]])
+        joints = streamed_tracking_metrics(t_s[sampled][keep], q_ref.values[rows[keep]],
+                                           q.values[rows[keep]], T)
     else:
-        joints = tracking_metrics(np.zeros(0), np.zeros((0, n)), np.zeros((0, n)))
+        joints = streamed_tracking_metrics(np.zeros(0), np.zeros((0, n)), np.zeros((0, n)), T)
     events = rec.role_events(REC.CONTROLLER)
     timing = dict(live.get("timing") or {})
     stats = {name: LatencyStats() for name in ("lateness", "compute", "rtt")}

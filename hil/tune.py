@@ -13,6 +13,9 @@ def _admin_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--admin", default=f"{DEFAULT_ADMIN[0]}:{DEFAULT_ADMIN[1]}", metavar="HOST:PORT",
                    help="controller admin endpoint (default %(default)s)")
     p.add_argument("--json", action="store_true", help="print the controller's reply as JSON")
+    p.add_argument("--token-file", metavar="FILE",
+                   help="the session's admin token file (default: the one the controller wrote "
+                        "for that port, <runtime dir>/admin-PORT.token; see its ready line)")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -86,7 +89,7 @@ def run_tune(args: argparse.Namespace) -> int:
         if not args.show:
             raise UserError("nothing to change: give --kp/--kd/--ki/--kf/--smith-delay, or --show")
         req = {"cmd": "status"}
-    reply = request(address, req)
+    reply = request(address, req, token_file=args.token_file)
     if args.json:
         print(json.dumps(reply))
     if not reply.get("ok"):
@@ -103,7 +106,7 @@ def run_tune(args: argparse.Namespace) -> int:
 
 def run_simple(args: argparse.Namespace) -> int:
     address = parse_address(args.admin, DEFAULT_ADMIN[1])
-    reply = request(address, {"cmd": args.admin_cmd})
+    reply = request(address, {"cmd": args.admin_cmd}, token_file=args.token_file)
     if args.json:
         print(json.dumps(reply))
     if not reply.get("ok"):

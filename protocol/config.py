@@ -201,6 +201,8 @@ class SafetyConfig:
     temp_limit_c: float = _opt(110.0, "motor temperature that trips ESTOP", unit="degC")
     estop_ramp_ms: float = _opt(0.0, "duty ramp to zero on ESTOP (must be <= 5 ms)", unit="ms",
                                 ge=0.0, le=5.0)
+    init_timeout_s: float = _opt(2.0, "INIT_CHECK that has not passed after this long fails "
+                                 "(ESTOP, then SAFE_STOP, with the reason)", unit="s", gt=0.0)
 
 
 @dataclass(frozen=True)
@@ -255,6 +257,10 @@ class LinkConfig:
     admin_host: str = _opt("127.0.0.1", "controller admin endpoint address")
     admin_port: int = _opt(50002, "controller admin port (JSON lines; 0 = any free port)",
                            ge=0, le=65535)
+    admin_token_file: str = _opt("", "where the controller writes its admin session token "
+                                 "(mode 0600); empty = <runtime dir>/admin-<port>.token, the "
+                                 "runtime dir being $XDG_RUNTIME_DIR/hil-workbench or "
+                                 "/tmp/hil-workbench-<uid>")
     wire: str = _opt("raw", "wire format", choices=("raw", "framed"))
     mode: str = _opt("lockstep", "pacing", choices=("lockstep", "realtime"))
     delay_ms: float = _opt(0.0, "extra transport delay in each direction, emulated by the "
@@ -294,6 +300,10 @@ class ScenarioConfig:
     start_delay_s: float = _opt(0.2, "hold at the start before the first move", unit="s", ge=0.0)
     duration_s: float = _opt(0.0, "run length; 0 = until the last hold ends", unit="s", ge=0.0)
     autostart: bool = _opt(True, "start the trajectory as soon as the controller is READY")
+    when_done: str = _opt("repeat", "open-ended realtime run (duration_s = 0): at the end of the "
+                          "trajectory start it again from where the arm is (repeat) or hold the "
+                          "last pose (hold); lockstep and timed runs end with the scenario",
+                          choices=("repeat", "hold"))
 
 
 @dataclass(frozen=True)

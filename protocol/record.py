@@ -698,7 +698,7 @@ class ControllerRecorder(RecordWriter):
     def tick(self, k: int, t_s: float, frame: Any, out: tuple, fw: Any, lateness_s: float,
              compute_s: float, rtt_s: float) -> None:
         """After ``Firmware.tick(k, t_s, frame) -> out = (duty, enable)``: queue one row."""
-        n_rec = fw.record.len
+        n_rec = fw.tracking.samples
         sampled = n_rec != self._rec_len
         self._rec_len = n_rec
         frame_row = -1 if frame is None else self._rx_ids.get(id(frame), (None, -2))[1]
@@ -712,7 +712,7 @@ class ControllerRecorder(RecordWriter):
         q.append((K_TICK, k, t_s, time.time(), frame_row, bool(out[1]), sampled,
                   fw.stale_ticks, lateness_s, compute_s, rtt_s, vec))
         self.ticks_recorded += 1
-        if len(fw.sm.refusals) != self._refusals:
+        if fw.sm.refusals.total != self._refusals:
             self._new_refusals()
 
     def wire_frame(self, direction: str, frame: Any, data: bytes | None = None) -> None:
@@ -732,8 +732,8 @@ class ControllerRecorder(RecordWriter):
         data = None
         if kind == "state" and fw is not None and fw.events:
             data = fw.events[-1]
-        elif kind == "gain" and fw is not None and len(fw.gain_changes) != self._gains:
-            self._gains = len(fw.gain_changes)
+        elif kind == "gain" and fw is not None and fw.gain_changes.total != self._gains:
+            self._gains = fw.gain_changes.total
             data = fw.gain_changes[-1]   # once per change (on_event fires once per key)
         self._q.append((K_EVENT, kind, text, tick, t_s, self.ticks_recorded, time.time(), data,
                         "WARN" if "ESTOP" in text or "SAFE_STOP" in text else "INFO"))
@@ -758,13 +758,14 @@ class ControllerRecorder(RecordWriter):
         fw = self.fw
         if fw is None:
             return
-        for r in fw.sm.refusals[self._refusals:]:
+        new = fw.sm.refusals.total - self._refusals
+        for r in (fw.sm.refusals[-new:] if 0 < new <= len(fw.sm.refusals) else fw.sm.refusals[:]):
             entry = {"tick": r.tick, "state": r.state.value, "event": r.event.value,
                      "reason": r.reason}
             self._q.append((K_EVENT, "refusal", f"refused {r.event.value} in {r.state.value}: "
                             f"{r.reason}", r.tick, None, self.ticks_recorded, time.time(), entry,
                             "INFO"))
-        self._refusals = len(fw.sm.refusals)
+        self._refusals = fw.sm.refusals.total
 
     # writer thread -----------------------------------------------------------------
     def _write(self, items: list, final: bool) -> None:
