@@ -24,8 +24,8 @@ string the controller writes to a file only its user can read (mode 0600, see
 ``controller_target.token``). ``estop`` is always accepted, as a physical e-stop button is:
 stopping the arm must never depend on finding a secret. Anything that looks like HTTP is
 refused and the connection closed before its body is read (a browser page cannot post
-JSON lines here); connections are capped (``MAX_CLIENTS``; one more may still send an
-``estop`` line), idle ones closed after ``IDLE_TIMEOUT_S``, lines limited to
+JSON lines here); connections are capped (``MAX_CLIENTS``: a new one closes the one idle
+longest, so an estop always gets through), idle ones closed after ``IDLE_TIMEOUT_S``, lines limited to
 ``MAX_LINE_BYTES`` and JSON nesting to ``MAX_DEPTH``, stored strings truncated.
 """
 
@@ -47,9 +47,7 @@ log = logging.getLogger("controller")
 
 MAX_LINE_BYTES = 4096
 MAX_DEPTH = 4                 # {"cmd": "set", "kp": {"2": 1}} is depth 2
-MAX_CLIENTS = 8
-MAX_EXTRA_CLIENTS = 16        # over the cap: served one estop line, then closed
-EXTRA_CLIENT_GRACE_S = 1.0
+MAX_CLIENTS = 8               # one more closes the connection idle longest
 IDLE_TIMEOUT_S = 30.0
 REPLY_TIMEOUT_S = 3.0
 SNAPSHOT_WAIT_S = 0.25        # a status waits this long for the next tick boundary, then is
@@ -98,7 +96,7 @@ class AdminServer:
         self._error: BaseException | None = None
         self._server: asyncio.base_events.Server | None = None
         self.clients = 0            # open now
-        self.extra_clients = 0
+        self._open: dict = {}       # writer -> time of its last request (admin thread only)
         self.connections = 0        # ever accepted
         self.bad_requests = 0
         self.refused_clients = 0
@@ -145,40 +143,35 @@ class AdminServer:
     # ------------------------------------------------------------------ clients
     async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self.connections += 1
-        extra = self.clients >= MAX_CLIENTS
-        if extra and self.extra_clients >= MAX_EXTRA_CLIENTS:
+        while len(self._open) >= MAX_CLIENTS:
+            # at the cap the connection idle longest makes room: a new client (an estop
+            # button, hil tune) is always served, idle holders cannot lock everyone out
+            victim = min(self._open, key=self._open.get)
             self.refused_clients += 1
-            await self._reply(writer, {"ok": False, "error": f"too many admin connections "
-                                       f"({self.clients} open, limit {MAX_CLIENTS}); close idle "
-                                       "clients and retry"})
-            writer.close()
-            return
-        if extra:
-            self.extra_clients += 1
-        else:
-            self.clients += 1
+            del self._open[victim]
+            victim.write(json.dumps({"ok": False, "error": f"closing: {MAX_CLIENTS} admin "
+                                     "connections is the limit and this one was idle longest"}
+                                    ).encode() + b"\n")
+            victim.close()   # no await between the check and the insert below
+        self._open[writer] = time.monotonic()
+        self.clients = len(self._open)
         try:
-            await self._serve(reader, writer, extra)
+            await self._serve(reader, writer)
         except (ConnectionError, OSError):
             return
         finally:
-            if extra:
-                self.extra_clients -= 1
-            else:
-                self.clients -= 1
+            self._open.pop(writer, None)
+            self.clients = len(self._open)
             writer.close()
 
-    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
-                     extra: bool) -> None:
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         first = True
         while True:
-            timeout = EXTRA_CLIENT_GRACE_S if extra else IDLE_TIMEOUT_S
             try:
-                line = await asyncio.wait_for(reader.readuntil(b"\n"), timeout)
+                line = await asyncio.wait_for(reader.readuntil(b"\n"), IDLE_TIMEOUT_S)
             except asyncio.TimeoutError:
-                if not extra:
-                    await self._reply(writer, {"ok": False, "error": f"idle for {timeout:g} s; "
-                                               "closing (reconnect to send more)"})
+                await self._reply(writer, {"ok": False, "error": f"idle for {IDLE_TIMEOUT_S:g} s; "
+                                           "closing (reconnect to send more)"})
                 return
             except asyncio.IncompleteReadError as exc:
                 if exc.partial.strip():
@@ -190,6 +183,9 @@ class AdminServer:
                 await self._reply(writer, {"ok": False, "error": f"request longer than "
                                            f"{MAX_LINE_BYTES} bytes; closing"})
                 return
+            if writer not in self._open:
+                return  # evicted meanwhile
+            self._open[writer] = time.monotonic()
             if first and _HTTP.match(line):
                 self.bad_requests += 1
                 log.warning("admin: refused an HTTP request (%r); the admin port speaks JSON lines",
@@ -201,10 +197,8 @@ class AdminServer:
             first = False
             if not line.strip():
                 continue
-            reply = await self._handle(line, extra)
+            reply = await self._handle(line)
             await self._reply(writer, reply)
-            if extra:
-                return
 
     async def _reply(self, writer: asyncio.StreamWriter, reply: dict) -> None:
         writer.write(json.dumps(reply, separators=(",", ":")).encode() + b"\n")
@@ -217,7 +211,7 @@ class AdminServer:
         self.bad_requests += 1
         return {"ok": False, "error": error}
 
-    async def _handle(self, line: bytes, extra: bool = False) -> dict:
+    async def _handle(self, line: bytes) -> dict:
         if not json_depth_ok(line):
             return self._bad(f"request nests JSON deeper than {MAX_DEPTH} levels; send a flat "
                              'object such as {"cmd": "set", "kp": {"2": 120}}')
@@ -230,11 +224,6 @@ class AdminServer:
             req = parse_request(raw, self.n, self.period_s)
         except RequestError as exc:
             return self._bad(str(exc))
-        if extra and req.cmd != "estop":
-            self.refused_clients += 1
-            return {"ok": False, "error": f"too many admin connections ({self.clients} open, "
-                                          f"limit {MAX_CLIENTS}): only estop is served on this one; "
-                                          "close idle clients and retry"}
         if req.cmd in MUTATING:
             problem = self._check_token(raw.get("token"), req.cmd)
             if problem is not None:

@@ -174,6 +174,7 @@ class Launcher:
         self.proxy = None
         self.plant_address: tuple[str, int] | None = None
         self.admin_address: tuple[str, int] | None = None
+        self.token_file: str | None = None
         self._interrupted = threading.Event()
 
     @property
@@ -212,6 +213,8 @@ class Launcher:
             self.plant.stop()
             raise
         self.admin_address = address_of(line, "admin")
+        m = re.search(r"token-file (\S+)", line)
+        self.token_file = m.group(1) if m else None
 
     def interrupt(self) -> None:
         self._interrupted.set()

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from . import report as R
 from .admin_client import request
+from .status_line import StatusLine
 from .errors import UserError
 from .launcher import Launcher, port_holder
 from .session import (apply_variant, effective_config, merge_recording, parse_set, scenario_names,
@@ -73,16 +74,15 @@ def _overrides(args: argparse.Namespace) -> dict:
 
 
 class _Status:
-    """A live status line on a terminal (sim time, state, tracking error, lateness)."""
+    """A live status line on a terminal (sim time, state, tracking error, lateness, admin)."""
 
     def __init__(self, enabled: bool, admin) -> None:
-        self.enabled = enabled
+        self.line = StatusLine(enabled=enabled)
         self.admin = admin
         self.last = 0.0
-        self.width = 0
 
     def poll(self) -> None:
-        if not self.enabled or self.admin is None or time.monotonic() - self.last < 0.3:
+        if not self.line.enabled or self.admin is None or time.monotonic() - self.last < 0.3:
             return
         self.last = time.monotonic()
         try:
@@ -96,14 +96,21 @@ class _Status:
         text = f"  t={st['t_s']:8.2f} s  {st['state']:<10} rmse [rad] {rmse or '-'}"
         if lat.get("p99") is not None:
             text += f"  lateness p99 {lat['p99']:.0f} us"
-        self.width = max(self.width, len(text))
-        sys.stderr.write("\r" + text.ljust(self.width))
-        sys.stderr.flush()
+        text += f"  admin {self.admin[0]}:{self.admin[1]}"
+        self.line.show(text)
 
     def clear(self) -> None:
-        if self.enabled and self.width:
-            sys.stderr.write("\r" + " " * self.width + "\r")
-            sys.stderr.flush()
+        self.line.clear()
+
+
+def ready_text(admin, token_file: str | None) -> str:
+    """The line ``hil up`` prints once both programs are up: where to tune the session."""
+    if admin is None:
+        return "hil up: session ready (no admin endpoint)"
+    where = f"{admin[0]}:{admin[1]}"
+    token = f"; changes need the token in {token_file} (hil tune finds it)" if token_file else ""
+    return (f"hil up: session ready: admin {where}{token}; e.g. hil tune --admin {where} "
+            f"--kp 2=120, hil estop --admin {where}")
 
 
 def run_session(cfg, workdir: Path, *, tty: bool, label: str = "") -> tuple[dict, int]:
@@ -152,6 +159,7 @@ def run_session(cfg, workdir: Path, *, tty: bool, label: str = "") -> tuple[dict
             print(f"hil up: fault proxy on {launcher.proxy.listen[0]}:{launcher.proxy.listen[1]}, "
                   f"control {c[0]}:{c[1]} (hil fault add latency --ms 20 --stream downstream "
                   f"--control {c[0]}:{c[1]})", file=sys.stderr)
+        print(ready_text(launcher.admin_address, launcher.token_file), file=sys.stderr, flush=True)
         status = _Status(tty, launcher.admin_address)
         result = launcher.wait(on_poll=status.poll)
         status.clear()

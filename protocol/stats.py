@@ -42,16 +42,20 @@ class LatencyStats:
 
     def add(self, seconds: float) -> None:
         self.count += 1
+        if seconds != seconds:    # NaN: counted (overflow bucket), not summed
+            self.counts[N_BUCKETS - 1] += 1
+            return
         self.sum_s += seconds
         if seconds > self.max_s:
             self.max_s = seconds
         if seconds < LO_S:
-            i = 0 if seconds == seconds else N_BUCKETS - 1   # NaN counts as overflow
-        else:
-            i = int(math.log(seconds / LO_S) / _LOG_RATIO) + 1
-            if i >= N_BUCKETS:
-                i = N_BUCKETS - 1
-        self.counts[i] += 1
+            self.counts[0] += 1
+            return
+        if seconds >= HI_S:
+            self.counts[N_BUCKETS - 1] += 1
+            return
+        i = int(math.log(seconds / LO_S) / _LOG_RATIO) + 1
+        self.counts[i if i < N_BUCKETS else N_BUCKETS - 1] += 1
 
     def add_many(self, seconds: np.ndarray) -> None:
         """Add an array of samples at once (same result as adding them one by one)."""
@@ -59,8 +63,10 @@ class LatencyStats:
         if not s.size:
             return
         self.count += int(s.size)
-        self.sum_s += float(s.sum())
-        self.max_s = max(self.max_s, float(s.max()))
+        finite = s[~np.isnan(s)]
+        if finite.size:
+            self.sum_s += float(finite.sum())
+            self.max_s = max(self.max_s, float(finite.max()))
         with np.errstate(divide="ignore", invalid="ignore"):
             idx = np.floor(np.log(np.maximum(s, LO_S) / LO_S) / _LOG_RATIO).astype(np.int64) + 1
         idx[s < LO_S] = 0

@@ -143,3 +143,65 @@ def test_an_infeasible_line_is_refused_and_the_arm_holds():
     hold = [e for e in rep["states"] if e["state"] == "HOLD"]
     assert hold and "trajectory refused: Cartesian move to waypoint 1 is not feasible" in hold[0]["cause"]
     assert "near a singularity" in hold[0]["cause"]
+
+
+def _bare_firmware(**overrides):
+    from controller_target.firmware import Firmware
+    from controller_target.program import nominal_model
+    cfg = from_dict(overrides)
+    return Firmware(cfg, nominal_model(cfg))
+
+
+def test_init_check_that_never_passes_times_out_with_the_reason():
+    fw = _bare_firmware(controller={"safety": {"init_timeout_s": 0.5}})
+    fw.link_event("link_up", "test")
+    assert fw.state.value == "INIT_CHECK"
+    k = 0
+    while fw.state.value == "INIT_CHECK" and k < 2000:
+        duty, enable = fw.tick(k, k * fw.T, None)          # no frame ever arrives
+        assert not duty.any() and not enable               # drives off, exact zero duty
+        k += 1
+    assert fw.state.value in ("ESTOP", "SAFE_STOP") and k == 501
+    fail = [e for e in fw.events if e["event"] == "init_failed"][0]
+    assert "after 0.5 s" in fail["cause"] and "0 valid state frame(s) of the 3" in fail["cause"]
+
+
+def test_every_drives_off_state_commands_exact_zero_duty():
+    # the plant brakes on all-zero duty (docs/protocol.md): BOOT, INIT_CHECK, SAFE_STOP
+    cfg = from_dict({"scenario": {"duration_s": 1.0}})
+    from hil.inprocess import make_session
+    sess = make_session(cfg)
+    fw, ctrl, ep = sess.firmware, sess.controller, sess.endpoint
+    frame = ep.state_frame(sess.plant.state)
+    seen = {}
+    for k in range(300):
+        if k == 100:
+            fw.apply_admin({"cmd": "estop"})
+        cmd = ctrl.step(k, frame)
+        seen.setdefault(fw.state.value, []).append(np.abs(cmd.duty).max())
+        frame, _ = ep.lockstep(cmd)
+    assert max(seen["SAFE_STOP"]) == 0.0 and max(seen["INIT_CHECK"]) == 0.0
+    assert max(seen["RUNNING"]) > 0
+
+
+def test_status_and_report_do_not_grow_with_the_run():
+    from controller_target.status import status_reply
+    fw = _bare_firmware()
+    rng = np.random.default_rng(0)
+    t = np.arange(1000) * 1e-3
+    ref, q = rng.normal(size=(1000, 6)), rng.normal(size=(1000, 6))
+    fw.tracking.extend(t, ref, q)
+    short = status_reply({"firmware": fw.snapshot()})
+    size0 = sum(v.nbytes for v in vars(fw.snapshot()["tracking"]).values()
+                if isinstance(v, np.ndarray))
+    for _ in range(1800):                                  # 30 simulated minutes at 1 kHz
+        fw.tracking.extend(t, ref, q)
+    for i in range(5000):                                   # a gain-change flood
+        fw.apply_admin({"cmd": "set", "kp": {"2": 100 + i % 7}})
+    size1 = sum(v.nbytes for v in vars(fw.snapshot()["tracking"]).values()
+                if isinstance(v, np.ndarray))
+    long = status_reply({"firmware": fw.snapshot()})
+    assert size1 <= size0 and len(long) == len(short)
+    rep = fw.report()
+    assert rep["gain_changes_total"] == 5000 and len(rep["gain_changes"]) <= 512
+    assert rep["samples"] == 1801 * 1000
