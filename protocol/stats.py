@@ -70,7 +70,7 @@ class LatencyStats:
         with np.errstate(divide="ignore", invalid="ignore"):
             idx = np.floor(np.log(np.maximum(s, LO_S) / LO_S) / _LOG_RATIO).astype(np.int64) + 1
         idx[s < LO_S] = 0
-        idx[np.isnan(s)] = N_BUCKETS - 1
+        idx[(s >= HI_S) | np.isnan(s)] = N_BUCKETS - 1
         np.clip(idx, 0, N_BUCKETS - 1, out=idx)
         self.counts += np.bincount(idx, minlength=N_BUCKETS)
 
