@@ -161,13 +161,14 @@ class TrackingAccumulator:
                 self._fold()
 
     def snapshot(self) -> "TrackingAccumulator":
-        """A frozen copy (the current block folded in) another thread may read."""
+        """A frozen copy another thread may read: the running state and the rows of the
+        current block, copied (a few microseconds; the block is folded by the reader)."""
         out = copy.copy(self)
         for name in ("_sum_e2", "_max_abs", "_ise", "_lag_sum", "_has_run", "_last_moving",
                      "_q0", "_q1", "_qmax", "_qmin"):
             setattr(out, name, getattr(self, name).copy())
         out._t, out._ref, out._q = self._t[:self.m].copy(), self._ref[:self.m].copy(), self._q[:self.m].copy()
-        out._fold()
+        out._private = True
         return out
 
     def _fold(self) -> None:
@@ -228,9 +229,23 @@ class TrackingAccumulator:
         self.count += m
         self.m = 0
 
+    def rmse_and_max(self) -> tuple[list[float], list[float]]:
+        """Per joint (RMSE, max |e|) so far, without folding (what ``status`` shows): two
+        reductions over at most one block of rows."""
+        e = self._ref[:self.m] - self._q[:self.m]
+        count = self.count + self.m
+        if not count:
+            return [], []
+        sum_e2 = self._sum_e2 + np.einsum("ij,ij->j", e, e)
+        max_abs = np.maximum(self._max_abs, np.abs(e).max(axis=0)) if self.m else self._max_abs
+        return np.sqrt(sum_e2 / count).tolist(), max_abs.tolist()
+
     def metrics(self) -> list[dict]:
         """Per-joint metrics over every row so far (same keys as :func:`tracking_metrics`)."""
-        s = self.snapshot() if self.m else self
+        s = self
+        if self.m:
+            s = self if getattr(self, "_private", False) else self.snapshot()
+            s._fold()
         n = self.n
         if s.count == 0:
             return tracking_metrics(np.empty(0), np.empty((0, n)), np.empty((0, n)))

@@ -15,7 +15,7 @@ def _r(x: float, nd: int = 6) -> float:
 
 def status_reply(snap: dict) -> dict:
     fw = snap["firmware"]
-    joints = fw["tracking"].metrics() if fw["tracking"].samples else []
+    rmse, max_abs = fw["tracking"].rmse_and_max()
     out = {"tick": fw["tick"], "t_s": _r(fw["t_s"]), "state": fw["state"],
            "last_transition": fw["last_transition"],
            "gains": {"kp": fw["kp"].tolist(), "kd": fw["kd"].tolist(), "ki": fw["ki"].tolist()},
@@ -23,8 +23,7 @@ def status_reply(snap: dict) -> dict:
            "smith_delay_s": fw["smith_delay_s"],
            "q_rad": fw["q"].tolist(), "q_ref_rad": fw["q_ref"].tolist(),
            "duty": fw["duty"].tolist(),
-           "rmse_rad": [j["rmse_rad"] for j in joints],
-           "max_abs_err_rad": [j["max_abs_err_rad"] for j in joints],
+           "rmse_rad": rmse, "max_abs_err_rad": max_abs,
            "temperature_c": fw["temperature_c"].tolist(),
            "gain_changes": fw["gain_changes"]}
     t = snap.get("timing")

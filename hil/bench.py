@@ -30,7 +30,7 @@ from .errors import UserError
 from .launcher import Child, address_of
 
 BENCHMARKS = ("dynamics", "plant", "codec", "inprocess", "lockstep_tcp", "realtime", "scaling",
-              "recording", "proxy", "sweep")
+              "recording", "proxy", "sweep", "admin")
 
 
 def _spread(values: list[float], unit: str, digits: int = 3) -> dict:
@@ -417,6 +417,8 @@ def run(args: argparse.Namespace) -> int:
             "recording": lambda: bench_recording(args.quick),
             "proxy": lambda: bench_proxy(args.quick),
             "sweep": lambda: bench_sweep(args.quick),
+            "admin": lambda: __import__("hil.bench_admin", fromlist=["x"]).bench_admin(
+                args.quick, work / "admin"),
         }
         for name in names:
             t0 = time.perf_counter()

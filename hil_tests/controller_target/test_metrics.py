@@ -27,7 +27,10 @@ def test_running_metrics_equal_the_batch_ones_for_any_block_split(seed):
         acc.add(t[k], ref[k], q[k])
         if k == N // 3:
             acc.metrics()                                      # a status mid-run changes nothing
+    rmse, max_abs = acc.rmse_and_max()          # what status shows, without folding
     got, want = acc.metrics(), tracking_metrics(t, ref, q, lag_ticks=lag)
+    assert rmse == pytest.approx([w["rmse_rad"] for w in want], rel=1e-9)
+    assert max_abs == [w["max_abs_err_rad"] for w in want]
     for g, w in zip(got, want):
         assert g.keys() == w.keys()
         for key, v in w.items():
