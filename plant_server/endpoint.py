@@ -3,19 +3,27 @@
 The TCP server and the in-process runner (sweeps, benchmarks, ``hil replay``) both go through
 this class, so a lockstep run gives the same frames whether or not a socket is involved.
 
-Rules for a command:
+Rules for a command (times are the plant's simulated time, so lockstep stays deterministic):
 * |duty| > 1 on any joint (or a NaN/Inf the decoder flagged): rejected; the drives are
   disabled for that period and stay disabled until a valid command arrives;
 * framed wire, flag bit 0 clear: the controller asks for drives off (ESTOP, SAFE_STOP);
+* standstill brake (any wire): every duty exactly zero for ``plant.zero_duty_brake_s``
+  disables the drives, as a servo drive's standstill brake does; while they are disabled an
+  all-zero command leaves them so, and the first command with a non-zero duty enables them.
+  The raw wire has no drives-off flag: this is how a firmware that is not driving the arm
+  (BOOT, INIT_CHECK, READY, SAFE_STOP, after the ESTOP ramp) parks it on its brakes;
 * otherwise the drives are enabled and the duty applied.
 In lockstep the new duty lands ``switch_substeps`` physics substeps into the period: the
 firmware's sensor + compute + actuation latency (``[controller.delays]``, seed 002 section
-6.2: about 5 + 20 + 100 us), rounded to the substep.
+6.2: about 5 + 20 + 100 us), rounded to the substep. In realtime the last valid duty is held
+and :meth:`PlantEndpoint.advance` applies the drive watchdog (``plant.cmd_timeout_s``) and
+the standstill brake before every physics substep, catch-up substeps after a stall included.
 """
 
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import numpy as np
 
@@ -26,6 +34,10 @@ from protocol.frames import FLAG_DRIVES_ENABLED
 from .core import Plant, PlantState
 
 DUTY_LIMIT = 1.0
+
+
+class ControllerRanAhead(ValueError):
+    """Lockstep: a second command arrived before the plant sent the next state frame."""
 
 
 def switch_substeps(cfg: Config, physics_rate_hz: float) -> int:
@@ -49,6 +61,16 @@ class PlantEndpoint:
         self.last_cmd_seq: int | None = None
         self.commands_duplicated = 0   # framed wire: a command seq seen twice (ignored)
         self.commands_missing = 0      # framed wire: gaps in the command seq
+        self.zero_duty_brake_s = cfg.plant.zero_duty_brake_s
+        self.cmd_timeout_s = cfg.plant.cmd_timeout_s
+        self.reason = "no controller connected"   # why the drives are in their last state
+        self.watchdog_trips = 0
+        # realtime: the held command and when (simulated time) the last valid one arrived
+        self.duty = np.zeros(self.n)
+        self.cmd_t_s = -math.inf
+        self._zero_since_s: float | None = None   # start of the current run of all-zero duty
+        # realtime: called as on_drives(enabled, reason) whenever the drives change state
+        self.on_drives: Callable[[bool, str], None] | None = None
 
     def validate(self, frame: CommandFrame) -> str | None:
         bad = np.flatnonzero(np.abs(frame.duty) > DUTY_LIMIT)
@@ -58,18 +80,91 @@ class PlantEndpoint:
                     f"[-1, 1]; drives disabled until a valid command arrives")
         return None
 
-    def decide(self, frame: CommandFrame | None, problem: str | None = None
-               ) -> tuple[np.ndarray | None, bool, str | None]:
-        """(duty to apply or None, drives enabled, problem) for a received command."""
+    def decide(self, frame: CommandFrame | None, problem: str | None = None,
+               t_s: float | None = None) -> tuple[np.ndarray | None, bool, str | None]:
+        """(duty to apply or None, drives enabled, problem) for a command received at
+        simulated time ``t_s`` (default: the plant's time). ``self.reason`` says why."""
+        t_s = self.plant.t_s if t_s is None else t_s
         if frame is not None:
             self.ack = frame.seq
             problem = self.validate(frame)
         elif problem is not None and "drives disabled" not in problem:
             problem = f"{problem}; drives disabled until a valid command arrives"
         if problem is not None:
+            self.reason = problem
             return None, False, problem
-        enable = self.wire is Wire.RAW or bool(frame.flags & FLAG_DRIVES_ENABLED)
+        if self.wire is Wire.FRAMED and not frame.flags & FLAG_DRIVES_ENABLED:
+            self.reason = "controller requested drives off"
+            return frame.duty, False, None
+        if frame.duty.any():
+            self._zero_since_s = None
+            self.reason = "valid commands resumed"
+            return frame.duty, True, None
+        if self._zero_since_s is None:
+            self._zero_since_s = t_s
+        enable = self.plant.drives_enabled and not self._standstill(t_s)
+        if not enable:
+            self.reason = self._standstill_reason()
         return frame.duty, enable, None
+
+    def _standstill(self, t_s: float) -> bool:
+        """Has every duty been exactly zero for ``zero_duty_brake_s`` at ``t_s``?"""
+        z = self._zero_since_s
+        return z is not None and t_s - z >= self.zero_duty_brake_s - 1e-9
+
+    def _standstill_reason(self) -> str:
+        return (f"standstill brake: every duty exactly zero for "
+                f"{self.zero_duty_brake_s * 1e3:g} ms (plant.zero_duty_brake_s); a non-zero "
+                "duty releases the brakes")
+
+    # ------------------------------------------------------------------ realtime
+    def command(self, frame: CommandFrame | None, problem: str | None, t_s: float) -> str | None:
+        """Realtime: a command arrived at simulated time ``t_s``; hold its duty, switch the
+        drives as the rules say. Returns the problem (a rejected command) or None."""
+        duty, enable, problem = self.decide(frame, problem, t_s)
+        if duty is not None:
+            self.duty = duty
+            self.cmd_t_s = t_s
+        self._set_drives(enable, self.reason)
+        return problem
+
+    def enforce(self, t_s: float) -> None:
+        """Realtime, before a physics substep at simulated time ``t_s``: the drive watchdog
+        (no valid command for more than ``cmd_timeout_s``) and the standstill brake."""
+        if not self.plant.drives_enabled:
+            return
+        age_s = t_s - self.cmd_t_s
+        if age_s > self.cmd_timeout_s + 1e-12:
+            self.watchdog_trips += 1
+            self._set_drives(False, f"drive watchdog: no valid command for {age_s * 1e3:.0f} ms "
+                                    f"(limit {self.cmd_timeout_s * 1e3:.0f} ms)")
+        elif self._standstill(t_s):
+            self._set_drives(False, self._standstill_reason())
+
+    def advance(self, h_s: float, substeps: int = 1) -> PlantState:
+        """Realtime: ``substeps`` physics substeps of ``h_s`` with the held duty, each after
+        :meth:`enforce` at its own simulated time (a stall's catch-up trips the watchdog at
+        the substep where the last command grows too old, not at the end)."""
+        state = self.plant.state
+        for _ in range(substeps):
+            self.enforce(self.plant.t_s)
+            state = self.plant.step(self.duty, h_s)
+        return state
+
+    def disconnect(self, reason: str) -> None:
+        """The controller is gone: drives off, the held command forgotten."""
+        self._set_drives(False, reason)
+        self.duty = np.zeros(self.n)
+        self.cmd_t_s = -math.inf
+        self._zero_since_s = None
+
+    def _set_drives(self, enabled: bool, reason: str) -> None:
+        if enabled == self.plant.drives_enabled:
+            return
+        self.plant.set_drives(enabled)
+        self.reason = reason
+        if self.on_drives is not None:
+            self.on_drives(enabled, reason)
 
     def state_frame(self, state: PlantState) -> StateFrame:
         flags = FLAG_DRIVES_ENABLED if state.drives_enabled else 0
@@ -80,6 +175,8 @@ class PlantEndpoint:
 
     def new_connection(self) -> None:
         self.last_cmd_seq = None
+        self._zero_since_s = None
+        self.cmd_t_s = -math.inf
 
     def duplicate(self, frame: CommandFrame | None) -> bool:
         """Framed wire: is this command a repeat of the last one (a buggy sender or link)?
@@ -97,13 +194,29 @@ class PlantEndpoint:
             self.commands_missing += gap - 1
         return False
 
-    def lockstep(self, frame: CommandFrame | None, problem: str | None = None
-                 ) -> tuple[StateFrame | None, str | None]:
+    def one_command(self, items: list) -> tuple[CommandFrame | None, str | None] | None:
+        """Lockstep takes one command per state frame. ``items``: the (frame, problem) pairs
+        that arrived since the last state frame. Returns the one to step (None if there is
+        none, e.g. only a duplicate); raises :class:`ControllerRanAhead` if there are more:
+        then nothing is stepped (a flooding client cannot make the plant work through its
+        backlog). Framed duplicates are dropped and counted first, as in :meth:`lockstep`."""
+        fresh = [item for item in items if not self.duplicate(item[0])]
+        if len(fresh) > 1:
+            raise ControllerRanAhead(
+                f"controller ran ahead in lockstep: {len(fresh)} commands arrived for state frame "
+                f"{self.seq - 1}, expected exactly one (send command k only after receiving "
+                "state k; for a free-running controller start both programs with --mode "
+                "realtime); none of them was applied")
+        return fresh[0] if fresh else None
+
+    def lockstep(self, frame: CommandFrame | None, problem: str | None = None, *,
+                 deduplicated: bool = False) -> tuple[StateFrame | None, str | None]:
         """Apply one command, advance one control period, return the next state frame
-        (None for a duplicated command on the framed wire: ignored, no step, no reply)."""
-        if self.duplicate(frame):
+        (None for a duplicated command on the framed wire: ignored, no step, no reply;
+        ``deduplicated``: the caller has checked that already, see :meth:`one_command`)."""
+        if not deduplicated and self.duplicate(frame):
             return None, None
-        duty, enable, problem = self.decide(frame, problem)
+        duty, enable, problem = self.decide(frame, problem, self.plant.t_s)
         if enable != self.plant.drives_enabled:
             self.plant.set_drives(enable)
         state = self.plant.step(duty if duty is not None else np.zeros(self.n), self.period_s,

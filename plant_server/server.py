@@ -12,12 +12,19 @@ Pacing
 
 Robustness: a second controller is refused with a reason (framed: a refuse frame), unless
 ``takeover``; a command with |duty| > 1 is rejected (drives disabled, reason logged,
-connection kept); undecodable bytes close the connection with the reason logged.
+connection kept); undecodable bytes close the connection with the reason logged. The one
+controller slot cannot be held: a lockstep controller that sends a second command before the
+next state frame (runs ahead) is closed with nothing of it stepped; a framed controller
+without its hello is closed after ``plant.hello_timeout_s``; a realtime controller that
+sends no valid command for ``plant.idle_timeout_s`` is closed. Every write to the asyncio
+transport happens on the loop thread; the data-path threads write only to their own
+duplicate of the socket.
 """
 
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import math
 import os
@@ -26,6 +33,7 @@ import socket
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,16 +43,24 @@ from protocol import (CLOSED, NEED_DATA, CommandFrame, Decoder, FrameKind, Hello
                       encode)
 from protocol.clock import RealClock, reduce_timer_slack, yield_cpu
 from protocol.config import Config
-from protocol.stats import LatencyStats
+from protocol.stats import LatencyHistogram
 
 from .core import Plant, PlantDiverged
-from .endpoint import PlantEndpoint
+from .endpoint import ControllerRanAhead, PlantEndpoint
 
 log = logging.getLogger("plant")
 
 GIL_SWITCH_INTERVAL_S = 100e-6
 IDLE_SPIN_S = 30e-6  # realtime, no controller connected: sleep to this before a substep
 LOCKSTEP_SPIN_S = 1e-3  # lockstep: busy-poll this long for the next command before blocking
+DISCONNECTS_KEPT = 50  # the last disconnects kept for the stats (older ones only counted)
+RECV_CHUNK_BYTES = 65536
+# per physics substep / lockstep wait: read no more while this much is still undecoded, and
+# decode at most this many frames (a flooding client cannot stall the data path; the rest
+# waits in the socket, whose full buffer then blocks the client)
+MAX_PENDING_BYTES = 4 * RECV_CHUNK_BYTES
+RT_MAX_FRAMES = 64
+LOCKSTEP_MAX_FRAMES = 8
 
 
 @dataclass
@@ -59,12 +75,19 @@ class PlantStats:
     state_frames_dropped: int = 0
     connections: int = 0
     refused: int = 0
-    disconnects: list = field(default_factory=list)
+    disconnects: deque = field(default_factory=lambda: deque(maxlen=DISCONNECTS_KEPT))
+    disconnects_dropped: int = 0   # older than the last DISCONNECTS_KEPT: counted only
     physics_overruns: int = 0
     commands_duplicated: int = 0
     commands_missing: int = 0
-    physics_lateness: LatencyStats = field(default_factory=LatencyStats)
-    send_lateness: LatencyStats = field(default_factory=LatencyStats)
+    # fixed-size histograms: nothing on the data path grows with the length of the run
+    physics_lateness: LatencyHistogram = field(default_factory=LatencyHistogram)
+    send_lateness: LatencyHistogram = field(default_factory=LatencyHistogram)
+
+    def add_disconnect(self, entry: dict) -> None:
+        if len(self.disconnects) == self.disconnects.maxlen:
+            self.disconnects_dropped += 1
+        self.disconnects.append(entry)
 
     def as_dict(self) -> dict:
         return {
@@ -73,7 +96,8 @@ class PlantStats:
             "state_frames_sent": self.state_frames_sent,
             "state_frames_dropped": self.state_frames_dropped,
             "connections": self.connections, "refused": self.refused,
-            "disconnects": self.disconnects[-50:],
+            "disconnects": list(self.disconnects),
+            "disconnects_dropped": self.disconnects_dropped,
             "physics_overruns": self.physics_overruns,
             "commands_duplicated": self.commands_duplicated,
             "commands_missing": self.commands_missing,
@@ -94,6 +118,7 @@ class _Connection(asyncio.Protocol):
         self.closed = False
         self.close_reason = ""
         self.realtime: _RealtimeStream | None = None
+        self.hello_timer: asyncio.TimerHandle | None = None
 
     # asyncio callbacks ------------------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -114,13 +139,12 @@ class _Connection(asyncio.Protocol):
             try:
                 frame = dec.next_frame()
             except RemoteProtocolError as exc:
-                if dec.skip_bad_frame():  # NaN/Inf in an aligned frame: reject it, keep going
-                    self.server.on_command(self, None, problem=f"command rejected: {exc}")
+                if dec.skip_bad_frame():  # NaN/Inf in a command before the hello: ignored
                     continue
                 self.close(f"undecodable data from the controller: {exc}", refuse=True)
                 return
             if frame.__class__ is CommandFrame:
-                self.server.on_command(self, frame)
+                continue  # framed, before the hello: nothing moves before both hellos agree
             elif isinstance(frame, HelloFrame):
                 self.server.on_hello(self, frame)
                 if self.realtime is not None:
@@ -143,13 +167,25 @@ class _Connection(asyncio.Protocol):
 
     # actions ----------------------------------------------------------------------
     def send(self, data: bytes) -> None:
+        """Loop thread only (asyncio transports are not thread-safe)."""
+        if not self.server.on_loop_thread():
+            self.server.call_on_loop(self.send, data)
+            return
         if not self.closed and self.transport is not None:
             self.transport.write(data)
 
     def close(self, reason: str, *, refuse: bool = False) -> None:
+        """Close with ``reason`` (framed wire with ``refuse``: a refuse frame says it first).
+        From another thread the close is handed to the loop thread."""
+        if not self.server.on_loop_thread():
+            self.server.call_on_loop(functools.partial(self.close, reason, refuse=refuse))
+            return
         if self.closed:
             return
         self.close_reason = reason
+        if self.hello_timer is not None:
+            self.hello_timer.cancel()
+            self.hello_timer = None
         rt, self.realtime = self.realtime, None
         if rt is not None:
             self.server.detach_realtime(rt)
@@ -178,14 +214,17 @@ class _RealtimeStream:
         self.out = bytearray()
         self.lost: str | None = None
         self.closed = False
-        self._buf = bytearray(65536)
+        self.closing = False      # a close has been handed to the loop thread
+        self.valid_t_s = 0.0      # realtime: simulated time of the last valid command
+        self._buf = bytearray(RECV_CHUNK_BYTES)
 
-    def receive(self) -> list:
-        """Commands that arrived: a list of (frame, None) or (None, problem)."""
+    def receive(self, max_frames: int) -> list:
+        """Commands that arrived: a list of (frame, None) or (None, problem). Bounded work:
+        reads while less than MAX_PENDING_BYTES are undecoded, decodes ``max_frames``."""
         out: list = []
         if self.lost is not None:
             return out
-        while True:
+        while self.decoder.pending_bytes < MAX_PENDING_BYTES:
             try:
                 nbytes = self.sock.recv_into(self._buf)
             except (BlockingIOError, InterruptedError):
@@ -197,7 +236,7 @@ class _RealtimeStream:
                 self.lost = "controller closed the connection"
                 break
             self.decoder.feed(self._buf[:nbytes])
-        while True:
+        while len(out) < max_frames:
             try:
                 frame = self.decoder.next_frame()
             except RemoteProtocolError as exc:
@@ -210,6 +249,7 @@ class _RealtimeStream:
                 out.append((frame, None))
             elif frame is NEED_DATA or frame is CLOSED:
                 return out
+        return out
 
     def wait(self, timeout_s: float, spin_s: float) -> bool:
         """Lockstep: wait for bytes, busy-polling ``spin_s`` first (an idle vCPU halts and
@@ -294,13 +334,12 @@ class PlantServer:
         self.active: _Connection | None = None
         self._server: asyncio.base_events.Server | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._loop_thread: int | None = None
         self._stopping = asyncio.Event()
         self._hello = HelloFrame(self.n, self.period_s, self.mode, Role.PLANT)
         self.endpoint = PlantEndpoint(cfg, plant)
+        self.endpoint.on_drives = self._drives_changed
         # realtime shared state (physics thread <-> loop thread); single assignments only
-        self._cmd_duty = np.zeros(self.n)
-        self._cmd_time = -math.inf
-        self._drive_reason = "no controller connected"
         self._physics: threading.Thread | None = None
         self._physics_stop = threading.Event()
         self._state_lock = threading.RLock()
@@ -311,6 +350,7 @@ class PlantServer:
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
+        self._loop_thread = threading.get_ident()
         self._server = await self._loop.create_server(lambda: _Connection(self), self.host, self.port,
                                                       reuse_address=True)
         self.bound_port = self._server.sockets[0].getsockname()[1]
@@ -324,6 +364,16 @@ class PlantServer:
 
     async def wait_closed(self) -> None:
         await self._stopping.wait()
+
+    def on_loop_thread(self) -> bool:
+        return self._loop_thread is None or threading.get_ident() == self._loop_thread
+
+    def call_on_loop(self, fn, *args) -> None:
+        """From a data-path thread: run ``fn(*args)`` on the loop thread (unless it stopped)."""
+        try:
+            self._loop.call_soon_threadsafe(fn, *args)  # type: ignore[union-attr]
+        except RuntimeError:  # the loop is closed: the process is exiting
+            pass
 
     def fail(self, why: str) -> None:
         """The simulation cannot go on (it diverged): say why, drives off, stop (exit 1)."""
@@ -339,7 +389,8 @@ class PlantServer:
         log.info("shutting down (%s): drives disabled", why)
         if self._server is not None:
             self._server.close()
-        self.plant.set_drives(False)
+        with self._state_lock:
+            self.plant.set_drives(False)
         if self.active is not None:
             self.active.close(f"plant shutting down ({why})", refuse=True)
         self._physics_stop.set()
@@ -361,14 +412,29 @@ class PlantServer:
             log.warning("controller %s takes over from %s (--takeover)", conn.peer, self.active.peer)
             self.active.close(f"replaced by controller {conn.peer} (--takeover)", refuse=True)
         self.active = conn
-        self.endpoint.new_connection()
+        with self._state_lock:
+            self.endpoint.new_connection()
         self.stats.connections += 1
         log.info("controller connected from %s", conn.peer)
         self._event("connect", f"controller connected from {conn.peer}")
         if self.wire is Wire.FRAMED:
             conn.send(encode(self._hello, Wire.FRAMED))
+            conn.hello_timer = self._loop.call_later(  # type: ignore[union-attr]
+                self.cfg.plant.hello_timeout_s, self._hello_timeout, conn)
         else:
             self._start_streaming(conn)
+
+    def _hello_timeout(self, conn: _Connection) -> None:
+        conn.hello_timer = None
+        if conn.closed or conn.hello_ok:
+            return
+        t = self.cfg.plant.hello_timeout_s
+        reason = (f"no hello from controller {conn.peer} within {t:g} s of connecting "
+                  f"(plant.hello_timeout_s = {t:g}): the framed wire starts with a hello from each "
+                  "side; is the controller configured for link.wire = 'framed'? closing the "
+                  "connection to free the controller slot")
+        log.warning(reason)
+        conn.close(reason, refuse=True)
 
     def on_hello(self, conn: _Connection, hello: HelloFrame) -> None:
         try:
@@ -379,6 +445,9 @@ class PlantServer:
             return
         if not conn.hello_ok:
             conn.hello_ok = True
+            if conn.hello_timer is not None:
+                conn.hello_timer.cancel()
+                conn.hello_timer = None
             self._start_streaming(conn)
 
     def _start_streaming(self, conn: _Connection) -> None:
@@ -386,10 +455,20 @@ class PlantServer:
         # in realtime, a lockstep thread per connection in lockstep.
         conn.transport.pause_reading()
         conn.realtime = _RealtimeStream(conn)
+        conn.realtime.valid_t_s = self.plant.t_s  # the idle timeout counts from here
         self._rt = conn.realtime
         if self.mode is Mode.LOCKSTEP:
-            threading.Thread(target=self._lockstep_loop, args=(conn.realtime,), name="lockstep",
+            threading.Thread(target=self._lockstep_thread, args=(conn.realtime,), name="lockstep",
                              daemon=True).start()
+
+    def _lockstep_thread(self, rt: "_RealtimeStream") -> None:
+        try:
+            self._lockstep_loop(rt)
+        except Exception as exc:  # noqa: BLE001 - a data-path bug must not wedge the slot
+            if rt.closed:
+                return  # the loop thread closed the stream under us (shutdown, takeover)
+            log.exception("lockstep data path failed")
+            self._stream_close_from_thread(rt, f"plant error in the lockstep data path: {exc!r}")
 
     def _lockstep_loop(self, rt: "_RealtimeStream") -> None:
         """Lockstep data path: state k out, wait for command k, step, state k + 1 out."""
@@ -397,26 +476,42 @@ class PlantServer:
         with self._state_lock:
             if self._rt is not rt or rt.closed:
                 return
-            self._send(rt.conn, self.endpoint.state_frame(self.plant.state), self.plant.state)
+            self._send(rt, self.endpoint.state_frame(self.plant.state), self.plant.state)
         while self._rt is rt and rt.lost is None:
             if not rt.wait(timeout, LOCKSTEP_SPIN_S):
                 if self._rt is rt:
-                    reason = (f"no command for {timeout:g} s in lockstep (step timeout after "
-                              f"state {self.endpoint.seq - 1}); closing the connection, the plant "
-                              "keeps its state")
-                    log.warning(reason)
-                    self._loop.call_soon_threadsafe(self._stream_close, rt, reason)  # type: ignore[union-attr]
+                    self._stream_close_from_thread(rt, (
+                        f"no command for {timeout:g} s in lockstep (step timeout after state "
+                        f"{self.endpoint.seq - 1}); closing the connection, the plant keeps its "
+                        "state"))
                 return
             with self._state_lock:
                 if self._rt is not rt or rt.closed:
                     return
-                for frame, problem in rt.receive():
-                    self.on_command(rt.conn, frame, problem)
+                items = rt.receive(LOCKSTEP_MAX_FRAMES)
+                try:
+                    item = self.endpoint.one_command(items)
+                except ControllerRanAhead as exc:
+                    self.stats.commands += len(items)
+                    self._stream_close_from_thread(rt, f"{exc}; closing the connection, the "
+                                                       "plant keeps its state")
+                    return
+                if item is not None:
+                    self._lockstep_command(rt, *item)
                 if self.failure is not None:
                     return
         if rt.lost is not None and self._rt is rt:
             self._rt = None
-            self._loop.call_soon_threadsafe(self._realtime_lost, rt)  # type: ignore[union-attr]
+            self.call_on_loop(self._realtime_lost, rt)
+
+    def _stream_close_from_thread(self, rt: "_RealtimeStream", reason: str) -> None:
+        """Data-path thread: log ``reason`` and have the loop thread close the connection
+        (once); the stream stops being served at once."""
+        if rt.closing:
+            return
+        rt.closing = True
+        log.warning(reason)
+        self.call_on_loop(self._stream_close, rt, reason)
 
     def _stream_close(self, rt: "_RealtimeStream", reason: str) -> None:
         if rt.conn.realtime is rt and not rt.conn.closed:
@@ -439,68 +534,65 @@ class PlantServer:
         if conn is not self.active:
             return
         self.active = None
-        self.plant.set_drives(False)
-        self._drive_reason = "no controller connected"
-        self._cmd_time = -math.inf
-        self.stats.disconnects.append({"t_s": round(self.plant.t_s, 6), "peer": conn.peer,
-                                       "reason": reason})
+        with self._state_lock:
+            self.endpoint.disconnect("no controller connected")
+        self.stats.add_disconnect({"t_s": round(self.plant.t_s, 6), "peer": conn.peer,
+                                   "reason": reason})
         log.info("controller %s disconnected: %s; drives disabled, waiting for a controller",
                  conn.peer, reason)
         self._event("disconnect", f"controller {conn.peer} disconnected: {reason}")
 
     # ------------------------------------------------------------------ commands
-    def on_command(self, conn: _Connection, frame: CommandFrame | None, problem: str | None = None) -> None:
-        """A command arrived (``frame``), or one that could not be used (``problem``)."""
-        if conn is not self.active or not conn.hello_ok:
-            return
+    def _count_command(self, frame: CommandFrame | None) -> None:
         self.stats.commands += 1
         if frame is not None and self.recorder is not None:
             self.recorder.wire_frame("upstream", frame, self.plant.t_s, tick=self.endpoint.seq - 1)
-        if self.mode is Mode.LOCKSTEP:
-            try:
-                state_frame, problem = self.endpoint.lockstep(frame, problem)
-            except PlantDiverged as exc:
-                self.failure = str(exc)
-                self._loop.call_soon_threadsafe(self.fail, str(exc))  # type: ignore[union-attr]
-                return
-            self._seq_stats()
-            if state_frame is None:
-                return  # a duplicated command (framed wire): ignored, counted
-            self.stats.steps += 1
-            self._send(conn, state_frame, self.plant.state)
-        else:
-            duplicate = self.endpoint.duplicate(frame)
-            self._seq_stats()
-            if duplicate:
-                return
-            duty, enable, problem = self.endpoint.decide(frame, problem)
-            if duty is not None:
-                self._cmd_duty = duty
-                self._cmd_time = time.perf_counter()
-            if enable != self.plant.drives_enabled:
-                self._set_drives_rt(enable, problem or ("valid commands resumed" if enable
-                                                        else "controller requested drives off"))
-        if problem is not None:
-            self.stats.rejected_commands += 1
-            if self.stats.rejected_commands <= 3 or self.stats.rejected_commands % 1000 == 0:
-                log.warning("%s (%d rejected so far)", problem, self.stats.rejected_commands)
-            self._event("command_rejected", problem)
+
+    def _lockstep_command(self, rt: "_RealtimeStream", frame: CommandFrame | None,
+                          problem: str | None) -> None:
+        """Lockstep thread, under the state lock: step one period, answer with the state."""
+        self._count_command(frame)
+        try:
+            state_frame, problem = self.endpoint.lockstep(frame, problem, deduplicated=True)
+        except PlantDiverged as exc:
+            self.failure = str(exc)
+            self.call_on_loop(self.fail, str(exc))
+            return
+        self._seq_stats()
+        self.stats.steps += 1
+        self._send(rt, state_frame, self.plant.state)
+        self._rejected(problem)
+
+    def _realtime_command(self, rt: "_RealtimeStream", frame: CommandFrame | None,
+                          problem: str | None) -> None:
+        """Physics thread, under the state lock: hold the duty, switch the drives."""
+        self._count_command(frame)
+        duplicate = self.endpoint.duplicate(frame)
+        self._seq_stats()
+        if duplicate:
+            return
+        problem = self.endpoint.command(frame, problem, self.plant.t_s)
+        if problem is None:
+            rt.valid_t_s = self.plant.t_s
+        self._rejected(problem)
+
+    def _rejected(self, problem: str | None) -> None:
+        if problem is None:
+            return
+        self.stats.rejected_commands += 1
+        if self.stats.rejected_commands <= 3 or self.stats.rejected_commands % 1000 == 0:
+            log.warning("%s (%d rejected so far)", problem, self.stats.rejected_commands)
+        self._event("command_rejected", problem)
 
     def _seq_stats(self) -> None:
         self.stats.commands_duplicated = self.endpoint.commands_duplicated
         self.stats.commands_missing = self.endpoint.commands_missing
 
-    def _send_state(self, conn: _Connection, state) -> None:
-        # realtime: the physics thread records every state sample itself
-        self._send(conn, self.endpoint.state_frame(state),
-                   state if self.mode is Mode.LOCKSTEP else None)
-
-    def _send(self, conn: _Connection, frame: StateFrame, state=None) -> None:
+    def _send(self, rt: "_RealtimeStream", frame: StateFrame, state=None) -> None:
+        """Lockstep thread: one state frame, on the stream's own socket (every frame must
+        arrive: waits, bounded, for buffer space)."""
         data = encode(frame, self.wire)
-        if conn.realtime is not None:
-            conn.realtime.send_all(data, self.cfg.plant.step_timeout_s)
-        else:
-            conn.send(data)
+        rt.send_all(data, self.cfg.plant.step_timeout_s)
         self.stats.state_frames_sent += 1
         if self.recorder is not None:
             self.recorder.wire_frame("downstream", frame, frame.sim_time_s, data, frame.seq)
@@ -512,12 +604,11 @@ class PlantServer:
             self.recorder.event(kind, text, self.plant.t_s)
 
     # ------------------------------------------------------------------ realtime
-    def _set_drives_rt(self, enabled: bool, reason: str) -> None:
-        with self._state_lock:
-            if enabled == self.plant.drives_enabled:
-                return
-            self.plant.set_drives(enabled)
-            self._drive_reason = reason
+    def _drives_changed(self, enabled: bool, reason: str) -> None:
+        """The endpoint switched the drives (realtime; under the state lock)."""
+        if self.endpoint.watchdog_trips != self.stats.watchdog_trips:
+            self.stats.watchdog_trips = self.endpoint.watchdog_trips
+            self._event("watchdog", reason)
         log.info("drives %s: %s", "enabled" if enabled else "disabled", reason)
         self._event("drives", f"drives {'enabled' if enabled else 'disabled'}: {reason}")
 
@@ -527,7 +618,6 @@ class PlantServer:
         clock = RealClock(spin_s=spin, yield_until_s=50e-6)
         h = 1.0 / self.plant.p.physics_rate_hz
         per_frame = max(1, int(round(self.plant.p.physics_rate_hz / self.cfg.plant.state_rate_hz)))
-        timeout = self.cfg.plant.cmd_timeout_s
         t0 = clock.now()
         k = 0
         lat = self.stats.physics_lateness
@@ -540,26 +630,11 @@ class PlantServer:
             rt = self._rt
             with self._state_lock:
                 if rt is not None and not rt.closed:
-                    for frame, problem in rt.receive():
-                        self.on_command(rt.conn, frame, problem)
-                    if rt.lost is not None:
-                        # a new controller's stream may already be installed (the loop
-                        # thread sets _rt without this lock): clear only our own
-                        if self._rt is rt:
-                            self._rt = None
-                        self._loop.call_soon_threadsafe(self._realtime_lost, rt)  # type: ignore[union-attr]
-                        rt = None
-                if (self.plant.drives_enabled and self.active is not None
-                        and now - self._cmd_time > timeout):
-                    self.stats.watchdog_trips += 1
-                    why = (f"drive watchdog: no valid command for "
-                           f"{(now - self._cmd_time) * 1e3:.0f} ms (limit {timeout * 1e3:.0f} ms)")
-                    self._event("watchdog", why)
-                    self._set_drives_rt(False, why)
+                    rt = self._serve_realtime(rt)
                 try:
-                    state = self.plant.step(self._cmd_duty, h)
+                    state = self.endpoint.advance(h)
                 except PlantDiverged as exc:
-                    self._loop.call_soon_threadsafe(self.fail, str(exc))  # type: ignore[union-attr]
+                    self.call_on_loop(self.fail, str(exc))
                     return
                 if k % per_frame == 0 and rt is not None and self._rt is rt:
                     self._send_rt(rt, state, deadline)
@@ -572,10 +647,35 @@ class PlantServer:
                 # whole frame periods, so that state frames stay on the 1/state_rate grid
                 skipped = -(-int(behind / h) // per_frame) * per_frame
                 self.stats.physics_overruns += skipped
+                # catch up in simulated time, the drive rules applied at every substep
                 for _ in range(min(skipped, 200 * per_frame)):
                     with self._state_lock:
-                        self.plant.step(self._cmd_duty, h)
+                        try:
+                            self.endpoint.advance(h)
+                        except PlantDiverged as exc:
+                            self.call_on_loop(self.fail, str(exc))
+                            return
                 k += skipped
+
+    def _serve_realtime(self, rt: "_RealtimeStream") -> "_RealtimeStream | None":
+        """Physics thread, under the state lock: take the commands that arrived, and end a
+        stream that was lost or stayed idle. Returns the stream if it is still served."""
+        for frame, problem in rt.receive(RT_MAX_FRAMES):
+            self._realtime_command(rt, frame, problem)
+        if rt.lost is not None:
+            # a new controller's stream may already be installed (the loop thread sets _rt
+            # without this lock): clear only our own
+            if self._rt is rt:
+                self._rt = None
+            self.call_on_loop(self._realtime_lost, rt)
+            return None
+        idle = self.cfg.plant.idle_timeout_s
+        if idle > 0 and self.plant.t_s - rt.valid_t_s > idle and not rt.closing:
+            self._stream_close_from_thread(rt, (
+                f"no valid command from controller {rt.conn.peer} for {idle:g} s in realtime "
+                f"(plant.idle_timeout_s = {idle:g}; a controller that is not driving sends zero "
+                "duty); closing the connection to free the controller slot"))
+        return rt
 
     def _send_rt(self, rt: "_RealtimeStream", state, deadline: float) -> None:
         """Physics thread: one state frame, straight onto the socket (dropped if behind)."""

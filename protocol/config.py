@@ -131,9 +131,21 @@ class PlantConfig:
     cmd_timeout_s: float = _opt(0.05, "drive watchdog: no valid command for this long disables "
                                 "the drives (realtime)", unit="s", gt=0.0)
     brake_on_disable: bool = _opt(True, "engage the holding brakes while the drives are disabled "
-                                  "(power-up, watchdog trip, framed-mode drives-off request)")
+                                  "(power-up, watchdog trip, framed-mode drives-off request, "
+                                  "standstill brake)")
+    zero_duty_brake_s: float = _opt(0.002, "standstill brake, any wire and pacing: every commanded "
+                                    "duty exactly zero for this long (simulated time) disables "
+                                    "the drives (brakes on); the first command with a non-zero "
+                                    "duty enables them again; 0 = at the first all-zero command",
+                                    unit="s", ge=0.0)
     step_timeout_s: float = _opt(1.0, "lockstep: longest wait for a command before the plant "
                                  "gives up on the controller", unit="s", gt=0.0)
+    hello_timeout_s: float = _opt(3.0, "framed wire: a controller that has not sent its hello "
+                                  "this long after connecting is closed (frees the slot)",
+                                  unit="s", gt=0.0)
+    idle_timeout_s: float = _opt(3.0, "realtime: a controller that has sent no valid command "
+                                 "for this long is closed (frees the slot); 0 = never",
+                                 unit="s", ge=0.0)
     takeover: bool = _opt(False, "a new controller connection replaces the current one "
                           "(default: it is refused)")
     actuator: ActuatorConfig = _section(ActuatorConfig)

@@ -61,7 +61,8 @@ def lockstep_rollout(port, steps, duty=(0.0,) * 6):
 def test_zero_duty_arm_falls_as_the_dynamics_predict(tmp_path):
     m = RobotModel.puma560()
     cfg = tmp_path / "nofriction.toml"
-    cfg.write_text('[plant]\nfriction = "none"\n')
+    # zero duty parks the arm on its brakes (standstill brake): without brakes it falls
+    cfg.write_text('[plant]\nfriction = "none"\nbrake_on_disable = false\n')
     with plant("--mode", "lockstep", "--config", str(cfg)) as p:
         qs, _ = lockstep_rollout(p.port, 20)
     q0 = m.pose("qs")
@@ -85,18 +86,20 @@ def test_lockstep_is_deterministic_byte_for_byte():
 
 
 def test_reconnect_resumes_from_the_same_state():
+    down = [0.0, -0.05, 0.0, 0.0, 0.0, 0.0]  # non-zero duty: drives on, joint 2 sinks
     with plant("--mode", "lockstep") as p:
         c = BlockClient(p.port)
-        c.state()
+        start = c.state()
         for _ in range(50):
-            c.send([0.0] * 6)
+            c.send(down)
             last = c.state()
+        assert last[0][1] < start[0][1]
         c.close()
         p.wait_for_stderr("disconnected")
         c2 = BlockClient(p.port)
         first = c2.state()
         np.testing.assert_array_equal(first[0], last[0])
-        c2.send([0.0] * 6)
+        c2.send(down)
         assert c2.state()[0][1] < first[0][1]
         c2.close()
 
@@ -200,9 +203,11 @@ def test_realtime_streams_at_1khz_and_the_watchdog_trips_after_50_ms():
 
         t0 = time.monotonic()
         seq = 0
-        while time.monotonic() - t0 < 0.3:  # 0.3 s of commands at ~1 kHz, enable flag set
+        # 0.3 s of commands at ~1 kHz, enable flag set, a non-zero duty (all-zero would
+        # keep the drives off: standstill brake)
+        while time.monotonic() - t0 < 0.3:
             t_last = time.monotonic()
-            s.sendall(encode(CommandFrame([0.0] * 6, seq=seq, flags=1), "framed"))
+            s.sendall(encode(CommandFrame([0.01] + [0.0] * 5, seq=seq, flags=1), "framed"))
             seq += 1
             pump(time.monotonic() + 0.001)
         assert frames[-1][1].drives_enabled
