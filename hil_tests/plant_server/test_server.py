@@ -5,6 +5,7 @@ import json
 import signal
 import socket
 import struct
+import threading
 import time
 
 import numpy as np
@@ -274,3 +275,158 @@ def test_framed_lockstep_ignores_a_duplicated_command(tmp_path):
     assert p.stop() == 0
     data = json.loads(stats.read_text())
     assert data["commands_duplicated"] == 1 and data["steps"] == 2
+
+
+# ---------------------------------------------------------------- safe states over TCP
+def framed_lockstep_client(port):
+    """Framed lockstep peer: hello exchange; returns (socket, next_state())."""
+    s = socket.create_connection(("127.0.0.1", port), timeout=5)
+    s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    dec = Decoder(FrameKind.STATE, 6, "framed")
+    s.sendall(encode(HelloFrame(6, 0.001, "lockstep", 2), "framed"))
+
+    def next_state():
+        while True:
+            f = dec.next_frame()
+            if isinstance(f, StateFrame):
+                return f
+            if not isinstance(f, HelloFrame):
+                dec.feed(s.recv(4096))
+    return s, next_state
+
+
+@pytest.mark.parametrize("wire", ["raw", "framed"])
+def test_lockstep_zero_duty_keeps_the_arm_on_its_brakes_over_tcp(wire):
+    """INIT_CHECK-like: 3 s of exact zero duty (framed: drives-enable flag set); the old
+    plant read them as valid commands, released the brakes and joint 2 fell to its stop."""
+    with plant("--mode", "lockstep", "--wire", wire) as p:
+        if wire == "raw":
+            c = BlockClient(p.port)
+            q0 = c.state()[0]
+            qs = []
+            for _ in range(3000):
+                c.send([0.0] * 6)
+                qs.append(c.state()[0])
+            c.close()
+        else:
+            s, next_state = framed_lockstep_client(p.port)
+            f = next_state()
+            q0, qs = f.q_rad, []
+            for k in range(3000):
+                s.sendall(encode(CommandFrame([0.0] * 6, seq=k, ack=f.seq, flags=1), "framed"))
+                f = next_state()
+                assert not f.drives_enabled
+                qs.append(f.q_rad)
+            s.close()
+    assert np.abs(np.array(qs) - q0).max() < 1e-3
+
+
+def test_realtime_zero_duty_keeps_the_arm_on_its_brakes_over_tcp():
+    with plant("--mode", "realtime") as p:
+        c = BlockClient(p.port)
+        q0 = c.state()[0]
+        qs = []
+        t_end = time.monotonic() + 1.0
+        while time.monotonic() < t_end:
+            c.send([0.0] * 6)
+            qs.append(c.state()[0])
+        c.close()
+    assert len(qs) > 100
+    assert np.abs(np.array(qs) - q0).max() < 1e-3
+    assert "drives enabled" not in p.stderr
+
+
+def _read_until_closed(s):
+    data = b""
+    try:
+        while chunk := s.recv(65536):
+            data += chunk
+    except ConnectionResetError:
+        pass
+    return data
+
+
+def _first_state_within(port, t0, limit_s):
+    """Connect until a controller gets its first state frame (a refused one is closed at
+    once); return the seconds since t0."""
+    while True:
+        assert time.monotonic() - t0 < limit_s, f"no controller served within {limit_s} s"
+        c = BlockClient(port)
+        try:
+            c.state()
+            return time.monotonic() - t0
+        except (EOFError, ConnectionResetError):
+            time.sleep(0.01)
+        finally:
+            c.close()
+
+
+def test_a_flooding_lockstep_client_is_closed_and_the_next_served_within_1_s(tmp_path):
+    stats = tmp_path / "stats.json"
+    p = plant("--mode", "lockstep", "--stats", str(stats))
+    try:
+        flood = socket.create_connection(("127.0.0.1", p.port), timeout=5)
+        blob = struct.pack("<6f", *[0.0] * 6) * 20_000  # 480 kB of commands, never reading
+
+        def pump():
+            try:
+                flood.sendall(blob)
+            except OSError:
+                pass
+
+        t0 = time.monotonic()
+        pusher = threading.Thread(target=pump, daemon=True)
+        pusher.start()
+        served_s = _first_state_within(p.port, t0, 1.0)
+        line = p.wait_for_stderr("controller ran ahead in lockstep")
+        assert "expected exactly one" in line and "send command k only after receiving state k" in line
+        _read_until_closed(flood)  # the flooder is closed
+        flood.close()
+        pusher.join(5)
+        assert p.stop() == 0
+    finally:
+        p.kill()
+    assert served_s < 1.0
+    data = json.loads(stats.read_text())
+    assert data["steps"] == 0  # nothing the flooder queued was stepped
+    assert "socket.send() raised exception" not in p.stderr
+    assert "Traceback" not in p.stderr
+
+
+def test_a_framed_client_without_hello_is_closed_after_the_hello_timeout(tmp_path):
+    cfg = tmp_path / "hello.toml"
+    cfg.write_text("[plant]\nhello_timeout_s = 0.3\n")
+    with plant("--mode", "lockstep", "--wire", "framed", "--config", str(cfg)) as p:
+        s = socket.create_connection(("127.0.0.1", p.port), timeout=5)
+        t0 = time.monotonic()
+        data = _read_until_closed(s)  # we never send our hello
+        waited = time.monotonic() - t0
+        s.close()
+        d = Decoder(FrameKind.STATE, 6, "framed")
+        d.feed(data)
+        assert isinstance(d.next_frame(), HelloFrame)
+        refuse = d.next_frame()
+        assert isinstance(refuse, RefuseFrame)
+        assert "no hello from controller" in refuse.reason and "within 0.3 s" in refuse.reason
+        assert 0.25 < waited < 3.0
+        # the slot is free: a controller that says hello is served
+        s2, next_state = framed_lockstep_client(p.port)
+        assert next_state().seq == 0
+        s2.close()
+
+
+def test_a_silent_realtime_client_is_closed_after_the_idle_timeout(tmp_path):
+    cfg = tmp_path / "idle.toml"
+    cfg.write_text("[plant]\nidle_timeout_s = 0.3\n")
+    with plant("--mode", "realtime", "--config", str(cfg)) as p:
+        s = socket.create_connection(("127.0.0.1", p.port), timeout=5)
+        t0 = time.monotonic()
+        data = _read_until_closed(s)  # state frames stream in; we never send a command
+        waited = time.monotonic() - t0
+        s.close()
+        assert len(data) >= 48 * 100
+        assert 0.25 < waited < 3.0
+        p.wait_for_stderr(r"no valid command from controller .* for 0\.3 s in realtime")
+        c = BlockClient(p.port)
+        c.state()  # the slot is free
+        c.close()
