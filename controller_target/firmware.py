@@ -458,6 +458,10 @@ class Firmware:
             self.plan = None  # a finished scenario starts again from the beginning
             self.plan_done = False
         moved = self.handle(event, str(cause))
+        if cmd == "estop" and not moved and before in (State.ESTOP, State.SAFE_STOP):
+            # the button pressed again: the arm is already stopping or stopped, say so
+            return {"ok": True, "tick": self.tick_k, "from": before.value,
+                    "state": self.sm.state.value, "note": "already stopped"}
         if moved or self.sm.state is not before:
             return {"ok": True, "tick": self.tick_k, "from": before.value, "state": self.sm.state.value}
         cell = self.sm.outcome(event)

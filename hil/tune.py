@@ -112,5 +112,6 @@ def run_simple(args: argparse.Namespace) -> int:
     if not reply.get("ok"):
         raise UserError(f"refused by the controller: {reply.get('error')}", exit_code=1)
     if not args.json:
-        print(f"tick {reply['tick']}: {args.admin_cmd}: {reply['from']} -> {reply['state']}")
+        note = f" ({reply['note']})" if reply.get("note") else ""
+        print(f"tick {reply['tick']}: {args.admin_cmd}: {reply['from']} -> {reply['state']}{note}")
     return 0

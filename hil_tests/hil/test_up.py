@@ -206,3 +206,62 @@ def test_tune_without_a_controller_says_so():
     assert f"127.0.0.1:{port}" in r.stderr, r.stderr
     r = hil("tune", "--kp", "2=abc", "--admin", f"127.0.0.1:{port}", timeout=30)
     assert r.returncode != 0 and "'2=abc'" in r.stderr and "Traceback" not in r.stderr
+
+
+def _status(admin):
+    r = hil("tune", "--show", "--json", "--admin", admin, timeout=15)
+    return json.loads(r.stdout) if r.returncode == 0 else None
+
+
+def _wait_state(admin, states, timeout_s=30.0):
+    deadline = time.monotonic() + timeout_s
+    st = None
+    while time.monotonic() < deadline:
+        st = _status(admin)
+        if st and st["state"] in states:
+            return st
+        time.sleep(0.1)
+    raise AssertionError(f"not in {states} after {timeout_s} s: {st and st['state']}")
+
+
+# a loaded machine stalls now and then for tens of ms (docs/benchmarks.md has the floor);
+# these tests are about recovering and running on, so they tolerate stalls the defaults
+# (the seed's 5 ms) would e-stop on
+TOLERANT = ("--set", "controller.safety.stale_ticks=1000", "--set", "plant.cmd_timeout_s=2.0")
+
+
+def test_realtime_estop_reset_start_recovers_and_duration_0_runs_on(tmp_path, free_port):
+    admin = f"127.0.0.1:{free_port}"
+    p = subprocess.Popen([sys.executable, "-m", "hil", "up", "--mode", "realtime", "--port", "0",
+                          "--admin-port", str(free_port), "--duration", "0", *TOLERANT,
+                          "--workdir", str(tmp_path)], cwd=REPO, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_state(admin, ("RUNNING",))
+        time.sleep(1.0)
+        r = hil("estop", "--admin", admin)
+        assert r.returncode == 0, r.stderr
+        st = _wait_state(admin, ("SAFE_STOP",), 5)
+        q_stopped = st["q_rad"]
+        time.sleep(1.5)                                      # the brakes hold the arm
+        held = _status(admin)
+        assert held["state"] == "SAFE_STOP"
+        assert max(abs(a - b) for a, b in zip(held["q_rad"], q_stopped)) < 1e-3
+        assert hil("estop", "--admin", admin).returncode == 0   # pressed again: fine
+        assert hil("reset", "--admin", admin).returncode == 0
+        _wait_state(admin, ("READY",), 10)                   # INIT_CHECK passes: nothing sagged
+        r = hil("start", "--admin", admin)
+        assert r.returncode == 0 and "RUNNING" in r.stdout, r.stderr
+        # the default scenario is 6.7 s long; duration 0 in realtime runs on, repeating it
+        deadline = time.monotonic() + 40
+        while time.monotonic() < deadline:
+            st = _status(admin)
+            if st and st["t_s"] > 9.0 + held["t_s"]:
+                break
+            time.sleep(0.5)
+        assert p.poll() is None, "the session ended by itself"
+        assert st["state"] in ("RUNNING", "HOLD")
+    finally:
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=60)
+    assert "scenario repeats" in out or "repeat" in json.dumps(out), out[-3000:]
