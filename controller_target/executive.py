@@ -91,6 +91,7 @@ class Executive:
         self.exit_reason = "running"
         self._sent_at: dict[int, float] = {}
         self._t_start = 0.0
+        self._state_owed = False  # lockstep: a command was sent, its state not yet received
         self.open_ended = False   # realtime with duration 0: runs until stopped
         self._last_warn = -math.inf
 
@@ -152,6 +153,7 @@ class Executive:
             if not self.stop_requested:
                 log.error("%s", exc)
             return False
+        self._state_owed = False
         if self.link.connects > 1:
             self.stats.reconnects += 1
             log.info("reconnected to the plant at %s", self.link.address)
@@ -180,6 +182,11 @@ class Executive:
         self.fw.link_event("shutdown", "controller shutting down")
         if self.link.connected:
             try:
+                if self._state_owed:
+                    # lockstep: one command per state frame; take the state our last command
+                    # earned before sending the drives-off one (else we would run ahead)
+                    self.link.recv_state(min(1.0, self.cfg.plant.step_timeout_s))
+                    self._state_owed = False
                 self.link.send_command(np.zeros(self.fw.n), enable=False)
             except LinkLost:
                 pass
@@ -215,6 +222,7 @@ class Executive:
                 sent_at = None
             try:
                 frame = self.link.recv_state(step_timeout)
+                self._state_owed = False
                 t_rx = time.perf_counter()
                 if frame is None:
                     raise LinkLost(f"no state frame from the plant for {step_timeout:g} s in "
@@ -227,6 +235,7 @@ class Executive:
                 compute = time.perf_counter() - t_rx
                 self.stats.compute.add(compute)
                 self.link.send_frame(cmd)
+                self._state_owed = True
                 sent_at = time.perf_counter()
                 if rec is not None:
                     rec.tick(k, fw_in.t_s, fw_in.frame, fw_in.out, self.fw, math.nan, compute, rtt)

@@ -304,12 +304,26 @@ class Firmware:
             duty = np.zeros(self.n)
         if sm.state is State.ESTOP and not duty.any():
             self.handle(Event.DUTY_ZEROED, f"duty is zero {sm.ticks_in_state(k)} tick(s) after ESTOP")
+        if sm.state in DRIVES_ON and not duty.any():
+            duty = self._keep_driving(duty)
         enable = sm.state in DRIVES_ON or (sm.state is State.ESTOP and bool(duty.any()))
         self.duty = duty
         self.tau_sent = duty_to_torque(duty, self.pwm) if enable else np.zeros(self.n)
         self.temp_c = thermal_step(self.temp_c, np.abs(duty) * self.pwm.peak_current_a,
                                    self.thermal_p, self.T)
         return duty, enable
+
+    def _keep_driving(self, duty: np.ndarray) -> np.ndarray:
+        """Drives on, but the law's output quantised to exactly zero on every joint (PD only,
+        at rest on the reference): command one timer count on the joint the law pushes
+        hardest (its sign), because an all-zero command is the wire's "not driving" signal
+        and the plant would apply its standstill brake (docs/protocol.md, "Safe states").
+        One count is the PWM's resolution: the torque it adds is below what the timer can
+        express otherwise."""
+        j = int(np.argmax(np.abs(self.tau_cmd)))
+        out = duty.copy()
+        out[j] = (1.0 if self.tau_cmd[j] >= 0 else -1.0) / self.pwm.counts_per_period
+        return out
 
     def _check_drive_feedback(self, frame) -> None:
         """The plant must apply what we command: a state frame that says its drives are off
