@@ -16,6 +16,14 @@ Routes (one request per connection; every reply is a JSON object, errors are
 Three pieces: :class:`ControlAPI` routes (method, path, body) to the proxy with no I/O;
 :func:`serve_control` is the asyncio shell around it; :class:`ControlClient` is the
 blocking client ``hil fault`` uses (and scripts, and the fault suite).
+
+Who may call it (:meth:`ControlAPI.handle_http`, checked before routing): a web page the
+user has open can send requests to 127.0.0.1 too, so a request whose ``Host`` or
+``Origin`` is not a loopback name (``localhost``, ``127.0.0.0/8``, ``[::1]``, any port) is
+refused with 403 (a missing ``Origin`` is a command-line client; a missing ``Host`` is
+refused, HTTP/1.1 requires it), a body that is not ``application/json`` with 415 (a
+browser sends ``text/plain`` without asking first), and JSON values must have their JSON
+types: ``"ms": "20"`` is a 400 naming the field, the value and the type expected.
 """
 
 from __future__ import annotations
@@ -32,7 +40,8 @@ from urllib.parse import quote, unquote, urlsplit
 
 from hil.errors import UserError
 
-from .spec import FAULT_TYPES, FaultError, FaultExists, FaultNotFound, FaultSpec, parse_fault_spec
+from .spec import (FAULT_TYPES, FaultError, FaultExists, FaultLimit, FaultNotFound,
+                   FaultSpec, parse_fault_spec)
 
 log = logging.getLogger("hil.proxy")
 
@@ -42,6 +51,10 @@ REQUEST_TIMEOUT_S = 5.0
 REPLY_TIMEOUT_S = 5.0
 ROUTES = ("GET /faults", "POST /faults", "GET /faults/NAME", "POST /faults/NAME",
           "DELETE /faults/NAME", "POST /reset", "GET /stats", "GET /types")
+
+
+LOOPBACK_NAMES = ("localhost", "127.0.0.0/8", "[::1]")
+JSON_MEDIA_TYPE = "application/json"
 
 
 class ApiError(Exception):
@@ -104,6 +117,118 @@ def _json_body(body: bytes) -> Any:
                             '"attributes": {"ms": 20}}') from None
 
 
+# ----------------------------------------------------------------------------- who may call
+def is_loopback_name(host: str) -> bool:
+    """``localhost``, an IPv4 address in 127.0.0.0/8 or ``[::1]``, with or without a port
+    (the form of a Host header or of an Origin's authority)."""
+    host = host.strip().lower()
+    if host.startswith("["):
+        name, bracket, rest = host[1:].partition("]")
+        return bool(bracket) and name == "::1" and _is_port_suffix(rest)
+    name, _, port = host.partition(":")
+    if host.count(":") > 1 or (":" in host and not _is_port_suffix(":" + port)):
+        return False
+    if name in ("localhost", "localhost."):
+        return True
+    octets = name.split(".")
+    return (len(octets) == 4 and octets[0] == "127"
+            and all(o.isdigit() and len(o) <= 3 and int(o) <= 255 for o in octets))
+
+
+def _is_port_suffix(rest: str) -> bool:
+    return rest == "" or (rest.startswith(":") and rest[1:].isdigit() and len(rest) <= 6)
+
+
+def check_caller(headers: dict, has_body: bool) -> None:
+    """ApiError 403 unless Host (required) and Origin (if sent) name this machine's loopback;
+    415 unless a body is ``application/json``. ``headers``: lower-case names."""
+    host = headers.get("host")
+    if host is None:
+        raise ApiError(403, "no Host header: HTTP/1.1 requires one; send Host: 127.0.0.1:PORT "
+                            "(the control API answers only loopback names: "
+                            f"{', '.join(LOOPBACK_NAMES)})")
+    if not is_loopback_name(host):
+        raise ApiError(403, f"Host {host[:80]!r} is not a loopback name: the control API answers "
+                            f"only requests for {', '.join(LOOPBACK_NAMES)} (any port), so that a "
+                            "web page cannot reach it through DNS rebinding; connect to "
+                            "127.0.0.1 (an ssh tunnel for a remote proxy)")
+    origin = headers.get("origin")
+    if origin is not None:
+        scheme, sep, authority = origin.partition("://")
+        if not (sep and scheme.lower() in ("http", "https") and "/" not in authority
+                and is_loopback_name(authority)):
+            raise ApiError(403, f"Origin {origin[:80]!r} is not a loopback page: the control API "
+                                "refuses requests from web pages of other sites (a page could add "
+                                "a blackhole); send no Origin header (command-line clients) or one "
+                                f"on {', '.join(LOOPBACK_NAMES)}")
+    if "transfer-encoding" in headers:
+        raise ApiError(411, f"Transfer-Encoding {headers['transfer-encoding'][:40]!r} is not "
+                            "supported: send the body with a Content-Length")
+    if has_body:
+        media = headers.get("content-type", "").partition(";")[0].strip().lower()
+        if media != JSON_MEDIA_TYPE:
+            got = repr(headers["content-type"][:80]) if "content-type" in headers else "none"
+            raise ApiError(415, f"Content-Type {got} is not accepted: a request body must be "
+                                f"JSON, sent with Content-Type: {JSON_MEDIA_TYPE}")
+
+
+# ----------------------------------------------------------------------------- JSON types
+def _json_kind(value: Any) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, (int, float)):
+        return "a number"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, list):
+        return "an array"
+    return "an object"
+
+
+def _expect(field: str, value: Any, ok: bool, expected: str) -> None:
+    if not ok:
+        raise ApiError(400, f"{field} = {json.dumps(value)[:80]} is {_json_kind(value)}: "
+                            f"expected {expected} (a JSON value of that type, not text)")
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+SPEC_TYPES = {"name": (lambda v: isinstance(v, str), "a string"),
+              "type": (lambda v: isinstance(v, str), "a string"),
+              "stream": (lambda v: isinstance(v, str), "a string"),
+              "toxicity": (_is_number, "a probability in [0, 1]"),
+              "start_s": (_is_number, "a number of seconds"),
+              "duration_s": (lambda v: v is None or _is_number(v), "a number of seconds or null"),
+              "attributes": (lambda v: isinstance(v, dict), "an object {name: value}")}
+
+
+def check_json_types(obj: Any, fault_type: str | None = None) -> None:
+    """ApiError 400 when a field of a fault (or of an update of a fault of ``fault_type``)
+    has the wrong JSON type: numbers are JSON numbers (not strings, not booleans),
+    booleans are true/false. Values in range and names known are the spec's business."""
+    if not isinstance(obj, dict):
+        return  # FaultSpec says what a fault is
+    for key, value in obj.items():
+        if key in SPEC_TYPES and value is not None:  # null: the default (FaultSpec.from_json)
+            ok, expected = SPEC_TYPES[key]
+            _expect(key, value, ok(value), expected)
+    ftype = FAULT_TYPES.get(fault_type if fault_type is not None else obj.get("type"))
+    if ftype is None:
+        return
+    for key, value in obj.get("attributes", {}).items():
+        attr = next((a for a in ftype.attrs if a.name == key), None)
+        if attr is None:
+            continue
+        if attr.kind == "bool":
+            _expect(f"attributes.{key}", value, isinstance(value, bool), "true or false")
+        else:
+            _expect(f"attributes.{key}", value, _is_number(value), attr.expected())
+
+
 class ControlAPI:
     """Routes requests to a proxy: anything with ``add_fault(spec)``, ``update_fault(name,
     changes)``, ``remove_fault(name)``, ``clear_faults()``, ``describe_fault(entry)``,
@@ -112,14 +237,23 @@ class ControlAPI:
     def __init__(self, proxy) -> None:
         self.proxy = proxy
 
+    def handle_http(self, req: Request, body: bytes) -> tuple[int, dict]:
+        """An HTTP request: who sent it and how (:func:`check_caller`), then :meth:`handle`."""
+        try:
+            check_caller(req.headers, bool(body))
+        except ApiError as exc:
+            return exc.status, {"error": str(exc)}
+        return self.handle(req.method, req.path, body)
+
     def handle(self, method: str, path: str, body: bytes = b"") -> tuple[int, dict]:
+        """Route one request (already admitted by :meth:`handle_http`, or in-process)."""
         try:
             return self._route(method.upper(), path, body)
         except ApiError as exc:
             return exc.status, {"error": str(exc)}
         except FaultNotFound as exc:
             return 404, {"error": str(exc)}
-        except FaultExists as exc:
+        except (FaultExists, FaultLimit) as exc:
             return 409, {"error": str(exc)}
         except FaultError as exc:
             return 400, {"error": str(exc)}
@@ -131,7 +265,9 @@ class ControlAPI:
             if method == "GET":
                 return 200, {"faults": p.describe_faults()}
             if method == "POST":
-                entry = p.add_fault(FaultSpec.from_json(_json_body(body)))
+                obj = _json_body(body)
+                check_json_types(obj)
+                entry = p.add_fault(FaultSpec.from_json(obj))
                 return 201, {"fault": p.describe_fault(entry)}
             raise self._method(method, path, "GET, POST")
         if len(parts) == 2 and parts[0] == "faults":
@@ -139,7 +275,9 @@ class ControlAPI:
             if method == "GET":
                 return 200, {"fault": p.describe_fault(p.faults.get(name))}
             if method == "POST":
-                return 200, {"fault": p.describe_fault(p.update_fault(name, _json_body(body)))}
+                changes = _json_body(body)
+                check_json_types(changes, p.faults.get(name).spec.type)
+                return 200, {"fault": p.describe_fault(p.update_fault(name, changes))}
             if method == "DELETE":
                 return 200, {"removed": p.describe_fault(p.remove_fault(name))}
             raise self._method(method, path, "GET, POST, DELETE")
@@ -180,7 +318,7 @@ async def _serve_one(api: ControlAPI, reader: asyncio.StreamReader,
             head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), REQUEST_TIMEOUT_S)
             req = parse_request_head(head)
             body = await asyncio.wait_for(reader.readexactly(req.content_length), REQUEST_TIMEOUT_S)
-            status, obj = api.handle(req.method, req.path, body)
+            status, obj = api.handle_http(req, body)
         except asyncio.LimitOverrunError:
             status, obj = 431, {"error": f"request head longer than {MAX_HEAD_BYTES} bytes"}
         except asyncio.TimeoutError:

@@ -305,6 +305,12 @@ def run_fault_update(args: argparse.Namespace) -> int:
         raise UserError("nothing to change: give attribute flags (e.g. --ms 40), --toxicity or "
                         "--duration")
     client = _client(args)
+    if attrs:  # flags are text: send JSON numbers and booleans of the fault's own type
+        ftype = FAULT_TYPES[client.get(args.name)["type"]]
+        try:
+            attrs = {k: ftype.attr(k).coerce(v, ftype.name) for k, v in attrs.items()}
+        except FaultError as exc:
+            raise UserError(str(exc)) from None
     fault = client.update(args.name, attributes=attrs, toxicity=args.toxicity,
                           duration_s=args.duration)
     print(f"updated {fault['name']}: {_describe(fault)} (proxy {client.address})")

@@ -35,8 +35,8 @@ from protocol.clock import RealClock
 
 from .api import ControlAPI, serve_control
 from .models import Close, Framing, Pipeline
-from .spec import (DOWNSTREAM, INF, UPSTREAM, FaultEntry, FaultError, FaultSet, FaultSpec,
-                   parse_fault_spec)
+from .spec import (DOWNSTREAM, INF, UPSTREAM, FaultEntry, FaultError, FaultLimit, FaultSet,
+                   FaultSpec, parse_fault_spec)
 
 log = logging.getLogger("hil.proxy")
 
@@ -63,12 +63,16 @@ class ProxyConfig:
     close_timeout_s: float = 5.0
     shutdown_timeout_s: float = 2.0
     max_held_bytes: int = 16 << 20
+    max_faults: int = 32   # every chunk visits every fault of its stream: 2000 faults took
+    #                        the round trip's p99 from 5.5 to 93 ms
 
     def __post_init__(self) -> None:
         if not isinstance(self.seed, int) or self.seed < 0:
             raise FaultError(f"seed = {self.seed!r}: expected an integer >= 0")
         if not isinstance(self.n, int) or self.n < 1:
             raise FaultError(f"n = {self.n!r}: expected the number of joints, an integer >= 1")
+        if not isinstance(self.max_faults, int) or self.max_faults < 1:
+            raise FaultError(f"max_faults = {self.max_faults!r}: expected an integer >= 1")
         for what in ("connect_timeout_s", "close_timeout_s", "shutdown_timeout_s"):
             if not getattr(self, what) > 0:
                 raise FaultError(f"{what} = {getattr(self, what)!r}: expected seconds > 0")
@@ -452,6 +456,12 @@ class FaultProxy:
             spec = parse_fault_spec(spec)
         elif isinstance(spec, dict):
             spec = FaultSpec.from_json(spec)
+        cap = self.cfg.max_faults
+        if len(self.faults) >= cap and spec.name not in {e.spec.name for e in self.faults}:
+            raise FaultLimit(f"the proxy holds {len(self.faults)} faults, the most it accepts "
+                             f"(max_faults = {cap}: every chunk passes every fault of its "
+                             "stream); remove one (hil fault remove NAME) or all (hil fault "
+                             f"clear) before adding {spec.name!r}")
         entry = self.faults.add(spec, self.clock())
         log.info("fault added: %s: %s", spec.name, spec.describe())
         self._poke_all()

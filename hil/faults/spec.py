@@ -47,6 +47,10 @@ class FaultExists(FaultError):
     """A fault of that name is already there."""
 
 
+class FaultLimit(FaultError):
+    """The proxy holds as many faults as it accepts (``ProxyConfig.max_faults``)."""
+
+
 # ----------------------------------------------------------------------------- schema
 @dataclass(frozen=True)
 class Attr:

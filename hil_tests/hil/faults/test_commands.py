@@ -96,6 +96,20 @@ def test_refusals_are_one_line_and_non_zero(ctl, capsys, argv, message):
     assert err.count("\n") == 1 and err.startswith("hil fault: error: ") and message in err
 
 
+def test_update_flags_are_sent_as_the_fault_types_json_types(ctl, capsys):
+    """The flags are text; the API takes only JSON numbers and booleans: the client converts
+    them by the type of the fault it updates, and a bad value is one line."""
+    assert main(["fault", "add", "stall", "--ms", "5", *ctl]) == 0
+    assert main(["fault", "update", "stall_downstream", "--ms", "7.5", "--close", *ctl]) == 0
+    assert "updated stall_downstream: stall downstream ms=7.5 close=true" in capsys.readouterr().out
+    assert main(["fault", "update", "stall_downstream", "--ms", "soon", *ctl]) == 2
+    err = capsys.readouterr().err
+    assert err == ("hil fault: error: stall attribute ms = 'soon' is not a number: expected a "
+                   "number in [0, 60000] ms\n")
+    assert main(["fault", "update", "stall_downstream", "--size", "3", *ctl]) == 2
+    assert "stall has no attribute 'size'; accepted: ms, close" in capsys.readouterr().err
+
+
 def test_a_second_fault_of_the_same_name_is_refused(ctl, capsys):
     assert main(["fault", "add", "blackhole", *ctl]) == 0
     assert main(["fault", "add", "blackhole", *ctl]) == 2
