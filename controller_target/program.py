@@ -91,9 +91,11 @@ class Program:
         return (0 if report["exit"] == "ok" else 1), report
 
     def close_recording(self, report: dict) -> None:
-        """Write the end marker (the final report) and close the part file."""
+        """Write the end marker (the final report) and close the part file (never raises);
+        the report gets the recording's status: where it stopped and why."""
         if self.recorder is not None:
             self.recorder.close(end={"report": report})
+            report["recording"] = self.recorder.status()
             self.recorder = None
 
     def report(self, reason: str) -> dict:

@@ -16,8 +16,15 @@ import math
 
 def merge(controller: dict | None, plant: dict | None, *, mode: str, scenario: str,
           exit_reason: str | None = None) -> dict:
+    """One session report from the controller's report and the plant's statistics. Their
+    ``recording`` status (protocol.record.RecordWriter.status) is reported only when a part
+    stopped early (``recording_stopped``: role -> status), so that a healthy session's report
+    is what ``hil replay`` recomputes from the recording."""
     c = controller or {}
-    p = plant or {}
+    p = {k: v for k, v in (plant or {}).items() if k != "recording"}
+    stopped = {role: st for role, st in (("controller", c.get("recording")),
+                                         ("plant", (plant or {}).get("recording")))
+               if st and not st.get("ok", True)}
     t = dict(c.get("timing") or {})
     t.setdefault("ticks", 0)
     t.setdefault("overruns", 0)
@@ -30,7 +37,7 @@ def merge(controller: dict | None, plant: dict | None, *, mode: str, scenario: s
             "joints": c.get("joints", []), "timing": t, "states": c.get("states", []),
             "gain_changes": c.get("gain_changes", []), "refusals": c.get("refusals", []),
             "link_losses": c.get("link_losses", []), "final_state": c.get("final_state"),
-            "plant": p, "exit": exit_}
+            "plant": p, "exit": exit_, **({"recording_stopped": stopped} if stopped else {})}
 
 
 def _f(x, fmt: str = ".4g") -> str:
@@ -69,6 +76,10 @@ def render(rep: dict) -> str:
     for g in rep.get("gain_changes", []):
         for key, ch in g["applied"].items():
             lines.append(f"gain change at t={g['t_s']:.3f} s (tick {g['tick']}): {key} {ch['old']} -> {ch['new']}")
+    for role, st in rep.get("recording_stopped", {}).items():
+        at = st.get("stopped_at_s")
+        lines.append(f"recording: the {role}'s part stopped early, at "
+                     f"{'t = %.3f s simulated' % at if at is not None else 'its start'}: {st['error']}")
     return "\n".join(lines)
 
 

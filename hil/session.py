@@ -175,7 +175,10 @@ def merge_recording(cfg: C.Config, *, scenario: str, exit_reason: str | None) ->
     try:
         return merge_parts(path, n=n, recording_id=cfg.record.recording_id,
                            extra={"scenario": scenario, "exit_reason": exit_reason})
-    except (RecordError, OSError, RuntimeError) as exc:
+    except RecordError as exc:   # names the cause and the parts, which are kept
+        print(f"hil up: warning: {exc}", file=sys.stderr)
+        return None
+    except (OSError, RuntimeError) as exc:
         print(f"hil up: warning: could not merge the recording parts into {path}: {exc}; the "
               f"parts are kept (hil replay {path} reads them)", file=sys.stderr)
         return None

@@ -79,9 +79,14 @@ async def serve(cfg, args) -> int:
         return await _serve(cfg, args, model, plant, host, recorder, result)
     finally:
         if recorder is not None:
-            recorder.close(end={"stats": result.get("stats")})
+            recorder.close(end={"stats": result.get("stats")})   # never raises
+            if result.get("stats") is not None:
+                result["stats"]["recording"] = recorder.status()
         if viewer is not None and viewer.mode == "web":
             viewer.stop()
+        if args.stats and result.get("stats") is not None:
+            with open(args.stats, "w", encoding="utf-8") as f:
+                json.dump(result["stats"], f, indent=1)
 
 
 async def _serve(cfg, args, model, plant, host, recorder, result: dict) -> int:
@@ -115,10 +120,7 @@ async def _serve(cfg, args, model, plant, host, recorder, result: dict) -> int:
     log.info("exit: %d steps, %d commands (%d rejected), %d watchdog trips, %d connections, "
              "%d refused", stats["steps"], stats["commands"], stats["rejected_commands"],
              stats["watchdog_trips"], stats["connections"], stats["refused"])
-    if args.stats:
-        stats["failure"] = server.failure
-        with open(args.stats, "w", encoding="utf-8") as f:
-            json.dump(stats, f, indent=1)
+    stats["failure"] = server.failure   # written to --stats by serve, after the recording closed
     return 1 if server.failure else 0
 
 

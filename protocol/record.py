@@ -43,11 +43,13 @@ queue into ``send_columns`` batches every ``record.flush_interval_s`` and flushe
 from __future__ import annotations
 
 import collections
+import errno as errno_mod
 import json
 import logging
 import math
 import os
 import sys
+import tempfile
 import threading
 import time
 import uuid
@@ -268,6 +270,48 @@ class RecordError(ValueError):
     """A recording cannot be opened or read; the message says which file and why."""
 
 
+WRITE_ERRORS = (OSError, RuntimeError)   # rerun reports a dead file writer as RuntimeError
+# rerun 0.41 waits forever on a file writer that died (disk full): every flush is bounded
+# (a healthy one takes milliseconds, ~150 ms on a loaded 2-vCPU machine), a stream whose
+# writer died is never disconnected (that waits forever too), and the blueprint is sent
+# as a message, not through set_sinks(default_blueprint=...) (which waits forever as well)
+FLUSH_TIMEOUT_S = 5.0
+
+
+def describe_write_error(exc: BaseException, path: Path | None) -> tuple[str, str]:
+    """(what went wrong, what to do) for a failed write of ``path``: the errno text when the
+    error carries one; for rerun's ``RuntimeError`` (its file-writer thread died and logged
+    the cause itself) the errno of a probe write next to ``path``."""
+    err = exc if isinstance(exc, OSError) and exc.errno else None
+    if err is None and path is not None:
+        err = _probe_write(path.parent)
+    if err is None:
+        return (f"rerun's file writer stopped ({exc}; rerun's own log line names the cause)",
+                "check the disk and the path, or record elsewhere (--record PATH)")
+    code = errno_mod.errorcode.get(err.errno, str(err.errno))
+    what = f"{os.strerror(err.errno)} ({code})"
+    where = path.parent if path is not None else "the disk"
+    if err.errno in (errno_mod.ENOSPC, errno_mod.EDQUOT):
+        todo = f"free space on the disk holding {where}, or record to another disk (--record PATH)"
+    elif err.errno in (errno_mod.EACCES, errno_mod.EPERM, errno_mod.EROFS):
+        todo = f"make {where} writable, or record elsewhere (--record PATH)"
+    else:
+        todo = f"check the disk holding {where} (dmesg), or record elsewhere (--record PATH)"
+    return what, todo
+
+
+def _probe_write(directory: Path) -> OSError | None:
+    """Write (and delete) 64 kB next to the recording: the OSError the disk gives, if any."""
+    try:
+        with tempfile.TemporaryFile(dir=directory) as f:
+            f.write(bytes(65536))
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as exc:
+        return exc
+    return None
+
+
 # ---------------------------------------------------------------- static info
 def versions() -> dict:
     import importlib.metadata as md
@@ -313,14 +357,6 @@ class RecordWriter:
         self.viewer_url = viewer_url
         self.wire = wire
         self.period_s = period_s
-        self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
-        sinks = []
-        if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(str(self.path)))
-        if viewer_url:
-            sinks.append(rr.GrpcSink(viewer_url))
-        self.rec.set_sinks(*sinks, default_blueprint=blueprint(n))
         self._q: collections.deque = collections.deque()
         self._rows: dict[str, int] = {}    # entity -> rows written so far (the "row" column)
         self.events_written = 0
@@ -329,8 +365,21 @@ class RecordWriter:
         self._reported_drops = 0
         self._stop = threading.Event()
         self._closed = False
+        self.error: str | None = None      # why the recording stopped early (None: it did not)
+        self._written = (None, None)       # (tick, t_s) of the last sample known to be flushed
         self.started_wall = time.time()
-        self._log_static(config_text, info, urdf)
+        self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
+        try:
+            sinks = []
+            if self.path is not None:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                sinks.append(rr.FileSink(str(self.path)))
+            if viewer_url:
+                sinks.append(rr.GrpcSink(viewer_url))
+            self.rec.set_sinks(*sinks)
+            self._log_static(config_text, info, urdf)
+        except WRITE_ERRORS as exc:   # (rerun raises from a log call when its writer died)
+            self._fail("opening the part" if not sinks else "writing the session header", exc)
         # the control thread must not wait 5 ms (CPython's default) for the GIL when it
         # wakes up while the writer holds it: ask for a hand-over within SWITCH_INTERVAL_S
         if sys.getswitchinterval() > SWITCH_INTERVAL_S:
@@ -341,6 +390,7 @@ class RecordWriter:
     # ------------------------------------------------------------------ static
     def _log_static(self, config_text: str, info: dict | None, urdf: str | None) -> None:
         rr, rec = self.rr, self.rec
+        rec.send_blueprint(blueprint(self.n), make_active=False, make_default=True)
         rec.log(session_entity(self.role, "config"),
                 rr.TextDocument(config_text, media_type="text/plain"), static=True)
         meta = {"role": self.role, "pid": os.getpid(), "argv": sys.argv, "n": self.n,
@@ -355,7 +405,7 @@ class RecordWriter:
             rec.log(entity, rr.SeriesLines(names=[name for b in blocks
                                                   for name in b.series_names(self.n)]),
                     static=True)
-        rec.flush()
+        self._flush_file("writing the session header", samples=False)
 
     def _packed(self) -> tuple:
         """(entity, blocks) of this role's packed Scalars entities."""
@@ -378,15 +428,57 @@ class RecordWriter:
             next_t = max(next_t + interval, time.monotonic())
 
     def _flush_once(self, final: bool) -> None:
+        if self.error is not None:
+            return
         try:
             q = self._q
             items = [q.popleft() for _ in range(len(q))]
             if items or final:
                 self._write(items, final)
             self._report_drops()
-            self.rec.flush()
         except Exception:  # a recording bug must never take the program down
             log.exception("recording: writing a batch failed")
+        self._flush_file("flushing a batch")
+
+    def _flush_file(self, what: str, samples: bool = True) -> bool:
+        """Flush rerun's sinks; a write error stops the recording (:meth:`_fail`). After a
+        good flush the latest sample handed to rerun is in the file (``samples``: any was)."""
+        try:
+            self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        except WRITE_ERRORS as exc:
+            self._fail(what, exc)
+            return False
+        if samples:
+            self._written = (self._last_tick(), self._last_t())
+        return True
+
+    def _fail(self, what: str, exc: BaseException) -> None:
+        """Stop the recording after a write error, with one log line; the program goes on.
+        The hooks keep working (into a queue that keeps nothing); :meth:`status` says where
+        the part ends and why."""
+        if self.error is not None:
+            return
+        cause, todo = describe_write_error(exc, self.path)
+        where = str(self.path) if self.path is not None else f"viewer {self.viewer_url}"
+        self.error = f"{what} to {where} failed: {cause}"
+        self._q = collections.deque(maxlen=0)
+        self._stop.set()
+        t = self._written[1]
+        log.error("recording stopped: %s; the session goes on without it (the part holds it up "
+                  "to %s); %s", self.error,
+                  f"t = {t:.3f} s simulated" if t is not None else "its start", todo)
+
+    def status(self) -> dict:
+        """Where this part stands, for the program's report: ``ok`` (no write error),
+        ``path``, ``stopped_at_s`` / ``stopped_at_tick`` (the simulated time and tick of the
+        last sample known to be in the file: the end after a clean close, the last good
+        flush after an error; None if none), ``error`` (what failed, the path, the errno
+        text; None if ok) and ``closed``."""
+        tick, t = self._written
+        return {"ok": self.error is None, "path": str(self.path) if self.path else None,
+                "stopped_at_s": None if t is None else round(t, 6), "stopped_at_tick": tick,
+                "error": self.error,
+                "closed": self._closed}
 
     def _write(self, items: list, final: bool) -> None:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -476,13 +568,16 @@ class RecordWriter:
     # ------------------------------------------------------------------ close
     def close(self, end: dict | None = None) -> None:
         """Write what is queued, the end marker (``end``: the program's final report), and
-        close the file (with its footer). A part without the end marker was cut short."""
+        close the file (with its footer). A part without the end marker was cut short.
+        Never raises: a write error stops the recording (:meth:`status` says where)."""
         if self._closed:
             return
         self._closed = True
         self._stop.set()
         self._thread.join(timeout=10.0)
         self._flush_once(final=True)
+        if self.error is not None:
+            return
         summary = {"role": self.role, "ended_wall_s": time.time(), "last_tick": self._last_tick(),
                    "last_t_s": self._last_t(), "events": self.events_written,
                    "telemetry_dropped": self.telemetry_dropped,
@@ -491,9 +586,13 @@ class RecordWriter:
             self.rec.log(session_entity(self.role, "end"),
                          self.rr.AnyValues(json=json.dumps(summary, default=_json_default)),
                          static=True)
-            self.rec.flush()
-        finally:
-            self.rec.disconnect()
+        except Exception:  # pragma: no cover - a bug in the summary must not lose the file
+            log.exception("recording: writing the end marker failed")
+        if self._flush_file("writing the end marker"):
+            try:
+                self.rec.disconnect()   # the footer
+            except WRITE_ERRORS as exc:
+                self._fail("closing the file", exc)
 
 
 def _encoded(frames: list, datas: list, wire: str) -> list[bytes]:
@@ -897,7 +996,9 @@ def merge_parts(session_path: str | Path, *, n: int, recording_id: str,
     the parts once the merged file is written (``delete_parts``). ``extra``: a static
     ``session/hil/end`` entry (what ``hil up`` knows: scenario label, exit reason).
 
-    Raises :class:`RecordError` when there is no part to merge.
+    Raises :class:`RecordError` when there is no part to merge, or when writing the merged
+    file fails (the message names the cause and the parts, which are kept; no
+    ``.merging`` file is left behind).
     """
     import rerun as rr
     from rerun.chunk import LazyChunkStream, RrdReader
@@ -908,19 +1009,28 @@ def merge_parts(session_path: str | Path, *, n: int, recording_id: str,
         raise RecordError(f"no recording parts for {session_path} (expected "
                           f"{', '.join(str(part_path(session_path, r)) for r in ROLES[:2])})")
     tmp = session_path.with_name(session_path.name + ".merging")
-    rec = rr.RecordingStream(APP_ID, recording_id=recording_id, send_properties=False)
-    rec.save(str(tmp), default_blueprint=blueprint(n))
     import warnings
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")   # a killed part has no footer: it still streams
-        rec.send_chunks(LazyChunkStream.merge(*(RrdReader(p).stream() for p in parts)))
-    if extra is not None:
-        rec.log(session_entity(HIL, "end"), rr.AnyValues(json=json.dumps(extra, default=_json_default)),
-                static=True)
-    rec.flush()
-    rec.disconnect()
-    os.replace(tmp, session_path)
+    try:
+        rec = rr.RecordingStream(APP_ID, recording_id=recording_id, send_properties=False)
+        rec.save(str(tmp))
+        rec.send_blueprint(blueprint(n), make_active=False, make_default=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")   # a killed part has no footer: it still streams
+            rec.send_chunks(LazyChunkStream.merge(*(RrdReader(p).stream() for p in parts)))
+        if extra is not None:
+            rec.log(session_entity(HIL, "end"),
+                    rr.AnyValues(json=json.dumps(extra, default=_json_default)), static=True)
+        rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        rec.disconnect()
+        os.replace(tmp, session_path)
+    except WRITE_ERRORS as exc:
+        tmp.unlink(missing_ok=True)   # no half-written (or 0-byte) merged file is left behind
+        cause, todo = describe_write_error(exc, tmp)
+        raise RecordError(f"merging the parts into {session_path} failed: {cause}; the parts are "
+                          f"kept: "
+                          f"{', '.join(map(str, parts))} (hil replay {session_path} reads them); "
+                          f"{todo}") from None
     if delete_parts:
         for p in parts:
             p.unlink(missing_ok=True)

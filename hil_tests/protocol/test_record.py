@@ -2,12 +2,14 @@
 byte-exact (against the bytes on a real socket); decimation is counted; damaged and foreign
 files give one clear error."""
 
+import errno
 import os
 import signal
 import socket
 import struct
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -354,3 +356,191 @@ def test_merge_joins_every_part_with_the_blueprint_and_a_proxy_part(recorded, tm
     assert len(rec.ticks) == TICKS
     from rerun.chunk import RrdReader
     assert len(RrdReader(session).blueprints()) == 1
+
+
+# ---------------------------------------------------------------- a killed process
+KILL_LOSS_BOUND_S = 0.100   # docs/recording.md: a SIGKILLed part reaches within 100 ms
+
+
+@pytest.mark.timeout(90)
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_a_killed_plant_loses_at_most_100_ms_of_its_part(tmp_path, mode):
+    """SIGKILL the plant mid-session (the controller connected, recording too): its part,
+    read back, reaches to within KILL_LOSS_BOUND_S of the kill on the wall clock."""
+    from hil_tests.programs import Program
+
+    session = tmp_path / "k.rrd"
+    with plant("--record", str(session), "--mode", mode) as p:
+        with Program("controller_target", "--connect", f"127.0.0.1:{p.port}", "--no-admin",
+                     "--mode", mode, "--duration", "600", "--record", str(session)) as c:
+            c.wait_ready()
+            p.wait_for_stderr("controller connected from", timeout=30)
+            time.sleep(1.5)
+            p.proc.send_signal(signal.SIGKILL)
+            killed_at = time.time()
+            p.proc.wait(5)
+            c.stop(signal.SIGINT)
+    rec = read_session(session)
+    assert R.PLANT in rec.cut_short_roles
+    gap_s = killed_at - float(rec.series["plant/q"].wall_time_s.max())   # the last sample
+    print(f"{mode}: the plant's part ends {gap_s * 1e3:.1f} ms before the kill")
+    assert 0 <= gap_s <= KILL_LOSS_BOUND_S, f"the plant's part ends {gap_s * 1e3:.0f} ms before the kill"
+    assert rec.last_time_s(R.PLANT) > 0.5
+
+
+# ---------------------------------------------------------------- write errors
+ENOSPC_TEXT = "No space left on device (ENOSPC)"
+
+
+def failing_flush(recorder, after: int, exc: BaseException):
+    """Make the recorder's rerun flush raise ``exc`` from its ``after``-th call on."""
+    real, calls = recorder.rec.flush, {"n": 0}
+
+    def flush(*a, **kw):
+        calls["n"] += 1
+        if calls["n"] > after:
+            raise exc
+        return real(*a, **kw)
+    recorder.rec.flush = flush
+    return calls
+
+
+@pytest.mark.parametrize("exc, cause", [
+    (OSError(errno.ENOSPC, "No space left on device"), ENOSPC_TEXT),
+    (OSError(errno.EIO, "Input/output error"), "Input/output error (EIO)"),
+    (PermissionError(errno.EACCES, "Permission denied"), "Permission denied (EACCES)"),
+])
+def test_a_write_error_stops_the_recording_not_the_session(tmp_path, caplog, exc, cause):
+    """A flush that fails mid-session: one log line (what, path, errno text, what to do),
+    the session runs to its end, close() does not raise, and status() says where the part
+    stops (the last sample flushed before the error) and why."""
+    cfg = Config()
+    part = R.part_path(tmp_path / "s.rrd", "controller")
+    crec = R.ControllerRecorder(path=part, recording_id="t", n=6, config_text=dumps(cfg),
+                                flush_interval_s=0.01)
+    failing_flush(crec, after=3, exc=exc)
+    caplog.set_level("ERROR", logger="record")
+    s = run_lockstep(cfg, 0, max_steps=2000, recorders=(None, crec))
+    crec.close(end={"report": {"exit": "ok"}})       # does not raise
+    assert s.firmware.t_s >= 1.998                    # the session ran to its end
+    st = crec.status()
+    assert st["ok"] is False and st["closed"] and st["path"] == str(part)
+    assert st["error"] == f"flushing a batch to {part} failed: {cause}"
+    assert 0 <= st["stopped_at_s"] < 1.999 and st["stopped_at_tick"] is not None
+    lines = [r.getMessage() for r in caplog.records if r.name == "record"]
+    assert len(lines) == 1, lines
+    assert lines[0].startswith(f"recording stopped: flushing a batch to {part} failed: {cause}; "
+                               "the session goes on without it (the part holds it up to t = ")
+    todo = {errno.ENOSPC: f"free space on the disk holding {tmp_path}, or record to another disk",
+            errno.EACCES: f"make {tmp_path} writable, or record elsewhere",
+            errno.EIO: f"check the disk holding {tmp_path} (dmesg), or record elsewhere"}
+    assert lines[0].endswith(f"; {todo[exc.errno]} (--record PATH)")
+    # nothing is queued any more (a long session does not grow memory), hooks still work
+    crec.event("late", "after the error")
+    assert len(crec._q) == 0
+    rec = read_session(part)                          # what reached the file reads back
+    assert rec.last_time_s(R.CONTROLLER) >= st["stopped_at_s"] - 1e-6
+
+
+def test_rerun_s_own_writer_error_is_named_by_a_probe_write(tmp_path, caplog, monkeypatch):
+    """rerun reports a dead file writer as RuntimeError without an errno: the recorder names
+    the errno a probe write next to the file gets (here a full disk)."""
+    part = tmp_path / "p.plant.rrd"
+    prec = R.PlantRecorder(path=part, recording_id="t", n=6)
+    monkeypatch.setattr(R, "_probe_write", lambda d: OSError(errno.ENOSPC, "No space left"))
+    failing_flush(prec, after=0, exc=RuntimeError("File-writer thread shut down prematurely"))
+    caplog.set_level("ERROR", logger="record")
+    prec.close(end={"stats": {}})
+    st = prec.status()
+    assert st["error"] == f"flushing a batch to {part} failed: {ENOSPC_TEXT}"
+    assert st["stopped_at_s"] is None  # no sample reached the file
+    monkeypatch.setattr(R, "_probe_write", lambda d: None)   # the disk is fine again
+    what, todo = R.describe_write_error(RuntimeError("writer died"), part)
+    assert what == "rerun's file writer stopped (writer died; rerun's own log line names the cause)"
+
+
+def test_the_status_of_a_clean_close_is_ok_and_ends_at_the_last_sample(recorded):
+    _, path, _, s, _, rec = recorded
+    prec = R.PlantRecorder(path=path.with_name("x.plant.rrd"), recording_id="t", n=6,
+                           flush_interval_s=3600.0)   # no batch before close
+    assert prec.status() == {"ok": True, "path": str(path.with_name("x.plant.rrd")),
+                             "stopped_at_s": None, "stopped_at_tick": None, "error": None,
+                             "closed": False}
+    for k in range(3):
+        prec.plant_state(k, s.plant.state)
+    prec.close()
+    assert prec.status() == {"ok": True, "path": str(path.with_name("x.plant.rrd")),
+                             "stopped_at_s": round(s.plant.state.t_s, 6), "stopped_at_tick": 2,
+                             "error": None, "closed": True}
+
+
+def test_a_failed_merge_keeps_the_parts_and_leaves_no_merging_file(recorded, tmp_path,
+                                                                  monkeypatch):
+    import shutil
+
+    import rerun as rr
+    _, path, _, _, _, _ = recorded
+    session = tmp_path / "m.rrd"
+    for role in ("plant", "controller"):
+        shutil.copy(R.part_path(path, role), R.part_path(session, role))
+
+    def full(self, *a, **kw):
+        raise RuntimeError("File-writer thread shut down prematurely")
+    monkeypatch.setattr(rr.RecordingStream, "flush", full)
+    monkeypatch.setattr(R, "_probe_write", lambda d: OSError(errno.ENOSPC, "No space left"))
+    with pytest.raises(R.RecordError) as err:
+        R.merge_parts(session, n=6, recording_id="test-session")
+    parts = [R.part_path(session, "plant"), R.part_path(session, "controller")]
+    assert str(err.value) == (
+        f"merging the parts into {session} failed: {ENOSPC_TEXT}; the parts are kept: "
+        f"{parts[0]}, {parts[1]} (hil replay {session} reads them); free space on the disk "
+        f"holding {tmp_path}, or record to another disk (--record PATH)")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.controller.rrd", "m.plant.rrd"]
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 1 MB tmpfs (root only; skipped with the reason where mounting is not permitted)."""
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    try:
+        r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)],
+                           capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        pytest.skip(f"cannot mount a small tmpfs: {exc}")
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs (needs root): {r.stderr.strip()}")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", str(mnt)], capture_output=True, timeout=10)
+
+
+@pytest.mark.timeout(120)
+def test_a_full_disk_stops_the_recording_and_hil_up_reports_it(small_disk):
+    """hil up recording onto a 1 MB disk (a 3 s session needs ~3 MB): both programs run to
+    the end and report, each part stops where the disk filled (the report says when and
+    why), the failed merge keeps the parts and leaves no .merging file, replay reads them."""
+    session = small_disk / "s.rrd"
+    r = subprocess.run([sys.executable, "-m", "hil", "up", "--mode", "lockstep", "--duration",
+                        "3", "--port", "0", "--admin-port", "0", "--json", "--record",
+                        str(session)], cwd=REPO, capture_output=True, text=True, timeout=100)
+    assert r.returncode == 0, r.stderr
+    import json
+    rep = json.loads(r.stdout)
+    assert rep["exit"] == "ok" and rep["duration_s"] == 3.0
+    assert [s["state"] for s in rep["states"]][-2:] == ["RUNNING", "ESTOP"]
+    stopped = rep["recording_stopped"]
+    assert sorted(stopped) == ["controller", "plant"]
+    for role, st in stopped.items():
+        part = R.part_path(session, role)
+        assert st["error"].endswith(f" to {part} failed: No space left on device (ENOSPC)")
+        assert 0.0 < st["stopped_at_s"] < 3.0
+    assert (f"hil up: warning: merging the parts into {session} failed: No space left on device "
+            f"(ENOSPC); the parts are kept: {R.part_path(session, 'plant')}, "
+            f"{R.part_path(session, 'controller')}") in r.stderr
+    assert "Traceback" not in r.stderr
+    assert sorted(p.name for p in small_disk.iterdir()) == ["s.controller.rrd", "s.plant.rrd"]
+    rec = read_session(session)   # the parts, up to where each stopped
+    for role, st in stopped.items():
+        assert rec.last_time_s(role) >= st["stopped_at_s"] - 1e-6   # rerun keeps ns
