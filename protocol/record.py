@@ -987,7 +987,8 @@ def destination(recorder: Any, viewer: Any) -> str:
         where.append(f"web viewer {viewer.web_url}")
     elif recorder.viewer_url:
         where.append(f"viewer {recorder.viewer_url}")
-    return ", ".join(where)
+    stopped = " (stopped already: see the error above)" if recorder.error is not None else ""
+    return ", ".join(where) + stopped
 
 
 def merge_parts(session_path: str | Path, *, n: int, recording_id: str,

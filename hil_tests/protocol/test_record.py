@@ -365,27 +365,58 @@ KILL_LOSS_BOUND_S = 0.100   # docs/recording.md: a SIGKILLed part reaches within
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 def test_a_killed_plant_loses_at_most_100_ms_of_its_part(tmp_path, mode):
-    """SIGKILL the plant mid-session (the controller connected, recording too): its part,
-    read back, reaches to within KILL_LOSS_BOUND_S of the kill on the wall clock."""
-    from hil_tests.programs import Program
+    """SIGKILL a recording plant mid-session, a client reading every state frame and
+    answering each with a zero command (so the plant steps until the kill in both pacings):
+    its part, read back, reaches to within KILL_LOSS_BOUND_S (wall clock) of the last state
+    frame the plant sent before the kill. (Measured against the kill itself the gap also
+    holds the time the OS did not run the plant at all: up to 177 ms on the loaded 2-vCPU
+    VM, with nothing sent in that time either; docs/recording.md.)"""
+    import threading
 
     session = tmp_path / "k.rrd"
     with plant("--record", str(session), "--mode", mode) as p:
-        with Program("controller_target", "--connect", f"127.0.0.1:{p.port}", "--no-admin",
-                     "--mode", mode, "--duration", "600", "--record", str(session)) as c:
-            c.wait_ready()
-            p.wait_for_stderr("controller connected from", timeout=30)
-            time.sleep(1.5)
-            p.proc.send_signal(signal.SIGKILL)
-            killed_at = time.time()
-            p.proc.wait(5)
-            c.stop(signal.SIGINT)
+        sock = socket.create_connection(("127.0.0.1", p.port), timeout=5)
+        frames = {"n": 0}
+
+        def client():
+            buf = b""
+            try:
+                while True:
+                    chunk = sock.recv(65536)
+                    if not chunk:
+                        return
+                    buf += chunk
+                    while len(buf) >= 48:
+                        buf = buf[48:]
+                        frames["n"] += 1
+                        frames["last_wall_s"] = time.time()
+                        sock.sendall(bytes(24))   # duty 0 on every joint
+            except OSError:
+                return
+        reader = threading.Thread(target=client, daemon=True)
+        reader.start()
+        deadline = time.monotonic() + 20
+        while frames["n"] < 500 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert frames["n"] >= 500, "the plant did not stream"
+        time.sleep(1.0)
+        p.proc.send_signal(signal.SIGKILL)
+        killed_at = time.time()
+        p.proc.wait(5)
+        sock.close()
+        reader.join(5)
     rec = read_session(session)
     assert R.PLANT in rec.cut_short_roles
-    gap_s = killed_at - float(rec.series["plant/q"].wall_time_s.max())   # the last sample
-    print(f"{mode}: the plant's part ends {gap_s * 1e3:.1f} ms before the kill")
-    assert 0 <= gap_s <= KILL_LOSS_BOUND_S, f"the plant's part ends {gap_s * 1e3:.0f} ms before the kill"
-    assert rec.last_time_s(R.PLANT) > 0.5
+    last_sample_s = float(rec.series["plant/q"].wall_time_s.max())
+    gap_s = killed_at - last_sample_s
+    # what the plant had produced: the client's last frame (a plant the OS did not run in
+    # its last moments produced nothing more to lose)
+    lost_s = frames["last_wall_s"] - last_sample_s
+    print(f"{mode}: the plant's part ends {gap_s * 1e3:.1f} ms before the kill, "
+          f"{lost_s * 1e3:.1f} ms before the last frame the client received")
+    assert 0 <= gap_s and lost_s <= KILL_LOSS_BOUND_S, (
+        f"the plant's part ends {gap_s * 1e3:.0f} ms before the kill and {lost_s * 1e3:.0f} ms "
+        "before the last state frame it sent")
 
 
 # ---------------------------------------------------------------- write errors
@@ -454,6 +485,7 @@ def test_rerun_s_own_writer_error_is_named_by_a_probe_write(tmp_path, caplog, mo
     st = prec.status()
     assert st["error"] == f"flushing a batch to {part} failed: {ENOSPC_TEXT}"
     assert st["stopped_at_s"] is None  # no sample reached the file
+    assert R.destination(prec, None) == f"{part} (stopped already: see the error above)"
     monkeypatch.setattr(R, "_probe_write", lambda d: None)   # the disk is fine again
     what, todo = R.describe_write_error(RuntimeError("writer died"), part)
     assert what == "rerun's file writer stopped (writer died; rerun's own log line names the cause)"
