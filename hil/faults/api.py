@@ -219,7 +219,7 @@ def check_json_types(obj: Any, fault_type: str | None = None) -> None:
     ftype = FAULT_TYPES.get(fault_type if fault_type is not None else obj.get("type"))
     if ftype is None:
         return
-    for key, value in obj.get("attributes", {}).items():
+    for key, value in (obj.get("attributes") or {}).items():
         attr = next((a for a in ftype.attrs if a.name == key), None)
         if attr is None:
             continue

@@ -239,6 +239,8 @@ async def test_loopback_callers_with_json_bodies_are_served(proxy, headers):
     ({"type": "drop", "stream": {"up": 1}}, 'stream = {"up": 1} is an object: expected a string'),
     ({"type": "latency", "attributes": "ms=20"},
      'attributes = "ms=20" is a string: expected an object {name: value}'),
+    ({"type": "latency", "attributes": None}, "latency needs attribute ms"),   # null: default
+    ({"type": ["latency"]}, 'type = ["latency"] is an array: expected a string'),
 ])
 def test_json_values_must_have_their_json_types(api, obj, message):
     status, reply = call(api, "POST", "/faults", obj)
