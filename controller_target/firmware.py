@@ -30,6 +30,7 @@ from protocol.config import Config, ConfigError, joint_vector
 from robot_model import RobotModel
 
 from .control.feedforward import coulomb_feedforward, rne_nominal
+from .control.friction import FrictionCompParams, friction_compensation
 from .control.pd import pd_gravity
 from .hal import ParameterError
 from .control.pid import PidParams, pid_init, pid_step
@@ -91,6 +92,8 @@ class Firmware:
         self.kd = np.array(joint_vector(c.kd, n, "controller.kd", kd0))
         self.ki = np.array(joint_vector(c.ki, n, "controller.ki"))
         self.kf = np.array(joint_vector(c.friction_comp_kf, n, "controller.friction_comp_kf"))
+        self.friction_p = FrictionCompParams.from_config(c.friction, d) \
+            if c.friction.compensation == "nominal" else None
         self.torque_limit = np.array(joint_vector(c.torque_limit_nm, n, "controller.torque_limit_nm"))
         self.law = c.law
         self.anti_windup = c.anti_windup
@@ -387,6 +390,8 @@ class Firmware:
             ff = ff + self.model.gravload(q_fb)
         if self.kf.any():
             ff = ff + coulomb_feedforward(qd_ref, self.kf)
+        if self.friction_p is not None:
+            ff = ff + friction_compensation(q_ref, q_fb, qd_ref, self.temp_c, self.friction_p)
         limit = self.torque_limit * derating_factor(self.temp_c, self.thermal_p)
         if self.pid is not None:
             self.integral, tau_unsat, tau = pid_step(self.integral, e, ed, self.pid, self.T, limit, ff)

@@ -72,16 +72,84 @@ def render(rep: dict) -> str:
     return "\n".join(lines)
 
 
+def fixed_point(cfg) -> dict | None:
+    """The analytic rest point of a hold scenario (every waypoint = q0), per joint, or None.
+
+    ``ss_err_rad``: e = q_ref - q where the law comes to rest, from
+    :func:`controller_target.control.pd.hold_fixed_point` on the TRUE arm's gravity (the
+    plant's model, payload included) against the law's nominal compensation;
+    ``band_rad``: with plant friction on, the interval [lo, hi] in which a joint stuck by its
+    Coulomb friction (+-Tc of the true drive) may rest instead; None without friction.
+    """
+    import numpy as np
+
+    from controller_target.control.friction import FrictionCompParams, friction_compensation
+    from controller_target.control.pd import hold_fixed_point
+    from controller_target.gains import default_gains
+    from controller_target.program import nominal_model
+    from protocol.config import joint_vector
+    from robot_model import RobotModel
+
+    true = RobotModel.from_config(cfg.robot)
+    sc = cfg.scenario
+    q_ref = true.pose(sc.q0)
+    if any(isinstance(w, dict) or not np.allclose(true.pose(w), q_ref) for w in sc.waypoints):
+        return None
+    c = cfg.controller
+    n = true.n
+    nominal = nominal_model(cfg)
+    if c.law == "pid" and any(joint_vector(c.ki, n, "controller.ki")):
+        zero = [0.0] * n
+        return {"ss_err_rad": zero, "band_rad": None, "law": "PID: the integral removes it"}
+    kp = np.array(joint_vector(c.kp, n, "controller.kp", default_gains(nominal)[0]))
+    comp = None
+    if c.friction.compensation == "nominal":
+        fp = FrictionCompParams.from_config(c.friction, nominal.drive)
+        temp = np.full(n, cfg.plant.thermal.ambient_c)
+        comp = lambda e: friction_compensation(e, np.zeros(n), np.zeros(n), temp, fp)  # noqa: E731
+    g_comp = nominal.gravload if c.gravity_comp else None
+    solve = lambda off: hold_fixed_point(q_ref, kp, true.gravload, g_comp, comp, off)  # noqa: E731
+    clean = lambda e: [0.0 if abs(x) < 1e-12 else float(x) for x in e]  # noqa: E731
+    band = None
+    if cfg.plant.friction != "none":
+        # stuck while the net torque -Tc- <= tau_law - g <= Tc+ (the true drive's levels)
+        tc = np.abs(true.drive.coulomb_joint_nm)
+        band = [list(b) for b in zip(clean(solve(-tc[:, 1])), clean(solve(tc[:, 0])))]
+    return {"ss_err_rad": clean(solve(0.0)), "band_rad": band,
+            "law": ("PD" + (" + G" if g_comp else "") + (" + friction comp" if comp else ""))}
+
+
+VARIANT_METRICS = (("rmse_rad", "rmse [rad]", ".3e"), ("ss_err_rad", "ss err [rad]", "+.3e"),
+                   ("overshoot_pct", "overshoot [%]", ".3g"), ("max_abs_err_rad", "max|e| [rad]", ".3e"))
+
+
 def render_variants(variants: list[tuple[str, dict]]) -> str:
-    """Side-by-side steady-state errors (the gravity-comp / payload comparison)."""
-    names = [name for name, _ in variants]
-    lines = ["steady-state error per joint [rad] (mean of q_ref - q over the last 0.2 s):",
-             "joint  " + "  ".join(f"{n:>24}" for n in names)]
+    """The variants side by side: one row per variant and metric, one column per joint.
+
+    A variant whose report carries ``fixed_point`` (a hold scenario) gets its analytic rest
+    point (and, with plant friction, the band a stuck joint may rest in) under its measured
+    steady-state error: the gravity-comp comparison of seed 000."""
     n = max(len(r["joints"]) for _, r in variants)
-    for j in range(n):
-        cells = []
-        for _, r in variants:
-            js = r["joints"]
-            cells.append(f"{_f(js[j]['ss_err_rad'], '+.3e') if j < len(js) else '-':>24}")
-        lines.append(f"{j + 1:>5}  " + "  ".join(cells))
+    holds = all(r.get("fixed_point") for _, r in variants)
+    metrics = [m for m in VARIANT_METRICS if not (holds and m[0] in ("overshoot_pct", "rmse_rad"))]
+    width = max(len(name) for name, _ in variants) + 2
+    head = " " * width + f"{'':<15}" + "".join(f"{'joint ' + str(j + 1):>12}" for j in range(n))
+    lines = ["comparison per joint (ss err = mean of q_ref - q over the last 0.2 s"
+             + ("; analytic = the law's rest point on the true arm" if holds else "") + "):", head]
+    for name, r in variants:
+        js = r["joints"]
+        label = name
+        for key, title, fmt in metrics:
+            cells = "".join(f"{_f(js[j].get(key), fmt) if j < len(js) else '-':>12}" for j in range(n))
+            lines.append(f"{label:<{width}}{title:<15}{cells}")
+            label = ""
+        fp = r.get("fixed_point")
+        if fp:
+            cells = "".join(f"{fp['ss_err_rad'][j]:>+12.3e}" for j in range(n))
+            lines.append(f"{'':<{width}}{'analytic':<15}{cells}")
+            if fp.get("band_rad"):
+                lines.append(f"{'':<{width}}{'rest band':<15}" + "".join(
+                    f"{'%+.3f' % fp['band_rad'][j][0]:>12}" for j in range(n)))
+                lines.append(f"{'':<{width}}{'  (lo..hi)':<15}" + "".join(
+                    f"{'%+.3f' % fp['band_rad'][j][1]:>12}" for j in range(n)))
     return "\n".join(lines)

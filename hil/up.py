@@ -232,6 +232,8 @@ def _run(args: argparse.Namespace, cfg, variants) -> int:
                 vcfg = with_recording(vcfg, variant_record_path(cfg.record.path, i + 1))
             rep, vcode = run_session(vcfg, workdir / f"variant{i + 1}", tty=tty,
                                      label=f"{cfg.scenario.name}: {v.name}")
+            if (fp := R.fixed_point(vcfg)) is not None:
+                rep["fixed_point"] = fp
             results.append((v.name, rep))
             code = max(code, vcode)
             if not args.json:

@@ -187,6 +187,25 @@ class SmithConfig:
 
 
 @dataclass(frozen=True)
+class FrictionConfig:
+    """Friction compensation from the nominal model (controller_target/control/friction.py)."""
+
+    compensation: str = _opt("nominal", "'nominal': add the nominal model's friction at the "
+                             "intended velocity qd_ref + lambda (q_ref - q), times the thermal "
+                             "gain; 'none': off (the seed's bare PD + G)",
+                             choices=("none", "nominal"))
+    error_gain_per_s: float = _opt(5.0, "lambda: how strongly a position error turns the "
+                                   "Coulomb compensation on in a hold (0 = feed-forward of "
+                                   "qd_ref only)", unit="1/s", ge=0.0)
+    smoothing_rad_s: float = _opt(0.005, "velocity scale v_s of the compensation's smooth sign "
+                                  "tanh(v / v_s)", unit="rad/s", gt=0.0)
+    temp_points_c: Any = _opt([25.0], "winding temperatures of the gain table (increasing)",
+                              unit="degC", kind="floats")
+    gain_points: Any = _opt([1.0], "compensation gain at each temp_points_c (linear between, "
+                            "flat beyond; seed 002 section 3.2)", kind="floats", ge=0.0)
+
+
+@dataclass(frozen=True)
 class SafetyConfig:
     """Safety state machine limits."""
 
@@ -232,7 +251,8 @@ class ControllerConfig:
     anti_windup: str = _opt("back_calculation", "PID anti-windup scheme",
                             choices=("back_calculation", "conditional"))
     gravity_comp: bool = _opt(True, "add the nominal model's gravity torque g(q)")
-    computed_torque_ff: bool = _opt(False, "add the nominal inverse dynamics of the reference")
+    computed_torque_ff: bool = _opt(True, "add the nominal inverse dynamics of the reference "
+                                    "(minus g at q_ref when gravity_comp adds g(q))")
     friction_comp_kf: Any = _opt(0.0, "Coulomb friction feed-forward Kf sign(qd_ref)", unit="N m",
                                  kind="joints", ge=0.0)
     torque_limit_nm: Any = _opt(150.0, "torque saturation of the law output (seed 000: 150)",
@@ -242,6 +262,7 @@ class ControllerConfig:
     pwm: PwmConfig = _section(PwmConfig)
     delays: DelayConfig = _section(DelayConfig)
     smith: SmithConfig = _section(SmithConfig)
+    friction: FrictionConfig = _section(FrictionConfig)
     safety: SafetyConfig = _section(SafetyConfig)
     nominal: NominalConfig = _section(NominalConfig)
 

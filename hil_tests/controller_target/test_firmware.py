@@ -16,6 +16,11 @@ KP = np.array([100, 150, 80, 40, 30, 20], dtype=float)
 
 
 def hold(**controller):
+    """A hold of Q_REF on a frictionless plant with the bare law (no friction compensation,
+    which would add its own torque at rest, see hil_tests/hil/test_report.py; no computed
+    torque, whose rne(q_ref) includes g(q_ref) when gravity_comp is off)."""
+    controller.setdefault("friction", {"compensation": "none"})
+    controller.setdefault("computed_torque_ff", False)
     cfg = from_dict({
         "plant": {"friction": "none"},
         "controller": controller,

@@ -47,11 +47,20 @@ def test_gravity_comp_scenario_prints_both_steady_state_errors():
     assert r.returncode == 0, r.stderr
     rep = json.loads(r.stdout)
     names = [v["name"] for v in rep["variants"]]
-    assert names == ["PD only", "PD + gravity"]
-    pd, pdg = (abs(v["joints"][1]["ss_err_rad"]) for v in rep["variants"])
+    assert names == [f"{law}, friction {f}" for f in ("off", "on")
+                     for law in ("PD only", "PD + G", "PD + G + FC")]
+    pd, pdg, pdgf = (abs(v["joints"][1]["ss_err_rad"]) for v in rep["variants"][:3])
     assert pd > 10 * pdg  # joint 2 sags without compensation
+    for v in rep["variants"]:   # each measured error next to its analytic rest point
+        ss = [j["ss_err_rad"] for j in v["joints"]]
+        fp = v["fixed_point"]["ss_err_rad"]
+        if "friction off" in v["name"]:
+            assert abs(ss[1] - fp[1]) < 2e-3, (v["name"], ss, fp)
+        else:
+            lo, hi = v["fixed_point"]["band_rad"][1]
+            assert lo - 1e-4 <= ss[1] <= hi + 1e-4, (v["name"], ss, v["fixed_point"])
     text = hil("up", "--scenario", "gravity-comp", "--port", "0", "--admin-port", "0").stdout
-    assert "steady-state error per joint" in text and "PD only" in text and "PD + gravity" in text
+    assert "comparison per joint" in text and "analytic" in text and "PD + G + FC" in text
 
 
 @pytest.mark.parametrize("args,message", [
