@@ -33,7 +33,7 @@ from protocol.config import Config
 from protocol.stats import LatencyStats
 
 from .link import LinkError, LinkLost, LinkMismatch, PlantLink
-from .lockstep import LockstepController, transport_ticks
+from .lockstep import LockstepController, transport_delay_s, transport_ticks
 
 log = logging.getLogger("controller")
 
@@ -238,7 +238,7 @@ class Executive:
         # to anything runnable until 50 us before the release.
         clock = RealClock(spin_s=self.cfg.controller.wake_spin_s, yield_until_s=50e-6)
         T = self.period_s
-        delay_s = self.transport_ticks * T
+        delay_s = transport_delay_s(self.cfg)   # exact: the wall clock keeps fractions
         inbox: deque = deque()   # (release_time, frame) when a transport delay is set
         outbox: deque = deque()  # (send_time, duty, enable, ack, t)
         next_connect = -math.inf
@@ -335,5 +335,7 @@ class Executive:
         if self.link.wire.value == "framed" and frame.ack in self._sent_at:
             rtt = now - self._sent_at.pop(frame.ack)
             self.stats.rtt.add(rtt)
+            # the firmware's loop delay: its latency and the emulated transport, plus the wire
+            self.fw.observe_round_trip(rtt + self.latency_s + 2 * transport_delay_s(self.cfg))
             return rtt
         return math.nan

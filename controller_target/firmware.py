@@ -34,7 +34,8 @@ from .control.friction import FrictionCompParams, friction_compensation
 from .control.pd import pd_gravity
 from .hal import ParameterError
 from .control.pid import PidParams, pid_init, pid_step
-from .control.smith import NominalDynamics, SmithParams, SmithPredictor
+from .control.smith import (AUTO_DELAY_FACTOR, NominalDynamics, SmithParams, SmithPredictor,
+                            fractional_ticks)
 from .gains import default_gains
 from .hal.encoder import EncoderParams, EncoderReader, counter_value
 from .hal.pwm import PwmParams, duty_to_torque, torque_to_duty
@@ -49,6 +50,7 @@ from .thermal import ThermalParams, derating_factor, thermal_init, thermal_step
 log = logging.getLogger("controller")
 
 INIT_FRAMES = 3           # valid frames INIT_CHECK wants before READY
+AUTO_RTT_FRAMES = 20      # round trips whose median sets the 'auto' Smith delay
 GAIN_MAX = 1e5            # admin bound on kp, kd, ki (N m/rad and friends)
 LINK_EVENTS = {"link_lost": Event.LINK_LOST, "stale": Event.STALE_DATA,
                "stalled": Event.LINK_LOST, "refused": Event.LINK_LOST,
@@ -106,6 +108,8 @@ class Firmware:
         self._set_smith(SmithParams.from_config(c.smith, self.T, self.loop_delay_s,
                                                 substeps=c.smith.substeps,
                                                 drift_gain=c.smith.drift_gain))
+        self._rtt_s: list[float] | None = None   # realtime framed 'auto': round trips measured
+        self._smith_auto_notes(cfg)
         estop_ramp_ticks(c.safety.estop_ramp_ms, self.T)  # validates the ramp (<= 5 ms)
         sc = cfg.scenario
         self.waypoints = []
@@ -172,6 +176,47 @@ class Firmware:
     def _set_smith(self, params: SmithParams) -> None:
         self.smith_p = params
         self.smith = SmithPredictor(self._dyn, params) if params.delay_ticks > 0 else None
+        if self.cfg.controller.smith.enabled and params.delay_ticks < 0.5:
+            log.warning("Smith predictor: the modelled delay is %.3g tick(s) (%.3g us), under "
+                        "half a control period: it is modelled as a fraction of a tick and "
+                        "changes the feedback very little (delays below a tick cost little "
+                        "phase); set link.delay_ms or controller.smith.delay_s for a longer one",
+                        params.delay_ticks, params.delay_ticks * self.T * 1e6)
+
+    def _smith_auto_notes(self, cfg: Config) -> None:
+        """``delay_s = 'auto'``: 1.2 x the MEASURED round trip where the wire lets the firmware
+        measure it (realtime, framed: the state frame's ack names the last command the plant
+        applied), else 1.2 x the configured loop delay (lockstep: time is simulated, the
+        configured delay is the delay; raw wire: no sequence numbers, said once)."""
+        sm = cfg.controller.smith
+        if not (sm.enabled and sm.delay_s == "auto") or cfg.link.mode != "realtime":
+            return
+        if cfg.link.wire == "framed":
+            self._rtt_s = []
+        else:
+            log.warning("Smith predictor delay 'auto' on the raw wire: it has no sequence "
+                        "numbers to measure the round trip with, so the predictor models 1.2 x "
+                        "the configured loop delay (%.3g ms); use link.wire = 'framed' to "
+                        "measure it", self.loop_delay_s * 1e3)
+
+    def observe_round_trip(self, rtt_s: float) -> None:
+        """A measured loop delay [s] (command computed -> its state frame back), from the
+        executive. 'auto' takes the median of the first :data:`AUTO_RTT_FRAMES` as the delay."""
+        if self._rtt_s is None or not math.isfinite(rtt_s) or rtt_s <= 0:
+            return
+        self._rtt_s.append(rtt_s)
+        if len(self._rtt_s) < AUTO_RTT_FRAMES:
+            return
+        median = float(np.median(self._rtt_s))
+        self._rtt_s = None
+        sp = self.smith_p
+        self._set_smith(SmithParams(fractional_ticks(AUTO_DELAY_FACTOR * median, self.T), self.T,
+                                    sp.substeps, sp.drift_gain))
+        text = (f"Smith predictor delay 'auto': measured round trip {median * 1e3:.3g} ms "
+                f"(median of {AUTO_RTT_FRAMES} frames) -> models {self.smith_p.delay_ticks:.3g} "
+                "ticks (x 1.2)")
+        log.info(text)
+        self._emit("smith", text)
 
     @property
     def state(self) -> State:
@@ -466,7 +511,7 @@ class Firmware:
                     or not 0 <= v <= 10.0:
                 return {"ok": False, "error": f"smith_delay_s = {v!r}: expected seconds in [0, 10] "
                                               "(0 turns the predictor off)"}
-            smith = SmithParams(int(round(v / self.T)), self.T, self.smith_p.substeps,
+            smith = SmithParams(fractional_ticks(v, self.T), self.T, self.smith_p.substeps,
                                 self.smith_p.drift_gain)
         if not new and smith is None:
             return {"ok": False, "error": "set needs at least one of kp, kd, ki, friction_comp_kf, "
@@ -522,7 +567,7 @@ class Firmware:
         data = self.record.data
         n = self.n
         joints = tracking_metrics(data[:, 0], data[:, 1:1 + n], data[:, 1 + n:],
-                                  lag_ticks=self.smith_p.delay_ticks)
+                                  lag_ticks=int(round(self.smith_p.delay_ticks)))
         return {"joints": joints, "states": self.events, "gain_changes": self.gain_changes,
                 "refusals": [{"tick": r.tick, "state": r.state.value, "event": r.event.value,
                               "reason": r.reason} for r in self.sm.refusals],

@@ -189,7 +189,7 @@ def run_realtime_sim(cfg: Config, duration_s: float | None = None, *, on_step=No
     None, ``cmd`` the command it sent or None). Returns the Session with ``link_stats``
     and ``exit_detail`` added.
     """
-    from controller_target.lockstep import command_frame, transport_ticks
+    from controller_target.lockstep import command_frame, transport_delay_s
 
     faults = fault_set(cfg)
     s = make_session(cfg)
@@ -207,7 +207,7 @@ def run_realtime_sim(cfg: Config, duration_s: float | None = None, *, on_step=No
     h = 1.0 / rate
     d = cfg.controller.delays
     latency_s = (d.sensor_us + d.compute_us + d.actuation_us) * 1e-6
-    delay_s = transport_ticks(cfg) * T     # whole ticks, as the executive and lockstep
+    delay_s = transport_delay_s(cfg)       # exact, as the executive (lockstep interpolates)
     stats = LinkStats()
     timeout = cfg.plant.cmd_timeout_s
     duration = cfg.scenario.duration_s if duration_s is None else duration_s

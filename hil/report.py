@@ -123,6 +123,19 @@ VARIANT_METRICS = (("rmse_rad", "rmse [rad]", ".3e"), ("ss_err_rad", "ss err [ra
                    ("overshoot_pct", "overshoot [%]", ".3g"), ("max_abs_err_rad", "max|e| [rad]", ".3e"))
 
 
+def _ending(rep: dict) -> str:
+    """How the variant's run ended: its state at the end (before the shutdown at the end of a
+    fixed-length run), or the fault that e-stopped it."""
+    states = [s for s in rep.get("states", [])
+              if not (s.get("event") == "estop_request" and "shutting down" in s.get("cause", ""))]
+    fault = next((s for s in states if s.get("state") == "ESTOP"), None)
+    if fault is None:
+        final = states[-1]["state"] if states else (rep.get("final_state") or "-")
+        return f"{final}, exit {rep.get('exit', '-')}"
+    return (f"e-stopped: {fault['event']} at t = {fault['t_s']:.3f} s "
+            "(metrics cover the ticks until then)")
+
+
 def render_variants(variants: list[tuple[str, dict]]) -> str:
     """The variants side by side: one row per variant and metric, one column per joint.
 
@@ -143,6 +156,11 @@ def render_variants(variants: list[tuple[str, dict]]) -> str:
             cells = "".join(f"{_f(js[j].get(key), fmt) if j < len(js) else '-':>12}" for j in range(n))
             lines.append(f"{label:<{width}}{title:<15}{cells}")
             label = ""
+        lag = [js[j].get("rmse_lag_comp_rad") for j in range(len(js))]
+        if any(x is not None for x in lag):
+            lines.append(f"{'':<{width}}{'rmse lag-comp':<15}"
+                         + "".join(f"{_f(x, '.3e'):>12}" for x in lag))
+        lines.append(f"{'':<{width}}{'ended':<15}{_ending(r)}")
         fp = r.get("fixed_point")
         if fp:
             cells = "".join(f"{fp['ss_err_rad'][j]:>+12.3e}" for j in range(n))

@@ -178,8 +178,11 @@ class SmithConfig:
     """Smith predictor for a known loop delay."""
 
     enabled: bool = _opt(False, "compensate the loop delay with a Smith predictor")
-    delay_s: Any = _opt("auto", "modelled delay, or 'auto' = 1.2 x the configured loop delay "
-                        "(seed 002 section 6.2)", unit="s", kind="auto_float", ge=0.0)
+    delay_s: Any = _opt("auto", "modelled loop delay (fractions of a tick interpolated), or "
+                        "'auto' = 1.2 x the round trip (seed 002 section 6.2): measured, median "
+                        "of the first 20 frames, in realtime on the framed wire; else the "
+                        "configured 2 x link.delay_ms + controller.delays", unit="s",
+                        kind="auto_float", ge=0.0)
     substeps: int = _opt(2, "semi-implicit Euler steps of the internal model per control period "
                          "(2 is stable for the PUMA560 at 1 kHz; each costs one ABA)", ge=1)
     drift_gain: float = _opt(0.05, "per-tick pull of the model towards the measurement "

@@ -44,8 +44,17 @@ measurement of tick k. The first call (and the first after :meth:`~SmithPredicto
 initialises the model and its history from the measurement, the arm assumed at rest before.
 With ``d = 0`` the predictor is a pass-through and runs no model.
 
-Delay: ``controller.smith.delay_s``, or ``'auto'`` = 1.2 x the configured loop delay (the
-seed's margin), in whole ticks (nearest, :func:`controller_target.hal.delay.delay_ticks`).
+Delay: ``controller.smith.delay_s``, or ``'auto'`` = 1.2 x the loop delay (the seed's
+margin: "τ取实测值的1.2倍"); the firmware measures the round trip on the framed wire in
+realtime and otherwise uses the configured one (firmware.py). The delay is a REAL number of
+ticks d = n + f (0 <= f < 1), not rounded: the delayed model output is interpolated,
+
+    y_model[k - d] = (1 - f) y_model[k - n] + f y_model[k - n - 1]
+
+so a 0.15-tick delay (the seed's 125 us loop at 1 kHz, x 1.2) is modelled as 0.15 ticks
+rather than rounded to a pass-through. Linear interpolation is a first-order fractional
+delay: exact for signals linear over a tick, a gain error of ``1 - cos(w T / 2)``-order at
+frequency w (1e-4 at 10 Hz, 1 kHz), negligible inside the loop's bandwidth.
 """
 
 from __future__ import annotations
@@ -57,23 +66,29 @@ from typing import Any
 import numpy as np
 
 from ..hal import ParameterError, joint_array, set_frozen, whole_number
-from ..hal.delay import delay_ticks
 
 AUTO_DELAY_FACTOR = 1.2  # seed 002 section 6.2: model 1.2 x the measured delay
+MAX_DELAY_TICKS = 10_000
 
 
 @dataclass(frozen=True)
 class SmithParams:
-    """delay_ticks: modelled loop delay d (>= 0; 0 = pass-through); period_s: control period
-    [s]; substeps: model integration steps per period (>= 1); drift_gain: L per tick, [0, 1]."""
+    """delay_ticks: modelled loop delay d in ticks, a real number >= 0 (0 = pass-through;
+    fractions interpolated, module docstring); period_s: control period [s]; substeps: model
+    integration steps per period (>= 1); drift_gain: L per tick, [0, 1]."""
 
-    delay_ticks: int
+    delay_ticks: float
     period_s: float
     substeps: int = 5
     drift_gain: float = 0.05
 
     def __post_init__(self) -> None:
-        set_frozen(self, delay_ticks=whole_number(self.delay_ticks, "delay_ticks", 0, "ticks"),
+        d = self.delay_ticks
+        if isinstance(d, bool) or not isinstance(d, (int, float)) or not math.isfinite(d) \
+                or d < 0 or d > MAX_DELAY_TICKS:
+            raise ParameterError(f"delay_ticks = {d!r}: expected a delay of 0..{MAX_DELAY_TICKS} "
+                                 "ticks (a real number; 0 turns the predictor off)")
+        set_frozen(self, delay_ticks=float(d) if d != int(d) else int(d),
                    substeps=whole_number(self.substeps, "substeps", 1))
         if not (math.isfinite(self.period_s) and self.period_s > 0.0):
             raise ParameterError(f"period_s = {self.period_s!r}: expected a period > 0 s")
@@ -85,15 +100,22 @@ class SmithParams:
     def from_config(cls, smith: Any, period_s: float, loop_delay_s: float, substeps: int = 5,
                     drift_gain: float = 0.05) -> "SmithParams":
         """From ``[controller.smith]``: disabled -> d = 0 (pass-through); ``delay_s = 'auto'``
-        -> d = ticks of 1.2 x ``loop_delay_s`` (the configured round-trip delay [s])."""
+        -> d = 1.2 x ``loop_delay_s`` (the round-trip delay [s]) / T, a real number of ticks."""
         if not smith.enabled:
             ticks = 0
         elif smith.delay_s == "auto":
-            ticks = delay_ticks(AUTO_DELAY_FACTOR * loop_delay_s, period_s)
+            ticks = fractional_ticks(AUTO_DELAY_FACTOR * loop_delay_s, period_s)
         else:
-            ticks = delay_ticks(float(smith.delay_s), period_s)
+            ticks = fractional_ticks(float(smith.delay_s), period_s)
         return cls(delay_ticks=ticks, period_s=period_s, substeps=substeps,
                    drift_gain=drift_gain)
+
+
+def fractional_ticks(delay_s: float, period_s: float) -> float:
+    """``delay_s / period_s`` as a real number of ticks, snapped to a whole number within 1e-9
+    (so 10 ms / 1 ms is exactly 10)."""
+    ratio = delay_s / period_s
+    return int(round(ratio)) if abs(ratio - round(ratio)) < 1e-9 * max(1.0, ratio) else ratio
 
 
 class NominalDynamics:
@@ -175,10 +197,13 @@ class SmithPredictor:
         self.dynamics = dynamics
         self.params = params
         n, d = dynamics.n, params.delay_ticks
+        self._whole = int(math.floor(d))
+        self._frac = d - self._whole
         self._q = np.zeros(n)
         self._qd = np.zeros(n)
-        self._hist_q = np.zeros((d, n))
-        self._hist_qd = np.zeros((d, n))
+        # y_model[k - whole - 1 .. k - 1], oldest at index _i
+        self._hist_q = np.zeros((self._whole + 1, n))
+        self._hist_qd = np.zeros((self._whole + 1, n))
         self._i = 0
         self._started = False
 
@@ -222,10 +247,16 @@ class SmithPredictor:
                                      "the drives are off)")
             self._q, self._qd = self.dynamics.advance(self._q, self._qd, tau_sent_nm,
                                                       p.period_s, p.substeps)
-        i = self._i
-        q_old, qd_old = self._hist_q[i].copy(), self._hist_qd[i].copy()   # y_model[k - d]
+        i, m, f = self._i, self._whole + 1, self._frac
+        if self._whole == 0:                                               # y_model[k - n]
+            qa, qda = self._q, self._qd
+        else:
+            qa, qda = self._hist_q[(i + 1) % m], self._hist_qd[(i + 1) % m]
+        qb, qdb = self._hist_q[i], self._hist_qd[i]                        # y_model[k - n - 1]
+        q_old = (1.0 - f) * qa + f * qb                                    # y_model[k - d]
+        qd_old = (1.0 - f) * qda + f * qdb
         self._hist_q[i], self._hist_qd[i] = self._q, self._qd              # y_model[k]
-        self._i = (i + 1) % d
+        self._i = (i + 1) % m
         q_fb = q_m + (self._q - q_old)
         qd_fb = qd_m + (self._qd - qd_old)
         if p.drift_gain > 0.0:

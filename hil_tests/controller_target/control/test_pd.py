@@ -1,6 +1,7 @@
 """PD + gravity: the law by hand, and steady states on the PUMA560 against the fixed point."""
 
 import numpy as np
+import pytest
 from numpy.testing import assert_allclose
 
 from controller_target.control.pd import PUMA560_KD, PUMA560_KP, pd_gravity
@@ -66,3 +67,21 @@ def test_a_15_percent_heavier_link_3_in_the_nominal_model_shows_up_as_predicted(
     q_star = fixed_point(puma, nominal.gravload)
     assert np.abs(q_star - Q_REF).max() > 1e-3
     assert_allclose(q, q_star, atol=1e-6)
+
+
+def test_the_hold_fixed_point_of_a_pendulum_against_newtons_method():
+    # one joint, g(q) = m g l sin(q) = 30 sin(q) N m, Kp = 100: Kp e = 30 sin(q_ref - e)
+    from controller_target.control.pd import hold_fixed_point
+    g = lambda q: 30.0 * np.sin(q)  # noqa: E731
+    q_ref = np.array([1.0])
+    e = hold_fixed_point(q_ref, 100.0, g)
+    x = 0.0
+    for _ in range(50):   # Newton on f(x) = 100 x - 30 sin(1 - x)
+        x -= (100 * x - 30 * np.sin(1 - x)) / (100 + 30 * np.cos(1 - x))
+    assert e[0] == pytest.approx(x, abs=1e-12) and x > 0.2
+    assert abs(hold_fixed_point(q_ref, 100.0, g, g)[0]) < 1e-12     # exact compensation
+    # an error-driven compensation c(e) = 20 tanh(e / 1e-3) on top: 100 e + c(e) = g
+    c = lambda e: 20.0 * np.tanh(e / 1e-3)  # noqa: E731
+    e2 = hold_fixed_point(q_ref, 100.0, g, comp=c)[0]
+    assert 100 * e2 + c(e2) == pytest.approx(30 * np.sin(1 - e2), abs=1e-9)
+    assert e2 < x

@@ -197,3 +197,31 @@ def test_drift_correction_keeps_a_mismatched_predictor_useful(puma, rigid_arm):
     assert rmse_s < 0.5 * rmse_d
     assert rmse_s < 1.25 * rmse_0
     assert rmse_s < 0.5 * rmse_l0  # the open-loop model drifts without the correction
+
+
+def test_a_fractional_delay_interpolates_the_model_history():
+    # free mass, tau = 4 N m, J = 2: qd_model[k] = 2e-3 k (1 substep). With d = 2.25 ticks the
+    # fed-back velocity is qd_model[k] - (0.75 qd_model[k - 2] + 0.25 qd_model[k - 3]).
+    sp = SmithPredictor(NominalDynamics.from_model(FreeMass(), EPS),
+                        SmithParams(2.25, DT, substeps=1, drift_gain=0.0))
+    sp.update(np.zeros(1), np.zeros(1))
+    for k in range(1, 11):
+        _, qd_fb = sp.update(np.zeros(1), np.zeros(1), np.array([4.0]))
+        model = lambda i: 2e-3 * max(i, 0)  # noqa: E731
+        assert qd_fb[0] == pytest.approx(model(k) - (0.75 * model(k - 2) + 0.25 * model(k - 3)))
+    # a whole delay is the old predictor bit for bit, a fraction below one tick is not zero
+    assert SmithParams(3.0, DT).delay_ticks == 3 and isinstance(SmithParams(3.0, DT).delay_ticks, int)
+    sub = SmithPredictor(NominalDynamics.from_model(FreeMass(), EPS),
+                         SmithParams(0.15, DT, substeps=1, drift_gain=0.0))
+    sub.update(np.zeros(1), np.zeros(1))
+    _, qd_fb = sub.update(np.zeros(1), np.zeros(1), np.array([4.0]))
+    assert qd_fb[0] == pytest.approx(0.15 * 2e-3)
+
+
+def test_auto_delay_is_1_2_x_the_loop_delay_in_fractional_ticks():
+    from protocol.config import Config
+    sm = Config().controller.smith
+    on = type(sm)(enabled=True)
+    assert SmithParams.from_config(on, DT, 125e-6).delay_ticks == pytest.approx(0.15)
+    assert SmithParams.from_config(on, DT, 16.125e-3).delay_ticks == pytest.approx(19.35)
+    assert SmithParams.from_config(sm, DT, 16.125e-3).delay_ticks == 0   # disabled
