@@ -36,6 +36,7 @@ from .hal import ParameterError
 from .control.pid import PidParams, pid_init, pid_step
 from .control.smith import (AUTO_DELAY_FACTOR, NominalDynamics, SmithParams, SmithPredictor,
                             fractional_ticks)
+from .estimation.velocity_observers import ObserverParams, VelocityObserver
 from .gains import default_gains
 from .hal.encoder import EncoderParams, EncoderReader, counter_value
 from .hal.pwm import PwmParams, duty_to_torque, torque_to_duty
@@ -108,6 +109,8 @@ class Firmware:
         self._set_smith(SmithParams.from_config(c.smith, self.T, self.loop_delay_s,
                                                 substeps=c.smith.substeps,
                                                 drift_gain=c.smith.drift_gain))
+        self.observer = None if c.velocity.observer == "difference" else VelocityObserver(
+            self._dyn, ObserverParams.from_config(c.velocity), self.enc.resolution_rad)
         self._rtt_s: list[float] | None = None   # realtime framed 'auto': round trips measured
         self._smith_auto_notes(cfg)
         estop_ramp_ticks(c.safety.estop_ramp_ms, self.T)  # validates the ramp (<= 5 ms)
@@ -374,11 +377,15 @@ class Firmware:
         if self.vel is None:
             self.vel = velocity_init(q)
             qd = np.zeros(self.n)
+            if self.observer is not None:
+                self.observer.reset(q)
         else:
             # the time since the last sample, not the nominal period: after missed ticks or
             # stale frames (realtime) dividing by T would inflate the velocity (and Kd qd)
             dt = max(self.T, t_s - self.t_sample)
             self.vel, qd = velocity_step(self.vel, q, self.vel_p, dt)
+            if self.observer is not None:
+                qd = self.observer.step(q, self.tau_sent, dt)
         self.t_sample = t_s
         self.q, self.qd = q, qd
         self.have_q = True

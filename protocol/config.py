@@ -151,9 +151,23 @@ class EncoderConfig:
 
 @dataclass(frozen=True)
 class VelocityConfig:
-    """Velocity estimate from encoder counts: difference, then a first-order low-pass."""
+    """Velocity estimate from encoder counts: filtered difference or an observer."""
 
     cutoff_hz: float = _opt(150.0, "low-pass cutoff of the velocity estimate", unit="Hz", gt=0.0)
+    observer: str = _opt("difference", "velocity estimate: the filtered difference, an EKF or a "
+                         "sliding-mode observer on the nominal model, or 'switched' (EKF at low "
+                         "speed, SMO at high speed, seed 002 section 3.3)",
+                         choices=("difference", "ekf", "smo", "switched"))
+    ekf_accel_noise_rad_s2: float = _opt(1.0, "EKF process noise: std of the acceleration the "
+                                         "nominal model misses", unit="rad/s^2", gt=0.0)
+    smo_bandwidth_hz: float = _opt(40.0, "SMO bandwidth inside its boundary layer (both poles)",
+                                   unit="Hz", gt=0.0)
+    smo_boundary_rad_s: float = _opt(0.02, "SMO boundary layer phi of sat(s / phi) (seed: "
+                                     "0.01-0.05 rad/s)", unit="rad/s", gt=0.0)
+    switch_speed_rad_s: float = _opt(0.5, "'switched': EKF below, SMO above this joint speed",
+                                     unit="rad/s", gt=0.0)
+    switch_hysteresis_rad_s: float = _opt(0.1, "'switched': half-width of the hysteresis band "
+                                          "around switch_speed_rad_s", unit="rad/s", ge=0.0)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,1 @@
+"""Estimators of the firmware beyond the HAL's filtered difference: velocity observers."""
