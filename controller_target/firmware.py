@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from typing import Any
 
 import numpy as np
@@ -43,6 +44,7 @@ from .hal.pwm import PwmParams, duty_to_torque, torque_to_duty
 from .hal.velocity import VelocityParams, velocity_init, velocity_step
 from .metrics import tracking_metrics
 from .reference import CartesianTarget, ReferencePlan
+from .scheduler import RateTable
 from .safety import (DRIVES_ON, Event, SafetyMachine, SafetyParams, State, check_soft_limits,
                      check_stale, check_temperature, check_torque, estop_duty,
                      estop_ramp_ticks)
@@ -85,6 +87,9 @@ class Firmware:
         self.model = model
         self.n = n = model.n
         self.T = c.period_s
+        self.rates = RateTable(c.rates, self.T)          # multi-rate tasks (scheduler.py)
+        self.T_pos = self.rates["position"].period_s     # the control law's own period
+        self._clock = time.perf_counter                  # task accounting only
         d = model.drive
         self.enc = EncoderParams.from_config(c.encoder, d)
         self.reader = EncoderReader(self.enc)
@@ -106,7 +111,7 @@ class Firmware:
         dl = c.delays
         self.loop_delay_s = 2 * cfg.link.delay_ms * 1e-3 + (dl.sensor_us + dl.compute_us + dl.actuation_us) * 1e-6
         self._dyn = NominalDynamics.from_model(model, cfg.plant.coulomb_smoothing_rad_s)
-        self._set_smith(SmithParams.from_config(c.smith, self.T, self.loop_delay_s,
+        self._set_smith(SmithParams.from_config(c.smith, self.T_pos, self.loop_delay_s,
                                                 substeps=c.smith.substeps,
                                                 drift_gain=c.smith.drift_gain))
         self.observer = None if c.velocity.observer == "difference" else VelocityObserver(
@@ -175,6 +180,8 @@ class Firmware:
         self.tick_k = 0
         self.t_s = 0.0
         self._t_control: float | None = None
+        self._traj: tuple | None = None      # (t_s, q_ref, qd_ref, qdd_ref, jerk) of the task loop
+        self._driving = False
 
     def _set_smith(self, params: SmithParams) -> None:
         self.smith_p = params
@@ -184,7 +191,7 @@ class Firmware:
                         "half a control period: it is modelled as a fraction of a tick and "
                         "changes the feedback very little (delays below a tick cost little "
                         "phase); set link.delay_ms or controller.smith.delay_s for a longer one",
-                        params.delay_ticks, params.delay_ticks * self.T * 1e6)
+                        params.delay_ticks, params.delay_ticks * self.T_pos * 1e6)
 
     def _smith_auto_notes(self, cfg: Config) -> None:
         """``delay_s = 'auto'``: 1.2 x the MEASURED round trip where the wire lets the firmware
@@ -213,7 +220,7 @@ class Firmware:
         median = float(np.median(self._rtt_s))
         self._rtt_s = None
         sp = self.smith_p
-        self._set_smith(SmithParams(fractional_ticks(AUTO_DELAY_FACTOR * median, self.T), self.T,
+        self._set_smith(SmithParams(fractional_ticks(AUTO_DELAY_FACTOR * median, self.T_pos), self.T_pos,
                                     sp.substeps, sp.drift_gain))
         text = (f"Smith predictor delay 'auto': measured round trip {median * 1e3:.3g} ms "
                 f"(median of {AUTO_RTT_FRAMES} frames) -> models {self.smith_p.delay_ticks:.3g} "
@@ -282,6 +289,14 @@ class Firmware:
                 self.plan_done = True
                 self.handle(Event.STOP, f"trajectory refused: {exc}")
 
+    def _trajectory_task(self, t_s: float) -> None:
+        """The task / trajectory loop: sample the plan (RUNNING only)."""
+        if self.sm.state is State.RUNNING and self.plan is not None:
+            # the sample now and the acceleration one task period ahead: the jerk in between
+            tp, period = t_s - self.plan_t0, self.rates["trajectory"].period_s
+            q, qd, qdd = self.plan.sample(tp)
+            self._traj = (t_s, q, qd, qdd, (self.plan.sample(tp + period)[2] - qdd) / period)
+
     def _plan_from_here(self) -> None:
         sc = self.cfg.scenario
         if self.plan is None:
@@ -291,6 +306,7 @@ class Firmware:
             idx = self.plan.segment_index(self.t_s - self.plan_t0)
             self.plan = self.plan.remaining_from(idx, self.q)
         self.plan_t0 = self.t_s
+        self._traj = None
         self.plan_done = not self.plan.segments
 
     def link_event(self, code: str, cause: str) -> None:
@@ -336,13 +352,24 @@ class Firmware:
         elif state is State.INIT_CHECK and frame is not None:
             self._init_check()
         state = sm.state
-        if state in DRIVES_ON:
+        traj, pos = self.rates["trajectory"], self.rates["position"]
+        if traj.due(k):   # the task loop first: the position loop uses its fresh sample
+            c0 = self._clock()
+            self._trajectory_task(t_s)
+            traj.account(self._clock() - c0)
+        c0 = self._clock() if pos.due(k) else None
+        if state in DRIVES_ON and (c0 is not None or not self._driving):
             duty = self._control(t_s)
+        elif state in DRIVES_ON:
+            duty = self.duty                  # the PWM compare registers hold until the next release
         elif state is State.ESTOP:
             duty = estop_duty(self.duty_at_estop, sm.ticks_in_state(k),
                               self.cfg.controller.safety.estop_ramp_ms, self.T)
         else:
             duty = np.zeros(self.n)
+        if c0 is not None:
+            pos.account(self._clock() - c0)
+        self._driving = state in DRIVES_ON
         if sm.state is State.ESTOP and not duty.any():
             self.handle(Event.DUTY_ZEROED, f"duty is zero {sm.ticks_in_state(k)} tick(s) after ESTOP")
         enable = sm.state in DRIVES_ON or (sm.state is State.ESTOP and bool(duty.any()))
@@ -411,8 +438,14 @@ class Firmware:
         qdd_ref = None
         if sm.state is State.RUNNING and self.plan is not None:
             tp = t_s - self.plan_t0
-            q_ref, qd_ref, qdd_ref = self.plan.sample(tp)
+            if self._traj is None:
+                self._trajectory_task(t_s)
+            t_k, q_k, qd_k, qdd_k, j_k = self._traj
+            h = t_s - t_k                      # constant-jerk hold of the task loop's sample
+            q_ref = q_k + h * (qd_k + h * (0.5 * qdd_k + h * j_k / 6.0))
+            qd_ref, qdd_ref = qd_k + h * (qdd_k + 0.5 * h * j_k), qdd_k + h * j_k
             if self.plan.done(tp):
+                q_ref, qd_ref, qdd_ref = self.plan.sample(tp)
                 self.plan_done = True
                 self.q_ref = q_ref
                 self.handle(Event.TRAJECTORY_DONE, "trajectory finished")
@@ -423,7 +456,7 @@ class Firmware:
         if self.smith is not None:
             # after missed ticks (realtime overruns) the arm moved on for every skipped period:
             # run the model through them too, or its prediction falls behind the real delay
-            missed = min(int(round((self.t_s - self._t_control) / self.T)) - 1, 50) \
+            missed = min(int(round((self.t_s - self._t_control) / self.T_pos)) - 1, 50) \
                 if self._t_control is not None else 0
             for _ in range(max(0, missed)):
                 self.smith.update(self.q, self.qd, self.tau_sent)
@@ -446,7 +479,7 @@ class Firmware:
             ff = ff + friction_compensation(q_ref, q_fb, qd_ref, self.temp_c, self.friction_p)
         limit = self.torque_limit * derating_factor(self.temp_c, self.thermal_p)
         if self.pid is not None:
-            self.integral, tau_unsat, tau = pid_step(self.integral, e, ed, self.pid, self.T, limit, ff)
+            self.integral, tau_unsat, tau = pid_step(self.integral, e, ed, self.pid, self.T_pos, limit, ff)
         else:
             tau_unsat = pd_gravity(q_fb, qd_fb, q_ref, qd_ref, self.kp, self.kd, ff)
             tau = np.clip(tau_unsat, -limit, limit)
@@ -489,7 +522,7 @@ class Firmware:
         return {"tick": self.tick_k, "t_s": round(self.t_s, 6), "state": self.sm.state.value,
                 "gains": {"kp": self.kp.tolist(), "kd": self.kd.tolist(), "ki": self.ki.tolist()},
                 "law": self.law, "friction_comp_kf": self.kf.tolist(),
-                "smith_delay_s": self.smith_p.delay_ticks * self.T,
+                "smith_delay_s": self.smith_p.delay_ticks * self.T_pos,
                 "q_rad": self.q.tolist(), "q_ref_rad": self.q_ref.tolist(),
                 "rmse_rad": [j["rmse_rad"] for j in joints],
                 "max_abs_err_rad": [j["max_abs_err_rad"] for j in joints],
@@ -518,7 +551,7 @@ class Firmware:
                     or not 0 <= v <= 10.0:
                 return {"ok": False, "error": f"smith_delay_s = {v!r}: expected seconds in [0, 10] "
                                               "(0 turns the predictor off)"}
-            smith = SmithParams(fractional_ticks(v, self.T), self.T, self.smith_p.substeps,
+            smith = SmithParams(fractional_ticks(v, self.T_pos), self.T_pos, self.smith_p.substeps,
                                 self.smith_p.drift_gain)
         if not new and smith is None:
             return {"ok": False, "error": "set needs at least one of kp, kd, ki, friction_comp_kf, "
@@ -531,8 +564,8 @@ class Firmware:
         if self.pid is not None and new.keys() & {"kp", "kd", "ki"}:
             self.pid = PidParams(self.kp, self.ki, self.kd, anti_windup=self.anti_windup)
         if smith is not None:
-            applied["smith_delay_s"] = {"old": self.smith_p.delay_ticks * self.T,
-                                        "new": smith.delay_ticks * self.T}
+            applied["smith_delay_s"] = {"old": self.smith_p.delay_ticks * self.T_pos,
+                                        "new": smith.delay_ticks * self.T_pos}
             self._set_smith(smith)
         change = {"tick": self.tick_k, "t_s": round(self.t_s, 6), "applied": applied,
                   "request": {k: v for k, v in req.items() if k != "cmd"}}
@@ -579,4 +612,5 @@ class Firmware:
                 "refusals": [{"tick": r.tick, "state": r.state.value, "event": r.event.value,
                               "reason": r.reason} for r in self.sm.refusals],
                 "stale_ticks": self.stale_ticks, "final_state": self.sm.state.value,
+                "tasks": self.rates.summary(),
                 "samples": int(len(data))}

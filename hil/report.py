@@ -30,6 +30,7 @@ def merge(controller: dict | None, plant: dict | None, *, mode: str, scenario: s
             "joints": c.get("joints", []), "timing": t, "states": c.get("states", []),
             "gain_changes": c.get("gain_changes", []), "refusals": c.get("refusals", []),
             "link_losses": c.get("link_losses", []), "final_state": c.get("final_state"),
+            "tasks": c.get("tasks", []),
             "plant": p, "exit": exit_}
 
 
@@ -60,6 +61,11 @@ def render(rep: dict) -> str:
     if comp.get("count"):
         line += f", tick compute p99 {comp['p99']} us"
     lines.append(line)
+    for task in rep.get("tasks") or []:
+        ex = task.get("exec_us") or {}
+        lines.append(f"        task {task['task']:<10} {task['rate_hz']:g} Hz: {task['releases']} "
+                     f"releases, {task['overruns']} overruns (exec > period), exec p99/max "
+                     f"{_f(ex.get('p99'))}/{_f(ex.get('max'))} us")
     lines.append(f"        stale ticks {t.get('stale_ticks', 0)}, drive-watchdog trips "
                  f"{t.get('watchdog_trips', 0)}, reconnects {t.get('reconnects', 0)}")
     if rep["states"]:

@@ -223,6 +223,17 @@ class FrictionConfig:
 
 
 @dataclass(frozen=True)
+class RatesConfig:
+    """Multi-rate firmware: tasks released inside the timer interrupt (controller_target/scheduler.py)."""
+
+    position_hz: float = _opt(1000.0, "position loop (control law, PWM update) rate: the timer "
+                              "rate 1 / period_s divided by a whole number (the seed also names "
+                              "10 ms position loops: 100)", unit="Hz", gt=0.0)
+    trajectory_hz: float = _opt(100.0, "task / trajectory loop rate (reference sampled, then "
+                                "extrapolated by the position loop)", unit="Hz", gt=0.0)
+
+
+@dataclass(frozen=True)
 class SafetyConfig:
     """Safety state machine limits."""
 
@@ -280,6 +291,7 @@ class ControllerConfig:
     delays: DelayConfig = _section(DelayConfig)
     smith: SmithConfig = _section(SmithConfig)
     friction: FrictionConfig = _section(FrictionConfig)
+    rates: RatesConfig = _section(RatesConfig)
     safety: SafetyConfig = _section(SafetyConfig)
     nominal: NominalConfig = _section(NominalConfig)
 
