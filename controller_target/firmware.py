@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from typing import Any
 
 import numpy as np
@@ -31,18 +32,21 @@ from protocol.stats import BoundedLog
 from robot_model import RobotModel
 
 from .control.feedforward import coulomb_feedforward, rne_nominal
+from .control.friction import FrictionCompParams, friction_compensation
 from .control.pd import pd_gravity
 from .hal import ParameterError
 from .control.pid import PidParams, pid_init, pid_step
-from .control.smith import NominalDynamics, SmithParams, SmithPredictor
+from .control.smith import (AUTO_DELAY_FACTOR, NominalDynamics, SmithParams, SmithPredictor,
+                            fractional_ticks)
+from .estimation.velocity_observers import ObserverParams, VelocityObserver
 from .gains import default_gains
-from .hal.delay import delay_ticks
 from .hal.encoder import EncoderParams, EncoderReader, counter_value
 from .hal.pwm import PwmParams, duty_to_torque, torque_to_duty
 from .hal.velocity import VelocityParams, velocity_init, velocity_step
 from .admin_requests import Request, RequestError, parse_request
 from .metrics import TrackingAccumulator
 from .reference import CartesianTarget, ReferencePlan
+from .scheduler import RateTable
 from .safety import (DRIVES_ON, Event, SafetyMachine, SafetyParams, State, check_soft_limits,
                      check_stale, check_temperature, check_torque, estop_duty,
                      estop_ramp_ticks)
@@ -51,6 +55,7 @@ from .thermal import ThermalParams, derating_factor, thermal_init, thermal_step
 log = logging.getLogger("controller")
 
 INIT_FRAMES = 3           # valid frames INIT_CHECK wants before READY
+AUTO_RTT_FRAMES = 20      # round trips whose median sets the 'auto' Smith delay
 LINK_EVENTS = {"link_lost": Event.LINK_LOST, "stale": Event.STALE_DATA,
                "stalled": Event.LINK_LOST, "refused": Event.LINK_LOST,
                "byte_order": Event.BYTE_ORDER, "non_finite": Event.NON_FINITE}
@@ -83,6 +88,9 @@ class Firmware:
         self.model = model
         self.n = n = model.n
         self.T = c.period_s
+        self.rates = RateTable(c.rates, self.T)          # multi-rate tasks (scheduler.py)
+        self.T_pos = self.rates["position"].period_s     # the control law's own period
+        self._clock = time.perf_counter                  # task accounting only
         d = model.drive
         self.enc = EncoderParams.from_config(c.encoder, d)
         self.reader = EncoderReader(self.enc)
@@ -93,6 +101,8 @@ class Firmware:
         self.kd = np.array(joint_vector(c.kd, n, "controller.kd", kd0))
         self.ki = np.array(joint_vector(c.ki, n, "controller.ki"))
         self.kf = np.array(joint_vector(c.friction_comp_kf, n, "controller.friction_comp_kf"))
+        self.friction_p = FrictionCompParams.from_config(c.friction, d) \
+            if c.friction.compensation == "nominal" else None
         self.torque_limit = np.array(joint_vector(c.torque_limit_nm, n, "controller.torque_limit_nm"))
         self.law = c.law
         self.anti_windup = c.anti_windup
@@ -106,9 +116,13 @@ class Firmware:
         # per-tick series only when asked for (tests, offline analysis)
         self.tracking = TrackingAccumulator(n, self.T)
         self.record = _Series(1 + 2 * n) if keep_history else None  # t, q_ref, q (drives on)
-        self._set_smith(SmithParams.from_config(c.smith, self.T, self.loop_delay_s,
+        self._set_smith(SmithParams.from_config(c.smith, self.T_pos, self.loop_delay_s,
                                                 substeps=c.smith.substeps,
                                                 drift_gain=c.smith.drift_gain))
+        self.observer = None if c.velocity.observer == "difference" else VelocityObserver(
+            self._dyn, ObserverParams.from_config(c.velocity), self.enc.resolution_rad)
+        self._rtt_s: list[float] | None = None   # realtime framed 'auto': round trips measured
+        self._smith_auto_notes(cfg)
         estop_ramp_ticks(c.safety.estop_ramp_ms, self.T)  # validates the ramp (<= 5 ms)
         sc = cfg.scenario
         self.waypoints = []
@@ -170,11 +184,54 @@ class Firmware:
         self.tick_k = 0
         self.t_s = 0.0
         self._t_control: float | None = None
+        self._traj: tuple | None = None      # (t_s, q_ref, qd_ref, qdd_ref, jerk) of the task loop
+        self._driving = False
 
     def _set_smith(self, params: SmithParams) -> None:
         self.smith_p = params
         self.smith = SmithPredictor(self._dyn, params) if params.delay_ticks > 0 else None
-        self.tracking.lag_ticks = params.delay_ticks
+        self.tracking.lag_ticks = int(round(params.delay_ticks))
+        if self.cfg.controller.smith.enabled and params.delay_ticks < 0.5:
+            log.warning("Smith predictor: the modelled delay is %.3g tick(s) (%.3g us), under "
+                        "half a control period: it is modelled as a fraction of a tick and "
+                        "changes the feedback very little (delays below a tick cost little "
+                        "phase); set link.delay_ms or controller.smith.delay_s for a longer one",
+                        params.delay_ticks, params.delay_ticks * self.T_pos * 1e6)
+
+    def _smith_auto_notes(self, cfg: Config) -> None:
+        """``delay_s = 'auto'``: 1.2 x the MEASURED round trip where the wire lets the firmware
+        measure it (realtime, framed: the state frame's ack names the last command the plant
+        applied), else 1.2 x the configured loop delay (lockstep: time is simulated, the
+        configured delay is the delay; raw wire: no sequence numbers, said once)."""
+        sm = cfg.controller.smith
+        if not (sm.enabled and sm.delay_s == "auto") or cfg.link.mode != "realtime":
+            return
+        if cfg.link.wire == "framed":
+            self._rtt_s = []
+        else:
+            log.warning("Smith predictor delay 'auto' on the raw wire: it has no sequence "
+                        "numbers to measure the round trip with, so the predictor models 1.2 x "
+                        "the configured loop delay (%.3g ms); use link.wire = 'framed' to "
+                        "measure it", self.loop_delay_s * 1e3)
+
+    def observe_round_trip(self, rtt_s: float) -> None:
+        """A measured loop delay [s] (command computed -> its state frame back), from the
+        executive. 'auto' takes the median of the first :data:`AUTO_RTT_FRAMES` as the delay."""
+        if self._rtt_s is None or not math.isfinite(rtt_s) or rtt_s <= 0:
+            return
+        self._rtt_s.append(rtt_s)
+        if len(self._rtt_s) < AUTO_RTT_FRAMES:
+            return
+        median = float(np.median(self._rtt_s))
+        self._rtt_s = None
+        sp = self.smith_p
+        self._set_smith(SmithParams(fractional_ticks(AUTO_DELAY_FACTOR * median, self.T_pos), self.T_pos,
+                                    sp.substeps, sp.drift_gain))
+        text = (f"Smith predictor delay 'auto': measured round trip {median * 1e3:.3g} ms "
+                f"(median of {AUTO_RTT_FRAMES} frames) -> models {self.smith_p.delay_ticks:.3g} "
+                "ticks (x 1.2)")
+        log.info(text)
+        self._emit("smith", text)
 
     @property
     def state(self) -> State:
@@ -237,6 +294,14 @@ class Firmware:
                 self.plan_done = True
                 self.handle(Event.STOP, f"trajectory refused: {exc}")
 
+    def _trajectory_task(self, t_s: float) -> None:
+        """The task / trajectory loop: sample the plan (RUNNING only)."""
+        if self.sm.state is State.RUNNING and self.plan is not None:
+            # the sample now and the acceleration one task period ahead: the jerk in between
+            tp, period = t_s - self.plan_t0, self.rates["trajectory"].period_s
+            q, qd, qdd = self.plan.sample(tp)
+            self._traj = (t_s, q, qd, qdd, (self.plan.sample(tp + period)[2] - qdd) / period)
+
     def _plan_from_here(self) -> None:
         sc = self.cfg.scenario
         if self.plan is None:
@@ -246,6 +311,7 @@ class Firmware:
             idx = self.plan.segment_index(self.t_s - self.plan_t0)
             self.plan = self.plan.remaining_from(idx, self.q)
         self.plan_t0 = self.t_s
+        self._traj = None
         self.plan_done = not self.plan.segments
 
     def link_event(self, code: str, cause: str) -> None:
@@ -295,13 +361,24 @@ class Firmware:
                     sm.ticks_in_state(k) * self.T >= self.cfg.controller.safety.init_timeout_s:
                 self._init_timeout()
         state = sm.state
-        if state in DRIVES_ON:
+        traj, pos = self.rates["trajectory"], self.rates["position"]
+        if traj.due(k):   # the task loop first: the position loop uses its fresh sample
+            c0 = self._clock()
+            self._trajectory_task(t_s)
+            traj.account(self._clock() - c0)
+        c0 = self._clock() if pos.due(k) else None
+        if state in DRIVES_ON and (c0 is not None or not self._driving):
             duty = self._control(t_s)
+        elif state in DRIVES_ON:
+            duty = self.duty                  # the PWM compare registers hold until the next release
         elif state is State.ESTOP:
             duty = estop_duty(self.duty_at_estop, sm.ticks_in_state(k),
                               self.cfg.controller.safety.estop_ramp_ms, self.T)
         else:
             duty = np.zeros(self.n)
+        if c0 is not None:
+            pos.account(self._clock() - c0)
+        self._driving = state in DRIVES_ON
         if sm.state is State.ESTOP and not duty.any():
             self.handle(Event.DUTY_ZEROED, f"duty is zero {sm.ticks_in_state(k)} tick(s) after ESTOP")
         if sm.state in DRIVES_ON and not duty.any():
@@ -350,11 +427,15 @@ class Firmware:
         if self.vel is None:
             self.vel = velocity_init(q)
             qd = np.zeros(self.n)
+            if self.observer is not None:
+                self.observer.reset(q)
         else:
             # the time since the last sample, not the nominal period: after missed ticks or
             # stale frames (realtime) dividing by T would inflate the velocity (and Kd qd)
             dt = max(self.T, t_s - self.t_sample)
             self.vel, qd = velocity_step(self.vel, q, self.vel_p, dt)
+            if self.observer is not None:
+                qd = self.observer.step(q, self.tau_sent, dt)
         self.t_sample = t_s
         self.q, self.qd = q, qd
         self.have_q = True
@@ -389,8 +470,14 @@ class Firmware:
         qdd_ref = None
         if sm.state is State.RUNNING and self.plan is not None:
             tp = t_s - self.plan_t0
-            q_ref, qd_ref, qdd_ref = self.plan.sample(tp)
+            if self._traj is None:
+                self._trajectory_task(t_s)
+            t_k, q_k, qd_k, qdd_k, j_k = self._traj
+            h = t_s - t_k                      # constant-jerk hold of the task loop's sample
+            q_ref = q_k + h * (qd_k + h * (0.5 * qdd_k + h * j_k / 6.0))
+            qd_ref, qdd_ref = qd_k + h * (qdd_k + 0.5 * h * j_k), qdd_k + h * j_k
             if self.plan.done(tp):
+                q_ref, qd_ref, qdd_ref = self.plan.sample(tp)
                 self.plan_done = True
                 self.q_ref = q_ref
                 self.handle(Event.TRAJECTORY_DONE, "trajectory finished")
@@ -401,7 +488,7 @@ class Firmware:
         if self.smith is not None:
             # after missed ticks (realtime overruns) the arm moved on for every skipped period:
             # run the model through them too, or its prediction falls behind the real delay
-            missed = min(int(round((self.t_s - self._t_control) / self.T)) - 1, 50) \
+            missed = min(int(round((self.t_s - self._t_control) / self.T_pos)) - 1, 50) \
                 if self._t_control is not None else 0
             for _ in range(max(0, missed)):
                 self.smith.update(self.q, self.qd, self.tau_sent)
@@ -420,9 +507,11 @@ class Firmware:
             ff = ff + self.model.gravload(q_fb)
         if self.kf.any():
             ff = ff + coulomb_feedforward(qd_ref, self.kf)
+        if self.friction_p is not None:
+            ff = ff + friction_compensation(q_ref, q_fb, qd_ref, self.temp_c, self.friction_p)
         limit = self.torque_limit * derating_factor(self.temp_c, self.thermal_p)
         if self.pid is not None:
-            self.integral, tau_unsat, tau = pid_step(self.integral, e, ed, self.pid, self.T, limit, ff)
+            self.integral, tau_unsat, tau = pid_step(self.integral, e, ed, self.pid, self.T_pos, limit, ff)
         else:
             tau_unsat = pd_gravity(q_fb, qd_fb, q_ref, qd_ref, self.kp, self.kd, ff)
             tau = np.clip(tau_unsat, -limit, limit)
@@ -490,7 +579,7 @@ class Firmware:
         return {"tick": self.tick_k, "t_s": self.t_s, "state": self.sm.state.value,
                 "last_transition": last, "kp": self.kp.copy(), "kd": self.kd.copy(),
                 "ki": self.ki.copy(), "law": self.law, "kf": self.kf.copy(),
-                "smith_delay_s": self.smith_p.delay_ticks * self.T,
+                "smith_delay_s": self.smith_p.delay_ticks * self.T_pos,
                 "q": self.q.copy(), "q_ref": self.q_ref.copy(), "duty": self.duty.copy(),
                 "temperature_c": self.temp_c.copy(), "tracking": self.tracking.snapshot(),
                 "gain_changes": self.gain_changes.total, "stale_ticks": self.stale_ticks}
@@ -508,10 +597,10 @@ class Firmware:
         if self.pid is not None and req.patch.keys() & {"kp", "kd", "ki"}:
             self.pid = PidParams(self.kp, self.ki, self.kd, anti_windup=self.anti_windup)
         if req.smith_delay_s is not None:
-            smith = SmithParams(delay_ticks(req.smith_delay_s, self.T), self.T,
+            smith = SmithParams(fractional_ticks(req.smith_delay_s, self.T_pos), self.T_pos,
                                 self.smith_p.substeps, self.smith_p.drift_gain)
-            applied["smith_delay_s"] = {"old": self.smith_p.delay_ticks * self.T,
-                                        "new": smith.delay_ticks * self.T}
+            applied["smith_delay_s"] = {"old": self.smith_p.delay_ticks * self.T_pos,
+                                        "new": smith.delay_ticks * self.T_pos}
             self._set_smith(smith)
         request = {k: [list(p) for p in v] for k, v in req.patch.items()}
         if req.smith_delay_s is not None:
@@ -537,4 +626,5 @@ class Firmware:
                               "reason": r.reason} for r in self.sm.refusals],
                 "refusals_total": self.sm.refusals.total,
                 "stale_ticks": self.stale_ticks, "final_state": self.sm.state.value,
+                "tasks": self.rates.summary(),
                 "samples": int(self.tracking.samples)}

@@ -163,9 +163,23 @@ class EncoderConfig:
 
 @dataclass(frozen=True)
 class VelocityConfig:
-    """Velocity estimate from encoder counts: difference, then a first-order low-pass."""
+    """Velocity estimate from encoder counts: filtered difference or an observer."""
 
     cutoff_hz: float = _opt(150.0, "low-pass cutoff of the velocity estimate", unit="Hz", gt=0.0)
+    observer: str = _opt("difference", "velocity estimate: the filtered difference, an EKF or a "
+                         "sliding-mode observer on the nominal model, or 'switched' (EKF at low "
+                         "speed, SMO at high speed, seed 002 section 3.3)",
+                         choices=("difference", "ekf", "smo", "switched"))
+    ekf_accel_noise_rad_s2: float = _opt(1.0, "EKF process noise: std of the acceleration the "
+                                         "nominal model misses", unit="rad/s^2", gt=0.0)
+    smo_bandwidth_hz: float = _opt(40.0, "SMO bandwidth inside its boundary layer (both poles)",
+                                   unit="Hz", gt=0.0)
+    smo_boundary_rad_s: float = _opt(0.02, "SMO boundary layer phi of sat(s / phi) (seed: "
+                                     "0.01-0.05 rad/s)", unit="rad/s", gt=0.0)
+    switch_speed_rad_s: float = _opt(0.5, "'switched': EKF below, SMO above this joint speed",
+                                     unit="rad/s", gt=0.0)
+    switch_hysteresis_rad_s: float = _opt(0.1, "'switched': half-width of the hysteresis band "
+                                          "around switch_speed_rad_s", unit="rad/s", ge=0.0)
 
 
 @dataclass(frozen=True)
@@ -190,12 +204,45 @@ class SmithConfig:
     """Smith predictor for a known loop delay."""
 
     enabled: bool = _opt(False, "compensate the loop delay with a Smith predictor")
-    delay_s: Any = _opt("auto", "modelled delay, or 'auto' = 1.2 x the configured loop delay "
-                        "(seed 002 section 6.2)", unit="s", kind="auto_float", ge=0.0)
+    delay_s: Any = _opt("auto", "modelled loop delay (fractions of a tick interpolated), or "
+                        "'auto' = 1.2 x the round trip (seed 002 section 6.2): measured, median "
+                        "of the first 20 frames, in realtime on the framed wire; else the "
+                        "configured 2 x link.delay_ms + controller.delays", unit="s",
+                        kind="auto_float", ge=0.0)
     substeps: int = _opt(2, "semi-implicit Euler steps of the internal model per control period "
                          "(2 is stable for the PUMA560 at 1 kHz; each costs one ABA)", ge=1)
     drift_gain: float = _opt(0.05, "per-tick pull of the model towards the measurement "
                              "(0 = the textbook predictor)", ge=0.0, le=1.0)
+
+
+@dataclass(frozen=True)
+class FrictionConfig:
+    """Friction compensation from the nominal model (controller_target/control/friction.py)."""
+
+    compensation: str = _opt("nominal", "'nominal': add the nominal model's friction at the "
+                             "intended velocity qd_ref + lambda (q_ref - q), times the thermal "
+                             "gain; 'none': off (the seed's bare PD + G)",
+                             choices=("none", "nominal"))
+    error_gain_per_s: float = _opt(5.0, "lambda: how strongly a position error turns the "
+                                   "Coulomb compensation on in a hold (0 = feed-forward of "
+                                   "qd_ref only)", unit="1/s", ge=0.0)
+    smoothing_rad_s: float = _opt(0.005, "velocity scale v_s of the compensation's smooth sign "
+                                  "tanh(v / v_s)", unit="rad/s", gt=0.0)
+    temp_points_c: Any = _opt([25.0], "winding temperatures of the gain table (increasing)",
+                              unit="degC", kind="floats")
+    gain_points: Any = _opt([1.0], "compensation gain at each temp_points_c (linear between, "
+                            "flat beyond; seed 002 section 3.2)", kind="floats", ge=0.0)
+
+
+@dataclass(frozen=True)
+class RatesConfig:
+    """Multi-rate firmware: tasks released inside the timer interrupt (controller_target/scheduler.py)."""
+
+    position_hz: float = _opt(1000.0, "position loop (control law, PWM update) rate: the timer "
+                              "rate 1 / period_s divided by a whole number (the seed also names "
+                              "10 ms position loops: 100)", unit="Hz", gt=0.0)
+    trajectory_hz: float = _opt(100.0, "task / trajectory loop rate (reference sampled, then "
+                                "extrapolated by the position loop)", unit="Hz", gt=0.0)
 
 
 @dataclass(frozen=True)
@@ -246,7 +293,8 @@ class ControllerConfig:
     anti_windup: str = _opt("back_calculation", "PID anti-windup scheme",
                             choices=("back_calculation", "conditional"))
     gravity_comp: bool = _opt(True, "add the nominal model's gravity torque g(q)")
-    computed_torque_ff: bool = _opt(False, "add the nominal inverse dynamics of the reference")
+    computed_torque_ff: bool = _opt(True, "add the nominal inverse dynamics of the reference "
+                                    "(minus g at q_ref when gravity_comp adds g(q))")
     friction_comp_kf: Any = _opt(0.0, "Coulomb friction feed-forward Kf sign(qd_ref)", unit="N m",
                                  kind="joints", ge=0.0)
     torque_limit_nm: Any = _opt(150.0, "torque saturation of the law output (seed 000: 150)",
@@ -256,6 +304,8 @@ class ControllerConfig:
     pwm: PwmConfig = _section(PwmConfig)
     delays: DelayConfig = _section(DelayConfig)
     smith: SmithConfig = _section(SmithConfig)
+    friction: FrictionConfig = _section(FrictionConfig)
+    rates: RatesConfig = _section(RatesConfig)
     safety: SafetyConfig = _section(SafetyConfig)
     nominal: NominalConfig = _section(NominalConfig)
 
