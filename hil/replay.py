@@ -192,6 +192,7 @@ def summary(rec: SessionRecording) -> dict:
                         for e in events if e.kind == "link"
                         and e.data["code"] not in ("link_up", "shutdown")],
         "final_state": states[-1]["state"] if states else "BOOT",
+        "tasks": live.get("tasks") or [],   # the firmware's task accounting, as timing
         "duration_s": round(float(t_s[-1]) + T, 6),
         "exit": live.get("exit") or _cut_short_text(rec, REC.CONTROLLER),
     }

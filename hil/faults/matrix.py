@@ -67,7 +67,10 @@ class Rig:
                  overrides: dict | None = None, faults: tuple = (), seed: int = 1) -> None:
         self.workdir = Path(workdir)
         self.workdir.mkdir(parents=True, exist_ok=True)
-        o = {"link.mode": mode, "link.wire": wire, "link.port": 0, "link.admin_port": 0}
+        # the seed's bare PD + G: the matrix's figures (docs/faults.md) judge the feedback loop
+        # against delays and stalls, which the default law's feed-forwards would mask
+        o = {"link.mode": mode, "link.wire": wire, "link.port": 0, "link.admin_port": 0,
+             "controller.computed_torque_ff": False, "controller.friction.compensation": "none"}
         o.update(overrides or {})
         cfg, _ = effective_config(None, None, o)
         self.cfg = cfg

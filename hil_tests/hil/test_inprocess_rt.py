@@ -37,13 +37,17 @@ def test_without_faults_it_commands_what_lockstep_commands():
     """The same cores on both runners; lockstep applies a command after the firmware's
     latency inside the period (switch substeps), the simulated-realtime plant at the first
     substep after it arrives: the same instant. The duty traces agree to float noise (mean
-    |difference| 2e-4); a one-substep shift gives 1e-3, a one-tick shift 2e-3."""
+    |difference| 2e-4); a one-substep shift gives 1e-3, a one-tick shift 2e-3. The seed's
+    bare law: the default's error-driven friction compensation (stiff around e = 0) turns the
+    same float noise into 5e-4."""
     import numpy as np
-    cfg = from_dict({})
+    bare = {"computed_torque_ff": False, "friction": {"compensation": "none"}}
+    cfg = from_dict({"controller": bare})
     lock_duty, sim_duty = [], []
     lock = run_lockstep(cfg, 3.0, on_step=lambda k, f, c: lock_duty.append(c.duty.copy()))
     lrep = session_report(lock, lock.firmware.tick_k)
-    rrep, s = report([], 3.0, on_step=lambda k, f, c: sim_duty.append(c.duty.copy()))
+    rrep, s = report([], 3.0, on_step=lambda k, f, c: sim_duty.append(c.duty.copy()),
+                     controller=bare)
     assert s.link_stats.state_frames_received == 3000 and s.link_stats.watchdog_trips == 0
     assert not estops(rrep)
     assert np.abs(np.array(lock_duty) - np.array(sim_duty)).mean() < 5e-4

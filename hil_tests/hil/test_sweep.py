@@ -84,7 +84,8 @@ def test_a_scenarios_variants_become_an_axis(capsys):
     assert main(["sweep", "--scenario", "gravity-comp", "--grid", "controller.kp[2]=100,150",
                  "--dry-run"]) == 0
     out = capsys.readouterr().out
-    assert "4 runs" in out and "run 1: variant=PD only controller.kp[2]=100" in out
+    # 6 variants (PD only / PD + G / PD + G + FC, friction off and on) x 2 gains
+    assert "12 runs" in out and "run 1: variant=PD only, friction off controller.kp[2]=100" in out
 
 
 # ---------------------------------------------------------------- running

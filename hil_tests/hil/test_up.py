@@ -59,8 +59,9 @@ def test_gravity_comp_scenario_prints_both_steady_state_errors():
         else:
             lo, hi = v["fixed_point"]["band_rad"][1]
             assert lo - 1e-4 <= ss[1] <= hi + 1e-4, (v["name"], ss, v["fixed_point"])
-    text = hil("up", "--scenario", "gravity-comp", "--port", "0", "--admin-port", "0").stdout
-    assert "comparison per joint" in text and "analytic" in text and "PD + G + FC" in text
+    from hil.report import render_variants   # the text table of the same reports
+    text = render_variants([(v["name"], v) for v in rep["variants"]])
+    assert "comparison per joint" in text and "analytic" in text and "rest band" in text
 
 
 @pytest.mark.parametrize("args,message", [
