@@ -103,8 +103,12 @@ def test_a_grid_on_the_local_pool_gives_the_reports_figures(tmp_path, capsys):
     for j in range(6):
         assert r4[f"rmse_rad_j{j + 1}"] == direct[j]["rmse_rad"]
     assert r4["rmse_rad_max"] == max(d["rmse_rad"] for d in direct)
-    # a 10 ms transport delay each way costs tracking accuracy
-    assert rows[1]["rmse_rad_max"] > 5 * rows[0]["rmse_rad_max"]
+    # the 10 ms transport delay each way changes the response. (It used to cost 5x the
+    # tracking error here, but only because the arm fell at zero duty while the delayed
+    # firmware's first commands were on their way; the plant's standstill brake now holds
+    # it until a non-zero duty arrives, and in these 0.3 s of start hold the delayed run
+    # stays braked longer: 2.1e-4 vs 3.0e-4 rad.)
+    assert abs(rows[1]["rmse_rad_max"] - rows[0]["rmse_rad_max"]) > 0.1 * rows[0]["rmse_rad_max"]
 
 
 def test_a_run_returns_the_hil_up_report_shape():

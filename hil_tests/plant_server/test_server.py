@@ -252,18 +252,7 @@ def test_bad_flag_value_is_one_line_without_traceback(tmp_path):
 def test_framed_lockstep_ignores_a_duplicated_command(tmp_path):
     stats = tmp_path / "stats.json"
     p = plant("--mode", "lockstep", "--wire", "framed", "--stats", str(stats))
-    s = socket.create_connection(("127.0.0.1", p.port), timeout=5)
-    dec = Decoder(FrameKind.STATE, 6, "framed")
-    s.sendall(encode(HelloFrame(6, 0.001, "lockstep", 2), "framed"))
-
-    def next_state():
-        while True:
-            f = dec.next_frame()
-            if isinstance(f, StateFrame):
-                return f
-            if not isinstance(f, HelloFrame):
-                dec.feed(s.recv(4096))
-
+    s, next_state = framed_lockstep_client(p.port)
     first = next_state()
     cmd = encode(CommandFrame([0.1] * 6, seq=0, ack=first.seq, flags=1), "framed")
     s.sendall(cmd + cmd)  # the same command twice
