@@ -203,8 +203,8 @@ class PlantEndpoint:
         fresh = [item for item in items if not self.duplicate(item[0])]
         if len(fresh) > 1:
             raise ControllerRanAhead(
-                f"controller ran ahead in lockstep: {len(fresh)} commands arrived for state frame "
-                f"{self.seq - 1}, expected exactly one (send command k only after receiving "
+                f"controller ran ahead in lockstep: at least {len(fresh)} commands arrived for "
+                f"state frame {self.seq - 1}, expected exactly one (send command k only after receiving "
                 "state k; for a free-running controller start both programs with --mode "
                 "realtime); none of them was applied")
         return fresh[0] if fresh else None

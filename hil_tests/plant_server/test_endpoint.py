@@ -210,7 +210,7 @@ def test_one_command_per_state_frame(puma):
     assert e.one_command([(b, None), (b, None)]) == (b, None)
     assert e.commands_duplicated == 1
     c, d = cmd(np.zeros(6), seq=2), cmd(np.zeros(6), seq=3)
-    with pytest.raises(ControllerRanAhead, match=r"2 commands arrived for state frame .*"
+    with pytest.raises(ControllerRanAhead, match=r"at least 2 commands arrived for state frame .*"
                                                  r"expected exactly one .*none of them was applied"):
         e.one_command([(c, None), (d, None)])
     t_s = plant.t_s
