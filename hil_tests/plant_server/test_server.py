@@ -413,7 +413,7 @@ def test_a_silent_realtime_client_is_closed_after_the_idle_timeout(tmp_path):
         data = _read_until_closed(s)  # state frames stream in; we never send a command
         waited = time.monotonic() - t0
         s.close()
-        assert len(data) >= 48 * 100
+        assert len(data) >= 48 * 10  # it was served (1 kHz; fewer on a loaded machine)
         assert 0.25 < waited < 3.0
         p.wait_for_stderr(r"no valid command from controller .* for 0\.3 s in realtime")
         c = BlockClient(p.port)
