@@ -419,3 +419,17 @@ def test_a_silent_realtime_client_is_closed_after_the_idle_timeout(tmp_path):
         c = BlockClient(p.port)
         c.state()  # the slot is free
         c.close()
+
+
+def test_plant_stats_stay_bounded_however_long_the_run():
+    from plant_server.server import DISCONNECTS_KEPT, PlantStats
+    st = PlantStats()
+    for i in range(1000):
+        st.add_disconnect({"t_s": float(i), "peer": "127.0.0.1:1", "reason": f"r{i}"})
+        st.physics_lateness.add(1e-5 * (i % 7))
+    d = st.as_dict()
+    assert len(d["disconnects"]) == DISCONNECTS_KEPT == 50
+    assert d["disconnects"][-1]["reason"] == "r999" and d["disconnects"][0]["reason"] == "r950"
+    assert d["disconnects_dropped"] == 950
+    assert d["physics_lateness_us"]["count"] == 1000
+    json.dumps(d)  # what --stats writes
