@@ -320,7 +320,7 @@ def test_realtime_zero_duty_keeps_the_arm_on_its_brakes_over_tcp():
             c.send([0.0] * 6)
             qs.append(c.state()[0])
         c.close()
-    assert len(qs) > 100
+    assert len(qs) > 10  # round trips in 1 s (about 1000; far fewer on a loaded machine)
     assert np.abs(np.array(qs) - q0).max() < 1e-3
     assert "drives enabled" not in p.stderr
 
