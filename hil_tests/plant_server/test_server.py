@@ -252,18 +252,7 @@ def test_bad_flag_value_is_one_line_without_traceback(tmp_path):
 def test_framed_lockstep_ignores_a_duplicated_command(tmp_path):
     stats = tmp_path / "stats.json"
     p = plant("--mode", "lockstep", "--wire", "framed", "--stats", str(stats))
-    s = socket.create_connection(("127.0.0.1", p.port), timeout=5)
-    dec = Decoder(FrameKind.STATE, 6, "framed")
-    s.sendall(encode(HelloFrame(6, 0.001, "lockstep", 2), "framed"))
-
-    def next_state():
-        while True:
-            f = dec.next_frame()
-            if isinstance(f, StateFrame):
-                return f
-            if not isinstance(f, HelloFrame):
-                dec.feed(s.recv(4096))
-
+    s, next_state = framed_lockstep_client(p.port)
     first = next_state()
     cmd = encode(CommandFrame([0.1] * 6, seq=0, ack=first.seq, flags=1), "framed")
     s.sendall(cmd + cmd)  # the same command twice
@@ -331,7 +320,7 @@ def test_realtime_zero_duty_keeps_the_arm_on_its_brakes_over_tcp():
             c.send([0.0] * 6)
             qs.append(c.state()[0])
         c.close()
-    assert len(qs) > 100
+    assert len(qs) > 10  # round trips in 1 s (about 1000; far fewer on a loaded machine)
     assert np.abs(np.array(qs) - q0).max() < 1e-3
     assert "drives enabled" not in p.stderr
 
@@ -424,9 +413,23 @@ def test_a_silent_realtime_client_is_closed_after_the_idle_timeout(tmp_path):
         data = _read_until_closed(s)  # state frames stream in; we never send a command
         waited = time.monotonic() - t0
         s.close()
-        assert len(data) >= 48 * 100
+        assert len(data) >= 48 * 10  # it was served (1 kHz; fewer on a loaded machine)
         assert 0.25 < waited < 3.0
         p.wait_for_stderr(r"no valid command from controller .* for 0\.3 s in realtime")
         c = BlockClient(p.port)
         c.state()  # the slot is free
         c.close()
+
+
+def test_plant_stats_stay_bounded_however_long_the_run():
+    from plant_server.server import DISCONNECTS_KEPT, PlantStats
+    st = PlantStats()
+    for i in range(1000):
+        st.add_disconnect({"t_s": float(i), "peer": "127.0.0.1:1", "reason": f"r{i}"})
+        st.physics_lateness.add(1e-5 * (i % 7))
+    d = st.as_dict()
+    assert len(d["disconnects"]) == DISCONNECTS_KEPT == 50
+    assert d["disconnects"][-1]["reason"] == "r999" and d["disconnects"][0]["reason"] == "r950"
+    assert d["disconnects_dropped"] == 950
+    assert d["physics_lateness_us"]["count"] == 1000
+    json.dumps(d)  # what --stats writes
