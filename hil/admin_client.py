@@ -36,36 +36,72 @@ def parse_address(text: str, default_port: int) -> tuple[str, int]:
     return host or "127.0.0.1", int(port)
 
 
-def request(address: tuple[str, int], req: dict, timeout_s: float = 5.0,
-            token_file: str | os.PathLike | None = None) -> dict:
-    """Send one request, return the reply (a dict with ``ok``). Requests that change the
-    controller get the session token (see :func:`find_token`) unless they carry one."""
-    host, port = address
-    if req.get("cmd") in MUTATING and "token" not in req:
-        req = {**req, "token": find_token(address, token_file)}
-    try:
-        with socket.create_connection((host, port), timeout=timeout_s) as s:
-            s.sendall(json.dumps(req).encode() + b"\n")
-            buf = b""
-            while not buf.endswith(b"\n"):
-                chunk = s.recv(65536)
+class AdminConnection:
+    """One JSON-lines connection to the admin endpoint, kept open for many requests (a
+    poller such as ``hil dash``); errors are :class:`UserError` with what to do."""
+
+    def __init__(self, address: tuple[str, int], timeout_s: float = 5.0) -> None:
+        self.address, self.timeout_s = address, timeout_s
+        self._sock: socket.socket | None = None
+        self._buf = b""
+
+    def __enter__(self) -> "AdminConnection":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+        self._sock, self._buf = None, b""
+
+    def ask(self, req: dict) -> dict:
+        """Send ``req`` (as given: no token is added here), return the reply object."""
+        host, port = self.address
+        try:
+            if self._sock is None:
+                self._sock = socket.create_connection((host, port), timeout=self.timeout_s)
+            self._sock.sendall(json.dumps(req).encode() + b"\n")
+            while b"\n" not in self._buf:
+                chunk = self._sock.recv(65536)
                 if not chunk:
                     break
-                buf += chunk
-    except ConnectionRefusedError:
-        raise UserError(f"nothing listens on {host}:{port}: is the controller running? (hil up "
-                        "starts one; its admin address is in its ready line)", exit_code=1) from None
-    except socket.timeout:
-        raise UserError(f"the controller at {host}:{port} did not answer within {timeout_s:g} s",
-                        exit_code=1) from None
-    except OSError as exc:
-        raise UserError(f"cannot reach the controller at {host}:{port}: {exc.strerror or exc}",
-                        exit_code=1) from None
-    try:
-        reply = json.loads(buf)
-    except ValueError:
-        raise UserError(f"the controller at {host}:{port} sent a reply that is not JSON: "
-                        f"{buf[:200]!r}", exit_code=1) from None
-    if not isinstance(reply, dict):
-        raise UserError(f"unexpected reply from {host}:{port}: {reply!r}", exit_code=1)
-    return reply
+                self._buf += chunk
+        except ConnectionRefusedError:
+            self.close()
+            raise UserError(f"nothing listens on {host}:{port}: is the controller running? (hil "
+                            "up starts one; its admin address is in its ready line)",
+                            exit_code=1) from None
+        except socket.timeout:
+            self.close()
+            raise UserError(f"the controller at {host}:{port} did not answer within "
+                            f"{self.timeout_s:g} s", exit_code=1) from None
+        except OSError as exc:
+            self.close()
+            raise UserError(f"cannot reach the controller at {host}:{port}: "
+                            f"{exc.strerror or exc}", exit_code=1) from None
+        line, sep, self._buf = self._buf.partition(b"\n")
+        if not sep:
+            self.close()
+        try:
+            reply = json.loads(line)
+        except ValueError:
+            self.close()
+            raise UserError(f"the controller at {host}:{port} sent a reply that is not JSON: "
+                            f"{line[:200]!r}", exit_code=1) from None
+        if not isinstance(reply, dict):
+            self.close()
+            raise UserError(f"unexpected reply from {host}:{port}: {reply!r}", exit_code=1)
+        return reply
+
+
+def request(address: tuple[str, int], req: dict, timeout_s: float = 5.0,
+            token_file: str | os.PathLike | None = None) -> dict:
+    """Send one request on a new connection, return the reply (a dict with ``ok``). Requests
+    that change the controller get the session token (see :func:`find_token`) unless they
+    carry one."""
+    if req.get("cmd") in MUTATING and "token" not in req:
+        req = {**req, "token": find_token(address, token_file)}
+    with AdminConnection(address, timeout_s) as conn:
+        return conn.ask(req)

@@ -20,6 +20,7 @@ from .errors import UserError
 COMMANDS = [
     ("hil.up", "up"),
     ("hil.tune", "tune"),
+    ("hil.dash.command", "dash"),
     ("hil.config_cmd", "config"),
     ("hil.invdyn", "invdyn"),
     ("hil.faults.commands", "proxy, fault"),

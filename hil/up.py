@@ -13,6 +13,7 @@ from pathlib import Path
 
 from . import report as R
 from .admin_client import request
+from .dash.server import DEFAULT_PORT as DASH_PORT
 from .status_line import StatusLine
 from .errors import UserError
 from .launcher import Launcher, port_holder
@@ -55,6 +56,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="live viewer: none (default), spawn (native viewer window), web (serve "
                         "the web viewer on localhost and print its address; it keeps serving "
                         "after the run until Ctrl-C) or a rerun+http://HOST:PORT/proxy URL")
+    p.add_argument("--dash", nargs="?", type=int, const=DASH_PORT, metavar="PORT",
+                   help=f"serve the tuning page (gains, state, e-stop, live plots) on "
+                        f"http://127.0.0.1:PORT/ while the session runs (default port {DASH_PORT}; "
+                        "0 = any free port); hil dash does it for a running session")
     p.set_defaults(func=run)
 
 
@@ -113,15 +118,18 @@ def ready_text(admin, token_file: str | None) -> str:
             f"--kp 2=120, hil estop --admin {where}")
 
 
-def run_session(cfg, workdir: Path, *, tty: bool, label: str = "") -> tuple[dict, int]:
+def run_session(cfg, workdir: Path, *, tty: bool, label: str = "",
+                dash_port: int | None = None) -> tuple[dict, int]:
     """One plant + controller session; returns (merged report, exit code)."""
     workdir.mkdir(parents=True, exist_ok=True)
     cfg = with_recording(cfg)
     cfg_path = write_config(cfg, workdir / "session.toml")
-    for port, what in ((cfg.link.port, "plant data"), (cfg.link.admin_port, "controller admin")):
+    for port, what in ((cfg.link.port, "plant data"), (cfg.link.admin_port, "controller admin"),
+                       (dash_port, "dash page")):
         if port and (holder := port_holder(port)):
             raise UserError(f"port {port} ({what}) is in use by {holder}; stop it, or choose "
-                            f"another port (--port / --admin-port, 0 = any free port)", exit_code=1)
+                            f"another port (--port / --admin-port / --dash PORT, 0 = any free "
+                            "port)", exit_code=1)
     proxy_args = None
     if cfg.link.faults and not cfg.link.via_proxy:
         raise UserError(f"link.faults = {list(cfg.link.faults)!r} needs the fault proxy between "
@@ -152,6 +160,7 @@ def run_session(cfg, workdir: Path, *, tty: bool, label: str = "") -> tuple[dict
 
     previous = signal.signal(signal.SIGINT, on_sigint)
     previous_term = signal.signal(signal.SIGTERM, on_sigint)
+    dash = None
     try:
         launcher.start()
         if launcher.proxy is not None:
@@ -160,10 +169,16 @@ def run_session(cfg, workdir: Path, *, tty: bool, label: str = "") -> tuple[dict
                   f"control {c[0]}:{c[1]} (hil fault add latency --ms 20 --stream downstream "
                   f"--control {c[0]}:{c[1]})", file=sys.stderr)
         print(ready_text(launcher.admin_address, launcher.token_file), file=sys.stderr, flush=True)
+        if dash_port is not None and launcher.admin_address is not None:
+            from .dash.command import start_dash
+            dash = start_dash(launcher.admin_address, port=dash_port,
+                              token_file=launcher.token_file, prefix="hil up")
         status = _Status(tty, launcher.admin_address)
         result = launcher.wait(on_poll=status.poll)
         status.clear()
     finally:
+        if dash is not None:
+            dash.stop()
         signal.signal(signal.SIGINT, previous)
         signal.signal(signal.SIGTERM, previous_term)
     exit_reason = result.failure
@@ -229,7 +244,7 @@ def _run(args: argparse.Namespace, cfg, variants) -> int:
     tty = sys.stderr.isatty() and not args.json
     try:
         if not variants:
-            rep, code = run_session(cfg, workdir, tty=tty)
+            rep, code = run_session(cfg, workdir, tty=tty, dash_port=args.dash)
             print(json.dumps(rep, indent=1) if args.json else R.render(rep))
             return code
         results = []
@@ -239,7 +254,7 @@ def _run(args: argparse.Namespace, cfg, variants) -> int:
             if cfg.record.path:
                 vcfg = with_recording(vcfg, variant_record_path(cfg.record.path, i + 1))
             rep, vcode = run_session(vcfg, workdir / f"variant{i + 1}", tty=tty,
-                                     label=f"{cfg.scenario.name}: {v.name}")
+                                     label=f"{cfg.scenario.name}: {v.name}", dash_port=args.dash)
             results.append((v.name, rep))
             code = max(code, vcode)
             if not args.json:
