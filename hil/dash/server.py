@@ -256,6 +256,8 @@ def _handler(dash: DashServer):
                 name = url.path[8:]
                 self._send(HTTPStatus.OK, dash.assets[name],
                            ASSET_TYPES[os.path.splitext(name)[1]], cache=True)
+            elif url.path == "/favicon.ico":
+                self._send(HTTPStatus.NO_CONTENT, b"", "image/x-icon", cache=True)
             elif url.path == "/api/state":
                 q = parse_qs(url.query)
                 try:

@@ -32,7 +32,9 @@ async function api(path, body) {
 
 function fmt(x, digits = 3) {
   if (x === null || x === undefined) return "–";
-  return Number(x).toPrecision(digits).replace(/\.?0+$/, (m) => (m.startsWith(".") ? "" : m));
+  const a = Math.abs(Number(x));
+  if (a >= 10 ** digits) return `${Math.round(Number(x))}`;
+  return `${+Number(x).toPrecision(digits)}`;
 }
 
 // ------------------------------------------------------------------ layout
