@@ -5,7 +5,7 @@ the page, press the e-stop and see SAFE_STOP, and save a screenshot; the final r
 the page's gain change as it lists a ``hil tune``.
 
 Skipped, with the reason, where no browser is installed: ``apt-get install chromium
-chromium-driver`` and ``pip install -e '.[test,browser]'`` (docs/dash.md; .ci/run does both).
+chromium-driver`` (docs/dash.md; .ci/run does it); selenium comes with the test extra.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ except ImportError:  # pragma: no cover - depends on the machine
 
 pytestmark = [
     pytest.mark.skipif(webdriver is None, reason="selenium is not installed: pip install -e "
-                       "'.[test,browser]' (docs/dash.md)"),
+                       "'.[test]' (docs/dash.md)"),
     pytest.mark.skipif(CHROMIUM is None or not shutil.which(CHROMEDRIVER),
                        reason="no headless browser: apt-get install chromium chromium-driver "
                        "(docs/dash.md)"),
@@ -59,6 +59,9 @@ def session(tmp_path, free_port):
     """``hil up --dash 0`` in lockstep; yields (page URL, admin address, process)."""
     p = subprocess.Popen([sys.executable, "-m", "hil", "up", "--mode", "lockstep", "--port", "0",
                           "--admin-port", str(free_port), "--duration", "3000", "--dash", "0",
+                          # a long hold after the first move: RUNNING for 3000 s simulated,
+                          # however fast lockstep runs on this machine
+                          "--set", "scenario.hold_s=3000",
                           "--json", "--workdir", str(tmp_path)], cwd=REPO,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     err: queue.Queue = queue.Queue()
@@ -76,13 +79,12 @@ def session(tmp_path, free_port):
     if url is None:
         p.kill()
         pytest.fail("hil up --dash printed no page address: " + "".join(seen)[-2000:])
-    info = {"stdout": None}
     try:
-        yield url, ("127.0.0.1", free_port), p, info
+        yield url, ("127.0.0.1", free_port), p
     finally:
         if p.poll() is None:
             p.send_signal(signal.SIGINT)
-        info["stdout"], _ = p.communicate(timeout=60)
+            p.communicate(timeout=60)
 
 
 @pytest.fixture
@@ -100,7 +102,7 @@ def browser():
 
 
 def test_tune_joint_2_and_estop_from_the_page(session, browser, tmp_path):
-    url, admin, proc, info = session
+    url, admin, proc = session
     wait = WebDriverWait(browser, WAIT_S, poll_frequency=0.1)
     browser.get(url)
     text = lambda el_id: browser.find_element(By.ID, el_id).text  # noqa: E731

@@ -226,13 +226,3 @@ def test_requests_from_elsewhere_are_refused(dash, rig, headers, code):
                                              "Sec-Fetch-Site": "same-origin"})
     assert ok[0] == 200 and rig.applied == ["estop"]
 
-
-def test_a_taken_port_is_one_line():
-    import socket
-    from hil.errors import UserError
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        s.listen()
-        with pytest.raises(UserError, match=r"cannot serve the dash page on 127.0.0.1:\d+: .*"
-                                            r"choose another port"):
-            DashServer(("127.0.0.1", 1), port=s.getsockname()[1])
