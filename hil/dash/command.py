@@ -6,7 +6,8 @@ import argparse
 import sys
 import threading
 
-from ..admin_client import DEFAULT_ADMIN, parse_address
+from ..admin_client import DEFAULT_ADMIN, find_token, parse_address
+from ..errors import UserError
 from .server import DEFAULT_PORT, DashServer, is_loopback
 
 
@@ -40,6 +41,11 @@ def start_dash(admin, *, port: int, token_file=None, host: str = "127.0.0.1",
         print(f"{prefix}: warning: serving on {host}, not loopback: anyone who can reach "
               f"{host}:{dash.port} and opens the page can change gains and start the arm",
               file=sys.stderr)
+    try:
+        find_token(admin, token_file)
+    except UserError as exc:
+        print(f"{prefix}: warning: {exc}; the page shows the session and its e-stop works, "
+              "changes will be refused", file=sys.stderr)
     print(f"{prefix}: dash: {dash.url} (gains, state, e-stop and live plots of the controller "
           f"at {admin[0]}:{admin[1]})", file=sys.stderr, flush=True)
     return dash

@@ -52,3 +52,19 @@ def test_a_taken_port_is_one_line():
                            capture_output=True, text=True, timeout=60)
     assert r.returncode == 1 and "Traceback" not in r.stderr
     assert r.stderr.startswith(f"hil dash: error: cannot serve the dash page on 127.0.0.1:{port}")
+
+
+def test_without_a_token_file_hil_dash_says_changes_will_be_refused(tmp_path, free_port):
+    missing = tmp_path / "none.token"
+    p = subprocess.Popen([sys.executable, "-m", "hil", "dash", "--admin", f"127.0.0.1:{free_port}",
+                          "--port", "0", "--token-file", str(missing)], cwd=REPO,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        first = p.stderr.readline()
+        second = p.stderr.readline()
+    finally:
+        p.send_signal(signal.SIGINT)
+        p.communicate(timeout=30)
+    assert first.startswith(f"hil dash: warning: no token file at {missing}") and \
+        "changes will be refused" in first, first
+    assert second.startswith("hil dash: dash: http://127.0.0.1:"), second
