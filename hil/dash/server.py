@@ -133,7 +133,6 @@ class DashServer:
         self.feed = feed if feed is not None else AdminFeed(admin)
         self.tokens = PageTokens()
         self.assets = _assets()
-        self.refused = 0
         try:
             self.httpd = ThreadingHTTPServer((host, port), _handler(self))
         except OSError as exc:
@@ -219,7 +218,6 @@ def _handler(dash: DashServer):
                        "application/json")
 
         def _error(self, code: int, text: str) -> None:
-            dash.refused += 1 if code in (HTTPStatus.FORBIDDEN, HTTPStatus.MISDIRECTED_REQUEST) else 0
             self._json(code, {"ok": False, "error": text})
 
         def _guard(self, api: bool) -> bool:

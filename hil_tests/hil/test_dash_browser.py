@@ -1,8 +1,8 @@
 """End to end in a real browser: ``hil up --dash`` (lockstep, a long run) and headless
 Chromium driven by selenium read the gains from the page, change Kp of joint 2, see the
 change in the controller (asked directly on its admin port, not through the page) and on
-the page, press the e-stop and see SAFE_STOP, and save a screenshot; the final report lists
-the page's gain change as it lists a ``hil tune``.
+the page, press the e-stop and see SAFE_STOP, save a screenshot, reset and start again; the
+final report lists the page's gain change as it lists a ``hil tune``.
 
 Skipped, with the reason, where no browser is installed: ``apt-get install chromium
 chromium-driver`` (docs/dash.md; .ci/run does it); selenium comes with the test extra.
@@ -148,6 +148,12 @@ def test_tune_joint_2_and_estop_from_the_page(session, browser, tmp_path):
     import matplotlib.image as mpimg
     img = mpimg.imread(str(shot))
     assert img.shape[0] >= 800 and img.shape[1] >= 1400 and img[..., :3].std() > 0.05  # not blank
+
+    # and back: Reset passes INIT_CHECK to READY, Start runs the trajectory again
+    browser.find_element(By.ID, "btn-reset").click()
+    wait.until(lambda d: text("state") == "READY")
+    browser.find_element(By.ID, "btn-start").click()
+    wait.until(lambda d: text("state") == "RUNNING")
 
     proc.send_signal(signal.SIGINT)
     out, _ = proc.communicate(timeout=60)
