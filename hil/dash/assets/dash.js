@@ -266,4 +266,11 @@ $("btn-apply").addEventListener("click", applyEdits);
 $("btn-revert").addEventListener("click", revertEdits);
 $("window").addEventListener("change", (e) => { windowS = Number(e.target.value); redraw(); });
 document.addEventListener("keydown", (e) => { if (e.key === "Escape") command("estop"); });
+window.addEventListener("resize", () => {
+  for (const pair of charts) {
+    for (const u of pair) {
+      u.setSize({ width: Math.max(360, u.root.parentElement.parentElement.clientWidth - 16), height: u.height });
+    }
+  }
+});
 poll();
