@@ -12,11 +12,15 @@ One request per line, one reply per line::
 Replies are ``{"ok": true, "tick": k, ...}`` or ``{"ok": false, "error": "..."}``.
 
 Nothing here runs on the control thread but :meth:`AdminServer.service`, called once per
-tick boundary, whose work is bounded: it publishes a snapshot when one was asked for (at
-most one per tick, whatever the number of requests; copies of fixed-size arrays) and applies the changes that were pending
+tick boundary, whose work is bounded: it publishes a snapshot when one was asked for, the
+state changed or a change was applied (at most one per tick, whatever the number of
+requests; copies of fixed-size arrays) and applies the changes that were pending
 at that boundary (already parsed and validated here, off the loop: a swap of a few small
 vectors each). ``status`` and ``trace`` are answered from the latest snapshot and the trace
-ring on the admin thread, so a flood of them costs the loop one snapshot per tick at most.
+ring on the admin thread: a status is at most ``STATUS_MAX_AGE_S`` (20 ms) old, or shows
+the state at the next tick boundary, and reflects any change or state transition at once;
+one formatted reply serves every status on the same snapshot, so a flood of them costs the
+loop at most one snapshot per 20 ms.
 
 Access control (docs/architecture.md, "Admin access"): every request that changes the
 controller (``set``, ``start``, ``stop``, ``reset``) must carry the session's token, a random
@@ -50,7 +54,9 @@ MAX_DEPTH = 4                 # {"cmd": "set", "kp": {"2": 1}} is depth 2
 MAX_CLIENTS = 8               # one more closes the connection idle longest
 IDLE_TIMEOUT_S = 30.0
 REPLY_TIMEOUT_S = 3.0
-SNAPSHOT_WAIT_S = 0.25        # a status waits this long for the next tick boundary, then is
+STATUS_MAX_AGE_S = 0.02       # a status is served from a snapshot at most this old (one
+                              # is published at once after any change or state transition) ...
+SNAPSHOT_WAIT_S = 0.25        # ... else it waits this long for the next tick boundary, then is
                               # served the newest snapshot with its age (the loop is blocked)
 MUTATING = ("set", "start", "stop", "reset")
 _HTTP = re.compile(rb"^(GET|POST|PUT|HEAD|OPTIONS|DELETE|PATCH|CONNECT|TRACE|PRI) \S+ HTTP/|^HTTP/")
@@ -104,6 +110,9 @@ class AdminServer:
         self.snapshot_wanted = False
         self._snapshot: tuple[float, dict] | None = None   # (perf_counter, snapshot)
         self._waiters: list = []    # admin-loop futures waiting for the next snapshot
+        self._formatted: tuple | None = None   # (snapshot, reply bytes): formatted once
+        self._published_state = None
+        self._refresh_next = False
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -131,6 +140,15 @@ class AdminServer:
             loop.run_forever()
         finally:
             self._server.close()
+            for writer in list(self._open):
+                writer.close()
+            tasks = [t for t in asyncio.all_tasks(loop) if not t.done()]
+            for t in tasks:
+                t.cancel()
+            if tasks:
+                async def _drain() -> None:
+                    await asyncio.gather(*tasks, return_exceptions=True)
+                loop.run_until_complete(_drain())
             loop.run_until_complete(self._server.wait_closed())
             loop.close()
 
@@ -200,8 +218,9 @@ class AdminServer:
             reply = await self._handle(line)
             await self._reply(writer, reply)
 
-    async def _reply(self, writer: asyncio.StreamWriter, reply: dict) -> None:
-        writer.write(json.dumps(reply, separators=(",", ":")).encode() + b"\n")
+    async def _reply(self, writer: asyncio.StreamWriter, reply: dict | bytes) -> None:
+        writer.write(reply if isinstance(reply, bytes)
+                     else json.dumps(reply, separators=(",", ":")).encode() + b"\n")
         try:
             await asyncio.wait_for(writer.drain(), timeout=REPLY_TIMEOUT_S)
         except (asyncio.TimeoutError, ConnectionError, OSError):
@@ -253,27 +272,33 @@ class AdminServer:
             return f"{cmd} refused: wrong session token (is it from another session?)"
         return None
 
-    async def _status(self) -> dict:
+    async def _status(self) -> bytes | dict:
         """Serve the newest snapshot, asking the control thread for a fresh one if needed."""
         from .status import status_reply
-        # the state at the next tick boundary (as if the request were applied there); one
-        # snapshot serves every status that arrived before it
-        fut = asyncio.get_running_loop().create_future()
-        self._waiters.append(fut)
-        self.snapshot_wanted = True
-        try:
-            await asyncio.wait_for(fut, SNAPSHOT_WAIT_S)
-        except asyncio.TimeoutError:
-            pass
         snap = self._snapshot
+        if snap is None or time.perf_counter() - snap[0] > STATUS_MAX_AGE_S:
+            # the state at the next tick boundary; one snapshot serves every status waiting
+            fut = asyncio.get_running_loop().create_future()
+            self._waiters.append(fut)
+            self.snapshot_wanted = True
+            try:
+                await asyncio.wait_for(fut, SNAPSHOT_WAIT_S)
+            except asyncio.TimeoutError:
+                pass
+            snap = self._snapshot
         if snap is None:
             return {"ok": False, "error": "the controller has not published its state yet "
                                           "(still starting?); retry"}
+        cached = self._formatted
+        if cached is not None and cached[0] is snap:
+            return cached[1]          # one formatting serves every status on this snapshot
         reply = status_reply(snap[1])
         age = time.perf_counter() - snap[0]
         if age >= SNAPSHOT_WAIT_S:
             reply["snapshot_age_s"] = round(age, 3)  # the loop is not ticking (waiting for the plant)
-        return {"ok": True, **reply}
+        data = json.dumps({"ok": True, **reply}, separators=(",", ":")).encode() + b"\n"
+        self._formatted = (snap, data)
+        return data
 
     def _wake_waiters(self) -> None:
         waiters, self._waiters = self._waiters, []
@@ -282,13 +307,16 @@ class AdminServer:
                 fut.set_result(None)
 
     # ------------------------------------------------------------------ control-thread side
-    def service(self, apply, snapshot) -> None:
-        """Executive thread, at a tick boundary: publish a snapshot if one was asked for,
-        then apply every change that was pending at this boundary, in order."""
+    def service(self, apply, snapshot, state=None) -> None:
+        """Executive thread, at a tick boundary: publish a snapshot if one was asked for, the
+        firmware's ``state`` changed, or a change was applied at the previous boundary (its
+        consequences, e.g. ESTOP -> SAFE_STOP, settle within a tick); then apply every change
+        that was pending at this boundary, in order."""
         q = self.requests
         if q.empty():
-            if self.snapshot_wanted:
-                self._publish(snapshot)
+            if self.snapshot_wanted or state is not self._published_state or self._refresh_next:
+                self._refresh_next = False
+                self._publish(snapshot, state)
             return
         # only what was pending at this boundary: a request sent after seeing a reply from
         # this drain waits for the next tick, so that it sees that tick's effect
@@ -306,15 +334,17 @@ class AdminServer:
                 log.exception("admin request %r failed", req)
                 reply = {"ok": False, "error": f"internal error applying {req.cmd}: {exc}"}
             done.append((fut, reply))
-        self._publish(snapshot)   # before the replies: a status sent after one sees the change
+        self._publish(snapshot, state)   # before the replies: a status after one sees the change
+        self._refresh_next = True
         for fut, reply in done:
             try:
                 fut.set_result(reply)
             except concurrent.futures.InvalidStateError:
                 pass  # the client timed out meanwhile
 
-    def _publish(self, snapshot) -> None:
+    def _publish(self, snapshot, state=None) -> None:
         self.snapshot_wanted = False
+        self._published_state = state
         self._snapshot = (time.perf_counter(), snapshot())
         if self._waiters and self._loop is not None:
             self._loop.call_soon_threadsafe(self._wake_waiters)

@@ -104,7 +104,7 @@ class Executive:
 
     def _drain_admin(self) -> None:
         if self.admin is not None:
-            self.admin.service(self._apply_admin, self._snapshot)
+            self.admin.service(self._apply_admin, self._snapshot, self.fw.state)
 
     def _apply_admin(self, req) -> dict:
         """Control thread: a parsed, validated change (never status: the admin thread

@@ -14,9 +14,11 @@ ratio flooded/quiet, realtime overruns and release lateness, and the status repl
 from __future__ import annotations
 
 import json
+import signal
 import socket
 import statistics
-import threading
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -42,32 +44,32 @@ def _prefill(program, history_s: float) -> None:
         stats.add_many(samples)
 
 
-class _Flood(threading.Thread):
-    """One admin client: ``rate_hz`` status requests a second, each waiting for its reply."""
-
-    def __init__(self, address: tuple[str, int], rate_hz: float) -> None:
-        super().__init__(daemon=True, name="flood")
-        self.address, self.period = address, 1.0 / rate_hz
-        self.stop = threading.Event()
-        self.reply_s: list[float] = []
-        self.errors = 0
-
-    def run(self) -> None:
-        with socket.create_connection(self.address, timeout=5) as s:
-            f = s.makefile("rb")
-            t_next = time.perf_counter()
-            while not self.stop.is_set():
-                t0 = time.perf_counter()
-                s.sendall(b'{"cmd":"status"}\n')
-                reply = json.loads(f.readline())
-                self.reply_s.append(time.perf_counter() - t0)
-                self.errors += not reply.get("ok")
-                t_next += self.period
-                delay = t_next - time.perf_counter()
-                if delay > 0:
-                    time.sleep(delay)
-                else:
-                    t_next = time.perf_counter()
+def flood(host: str, port: int, rate_hz: float, duration_s: float, stop=lambda: False) -> dict:
+    """An admin client in its own process (as a real one would be): ``rate_hz`` status
+    requests a second for ``duration_s``, each waiting for its reply."""
+    period, replies, errors = 1.0 / rate_hz, [], 0
+    with socket.create_connection((host, port), timeout=5) as s:
+        f = s.makefile("rb")
+        t_end = time.perf_counter() + duration_s
+        t_next = time.perf_counter()
+        while time.perf_counter() < t_end and not stop():
+            t0 = time.perf_counter()
+            s.sendall(b'{"cmd":"status"}\n')
+            line = f.readline()
+            if not line:
+                break
+            replies.append(time.perf_counter() - t0)
+            errors += not json.loads(line).get("ok")
+            t_next += period
+            delay = t_next - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                t_next = time.perf_counter()
+    r = np.array(replies) * 1e6
+    return {"status_requests": len(r), "status_errors": errors,
+            "status_reply_p50_us": round(float(np.percentile(r, 50)), 1) if len(r) else None,
+            "status_reply_p99_us": round(float(np.percentile(r, 99)), 1) if len(r) else None}
 
 
 def _one_run(cfg, plant_addr, history_s: float, duration_s: float, rate_hz: float | None) -> dict:
@@ -79,13 +81,14 @@ def _one_run(cfg, plant_addr, history_s: float, duration_s: float, rate_hz: floa
     program = Program(cfg)
     _prefill(program, history_s)
     ex = program.executive
-    flood = None
+    proc = None
     if rate_hz:
-        flood = _Flood(("127.0.0.1", program.admin.bound_port), rate_hz)
+        proc = subprocess.Popen([sys.executable, "-m", "hil.bench_admin", "127.0.0.1",
+                                 str(program.admin.bound_port), str(rate_hz), str(duration_s * 20)],
+                                stdout=subprocess.PIPE, text=True)
+        time.sleep(0.3)   # the client is connected and flooding before the loop starts
     ticks0 = ex.stats.ticks
     try:
-        if flood is not None:
-            flood.start()
         t0 = time.perf_counter()
         if cfg.link.mode == "lockstep":
             ex.run_lockstep(duration_s)
@@ -93,20 +96,17 @@ def _one_run(cfg, plant_addr, history_s: float, duration_s: float, rate_hz: floa
             ex.run_realtime(duration_s)
         wall = time.perf_counter() - t0
     finally:
-        if flood is not None:
-            flood.stop.set()
-            flood.join(5)
+        if proc is not None:
+            proc.terminate()
         ex.shutdown()
         program.admin.stop()
         from controller_target import token
         token.remove_token(program.token_path, program.token)
     out = {"ticks_per_s": (ex.stats.ticks - ticks0) / wall, "overruns": ex.stats.overruns,
            "lateness_p99_us": ex.stats.lateness.summary_us()["p99"]}
-    if flood is not None:
-        r = np.array(flood.reply_s) * 1e6
-        out.update(status_requests=len(r), status_errors=flood.errors,
-                   status_reply_p50_us=round(float(np.percentile(r, 50)), 1),
-                   status_reply_p99_us=round(float(np.percentile(r, 99)), 1))
+    if proc is not None:
+        text = proc.communicate(timeout=30)[0]
+        out.update(json.loads(text.strip().splitlines()[-1]))
     return out
 
 
@@ -147,3 +147,15 @@ def bench_admin(quick: bool, workdir: Path) -> dict:
         finally:
             plant.stop()
     return out
+
+
+def _main(argv: list[str]) -> None:
+    host, port, rate, duration = argv
+    stopped = []
+    signal.signal(signal.SIGTERM, lambda *_: stopped.append(True))
+    print(json.dumps(flood(host, int(port), float(rate), float(duration), lambda: bool(stopped))),
+          flush=True)
+
+
+if __name__ == "__main__":
+    _main(sys.argv[1:])
