@@ -577,6 +577,13 @@ def export(rec: SessionRecording, fmt: str, out: Path) -> dict:
     return {"series": list(series), "rows": rows, "path": str(out)}
 
 
+def _cell(v) -> str:
+    """A CSV number: Python's shortest round-trip repr of a float64 (``np.float64(0.001)``
+    would be numpy's repr), empty for NaN."""
+    v = float(v)
+    return "" if math.isnan(v) else repr(v)
+
+
 def _write_csv(rec: SessionRecording, series: dict, out: Path) -> None:
     """One row per (source, tick): source, tick, sim_time_s, wall_time_s, then one column
     per series (``plant/q[1]`` ...); a source's rows leave the other's columns empty."""
@@ -602,7 +609,7 @@ def _write_csv(rec: SessionRecording, series: dict, out: Path) -> None:
             ok = rows >= 0
             block[rows[ok], offsets[name]:offsets[name] + n_of[name]] = s.values[ok]
         for i in range(len(tick)):
-            cells = ["" if math.isnan(v) else repr(float(v)) for v in block[i]]
-            buf.write(f"{source},{int(tick[i])},{base.sim_time_s[i]!r},{base.wall_time_s[i]!r},"
-                      + ",".join(cells) + "\n")
+            cells = [_cell(base.sim_time_s[i]), _cell(base.wall_time_s[i])]
+            cells += [_cell(v) for v in block[i]]
+            buf.write(f"{source},{int(tick[i])}," + ",".join(cells) + "\n")
     out.write_text(buf.getvalue(), encoding="utf-8")

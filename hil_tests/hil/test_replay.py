@@ -170,6 +170,11 @@ def test_export_npz_and_csv(session, tmp_path):
     assert len(lines) == 1 + 2002 + 2000
     row = next(ln for ln in lines if ln.startswith("controller,1500,")).split(",")
     assert float(row[head.index("controller/q_ref[2]")]) == rec.series["controller/q_ref"].values[1500, 1]
+    # every time cell is a plain number (numpy 2's repr would write np.float64(0.001))
+    for ln in lines[1:]:
+        cells = ln.split(",")
+        for c in cells[2:4]:
+            float(c)
     # npz: numpy adds the suffix; the message names the file that was written
     r = hil("replay", str(path), "--export", "npz", "--out", str(tmp_path / "t.data"))
     assert r.returncode == 0 and str(tmp_path / "t.data.npz") in r.stdout, r.stdout
