@@ -243,6 +243,12 @@ class Executive:
         outbox: deque = deque()  # (send_time, duty, enable, ack, t)
         next_connect = -math.inf
         backoff = self.cfg.link.connect_backoff_s
+        # the first connection gets the whole connect timeout before the clock starts (in a
+        # container the plant's name may not resolve yet); reconnects stay short, in the loop
+        if not self._connect(self.cfg.link.connect_timeout_s):
+            if not self.stop_requested:
+                self.exit_reason = "plant unreachable"
+            return self.exit_reason
         t0 = clock.now()
         k = 0
         while not self.stop_requested:

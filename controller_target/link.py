@@ -106,6 +106,8 @@ class PlantLink:
                 raise  # the two configs disagree: retrying cannot help
             except LinkError as exc:  # refused while busy (maybe our own old connection still
                 last = str(exc)       # closing), or the hello exchange failed on the way
+            except socket.gaierror as exc:  # the name does not resolve (yet): retried too
+                last = f"{exc.strerror or exc} (looking up {self.host!r})"
             except OSError as exc:
                 last = exc.strerror or str(exc)
             if should_stop():
