@@ -16,6 +16,7 @@ import copy
 import math
 import signal
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,7 +31,7 @@ from .status_line import StatusLine
 from .sweep_backends import DaskCluster, LocalPool, backstop_s, default_workers, dispatch
 from .sweep_run import RunResult, RunTask
 from .sweep_spec import (VARIANT, Spec, add_grid, add_variants, check_spec, find_spec,
-                         inline_spec, load_spec, spec_names)
+                         inline_spec, load_spec, parse_grid_item, spec_names)
 
 DEFAULT_TIMEOUT_S = 600.0
 DEFAULT_FIGURE = "rmse_rad_max"
@@ -81,7 +82,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                           f"(default {DEFAULT_TIMEOUT_S:g} s; 0 = none)")
     out = p.add_argument_group("results")
     out.add_argument("--out", metavar="FILE", help="results table: .csv, .parquet or .json "
-                     "(default: NAME.csv, NAME = the spec's name, or 'sweep')")
+                     "(default: none kept; the summary is printed)")
     out.add_argument("--resume", action="store_true", help="keep the runs already in --out and "
                      "run only the others")
     out.add_argument("--retry-failed", action="store_true", help="with --resume, run the failed "
@@ -182,6 +183,20 @@ def plan(spec: Spec, *, config: str | None = None, scenario: str | None = None,
         values[r.run_id] = dict(r.values)
     _check_link_faults(tasks)
     return Plan(spec, cfg, n, tasks, values, by_name)
+
+
+def _check_grid_values(p: Plan, grid: list[str]) -> None:
+    """A ``--grid`` value that the config refuses on its own (a word for a gain, an unknown
+    mode) is bad usage: one message before anything runs, not a failed run each."""
+    from .session import robot_joint_defaults
+    defaults = robot_joint_defaults(p.cfg)
+    for item in grid:
+        key, values = parse_grid_item(item)
+        for value in values:
+            try:
+                C.with_overrides(p.cfg, {key: value}, p.n_joints, defaults)
+            except C.ConfigError as exc:
+                raise UserError(f"--grid {key}: value {value!r} is refused: {exc}") from None
 
 
 def _check_link_faults(tasks: list[RunTask]) -> None:
@@ -396,6 +411,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--samples {args.samples}: expected at least 1")
     if args.run_timeout is not None and args.run_timeout < 0:
         raise UserError(f"--run-timeout {args.run_timeout:g}: expected seconds >= 0 (0 = none)")
+    if args.resume and not args.out:
+        raise UserError("--resume needs the table of the earlier sweep: give it with --out FILE")
     if args.spec:
         spec = load_spec(find_spec(args.spec), seed=args.seed, samples=args.samples)
         spec = add_grid(spec, args.grid or [])
@@ -404,6 +421,7 @@ def run(args: argparse.Namespace) -> int:
     p = plan(spec, config=args.config, scenario=args.scenario, duration_s=args.duration,
              fixed=parse_set(args.set),
              run_timeout_s=args.run_timeout if args.run_timeout is not None else spec.run_timeout_s)
+    _check_grid_values(p, args.grid or [])
     spec = p.spec
     figures = _figures(args, spec.metric or DEFAULT_FIGURE, p.columns)
     if args.plot:
@@ -415,11 +433,15 @@ def run(args: argparse.Namespace) -> int:
         for t in p.tasks:
             print(f"  run {t.run_id}: " + " ".join(T.overrides_text(p.values[t.run_id])))
         return 0
-    out = Path(args.out or f"{spec.name}.csv")
     dask = None if args.local else (args.dask or spec.dask)
     progress = Progress(len(p.tasks))
-    res = run_plan(p, out, workers=args.workers, dask=dask, resume=args.resume,
-                  retry_failed=args.retry_failed, progress=progress)
+    with tempfile.TemporaryDirectory(prefix="hil-sweep-") as tmp:
+        # no --out: the table lives only as long as the sweep (nothing lands in the cwd)
+        out = Path(args.out) if args.out else Path(tmp) / f"{spec.name}.csv"
+        res = run_plan(p, out, workers=args.workers, dask=dask, resume=args.resume,
+                       retry_failed=args.retry_failed, progress=progress)
+    if not args.out:
+        out = "not kept (--out FILE keeps it)"
     rows = res.rows
     failed = sum(1 for r in rows if r["status"] != "ok")
     head = f"{spec.name}: {len(rows)} of {len(p.tasks)} runs, {failed} failed; "
@@ -429,8 +451,9 @@ def run(args: argparse.Namespace) -> int:
         head += f", {res.skipped} already in the table (--resume)"
     print(head + f"; table: {out}")
     if res.interrupted:
-        print(f"hil sweep: interrupted: {len(rows)} of {len(p.tasks)} runs are in {out}; "
-              "run the same command with --resume to finish", file=sys.stderr)
+        print(f"hil sweep: interrupted after {len(rows)} of {len(p.tasks)} runs; "
+              + (f"they are in {out}: run the same command with --resume to finish" if args.out
+                 else "give --out FILE to keep finished runs and --resume them"), file=sys.stderr)
         return 130
     print(summary_table(rows, spec.axes, figures[0]))
     _report(rows, spec.axes, args, figures, _title(spec.name, p.cfg), p.variants)

@@ -243,12 +243,25 @@ def test_plots_and_the_best_run(tmp_path, capsys):
     (["no-such-spec.toml"], "does not exist"),
     (["--grid", "controller.kp[2]=1", "--best", "rmse"], "unknown figure 'rmse'"),
     (["--grid", "controller.kp[2]=1", "--out", "r.xlsx"], "unknown table format"),
+    # a value the config refuses is bad usage up front, not a failed run each (exit 1)
+    (["--grid", "controller.kp[2]=80,abc"], "--grid controller.kp[2]: value 'abc' is refused: "),
+    (["--grid", "link.mode=realtime,fast"], "value 'fast' is refused: link.mode = 'fast': expected one of"),
+    (["--grid", "controller.kp[2]=1", "--resume"], "--resume needs the table of the earlier sweep"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, monkeypatch, args, message):
     monkeypatch.chdir(tmp_path)
     assert main(["sweep", *args]) == 2
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1, err
+
+
+def test_without_out_nothing_is_written_to_the_current_directory(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["sweep", "--grid", "controller.kp[2]=80,120", "--duration", "0.1",
+                 "--workers", "1"]) == 0
+    assert list(tmp_path.iterdir()) == []
+    out = capsys.readouterr().out
+    assert "table: not kept (--out FILE keeps it)" in out and "  2               120      ok" in out
 
 
 def test_dask_without_distributed_says_how_to_get_it(tmp_path, monkeypatch, capsys):
