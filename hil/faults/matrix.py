@@ -730,6 +730,19 @@ def render(results: list[Outcome]) -> str:
     return "\n".join(lines)
 
 
+def summary(results: list[Outcome]) -> str:
+    """The closing line: ``17/17 passed`` or ``15/17 passed; FAIL: latency, stall`` (rows not
+    judged, with a foreign controller, are counted apart)."""
+    judged = [r for r in results if not r.skipped]
+    failed = [r.row for r in judged if not r.passed]
+    line = f"{len(judged) - len(failed)}/{len(judged)} passed"
+    if failed:
+        line += "; FAIL: " + ", ".join(failed)
+    if len(judged) < len(results):
+        line += f"; {len(results) - len(judged)} not judged (skip)"
+    return line
+
+
 def add_parser(sub) -> None:
     p = sub.add_parser("faults", help="run the network-fault matrix against the real processes",
                        description="Network-fault matrix: each row injects a fault through the "
@@ -763,7 +776,5 @@ def _run_matrix(args) -> int:
                          indent=1))
     else:
         print(render(results))
-        if len(judged) < len(results):
-            print(f"\n{len(judged)} row(s) judged, {len(results) - len(judged)} not judged",
-                  file=sys.stderr)
+        print(summary(results))
     return 0 if passed else 1
