@@ -108,6 +108,12 @@ class _Status:
 
 def run_session(cfg, workdir: Path, *, tty: bool, label: str = "") -> tuple[dict, int]:
     """One plant + controller session; returns (merged report, exit code)."""
+    if cfg.record.path:
+        from protocol.record import RecordPathError, check_record_path
+        try:
+            check_record_path(cfg.record.path)
+        except RecordPathError as exc:
+            raise UserError(str(exc)) from None
     workdir.mkdir(parents=True, exist_ok=True)
     cfg = with_recording(cfg)
     cfg_path = write_config(cfg, workdir / "session.toml")
@@ -134,10 +140,11 @@ def run_session(cfg, workdir: Path, *, tty: bool, label: str = "") -> tuple[dict
                                 "link.proxy_port / link.proxy_control_port (0 = any free port)",
                                 exit_code=1)
     launcher = Launcher(cfg_path, workdir, proxy_args=proxy_args)
-    hits = {"n": 0}
+    hits = {"n": 0, "signal": signal.SIGINT}
 
     def on_sigint(signum, frame):
         hits["n"] += 1
+        hits["signal"] = hits["signal"] if hits["n"] > 1 else signum
         if hits["n"] > 1:
             launcher.kill()
             raise KeyboardInterrupt
@@ -160,7 +167,8 @@ def run_session(cfg, workdir: Path, *, tty: bool, label: str = "") -> tuple[dict
         signal.signal(signal.SIGTERM, previous_term)
     exit_reason = result.failure
     if result.interrupted:
-        exit_reason = "interrupted (Ctrl-C): controller and plant stopped, drives disabled"
+        how = "Ctrl-C" if hits["signal"] == signal.SIGINT else signal.Signals(hits["signal"]).name
+        exit_reason = f"interrupted ({how}): controller and plant stopped, drives disabled"
     rep = R.merge(result.controller_report, result.plant_stats, mode=cfg.link.mode,
                   scenario=label or cfg.scenario.name, exit_reason=exit_reason)
     merged = merge_recording(cfg, scenario=label or cfg.scenario.name, exit_reason=exit_reason)
@@ -168,7 +176,7 @@ def run_session(cfg, workdir: Path, *, tty: bool, label: str = "") -> tuple[dict
         print(f"hil up: recorded to {merged} ({merged.stat().st_size / 1e6:.1f} MB); "
               f"hil replay {merged}", file=sys.stderr)
     if result.interrupted:
-        code = 130
+        code = 128 + hits["signal"]   # 130 for Ctrl-C, 143 for SIGTERM, as a shell reports
     elif result.failure or rep["exit"] != "ok":
         code = 1
     else:

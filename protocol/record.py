@@ -316,7 +316,7 @@ class RecordWriter:
         self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
         sinks = []
         if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
+            check_record_path(self.path)
             sinks.append(rr.FileSink(str(self.path)))
         if viewer_url:
             sinks.append(rr.GrpcSink(viewer_url))
@@ -839,6 +839,24 @@ def _ordinal(row: tuple) -> int:
 
 
 # ---------------------------------------------------------------- opening and merging
+class RecordPathError(ValueError):
+    """``record.path`` cannot be written; the message says why and what to do."""
+
+
+def check_record_path(path: str | Path) -> Path:
+    """The recording's directory must exist and be writable: a mistyped ``--record`` path
+    is refused, it does not create a directory tree."""
+    p = Path(path)
+    parent = p.parent
+    if not parent.is_dir():
+        raise RecordPathError(f"--record {path}: directory {parent} does not exist; create it "
+                              "first, or record into an existing directory")
+    if not os.access(parent, os.W_OK):
+        raise RecordPathError(f"--record {path}: directory {parent} is not writable; choose "
+                              "another path")
+    return p
+
+
 def add_arguments(parser: Any, role: str) -> None:
     """``--record PATH`` and ``--viewer MODE`` for a program (``role``'s part of a session)."""
     parser.add_argument("--record", metavar="PATH",

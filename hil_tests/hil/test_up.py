@@ -59,6 +59,8 @@ def test_gravity_comp_scenario_prints_both_steady_state_errors():
     (["--set", "controller.kpp=1"], "unknown config key 'controller.kpp'; did you mean 'controller.kp'?"),
     (["--set", "link.wire=udp"], "link.wire = 'udp': expected one of 'raw', 'framed'"),
     (["--config", "/nonexistent.toml"], "config file '/nonexistent.toml' does not exist"),
+    (["--record", "/nonexistent/dir/s.rrd"], "--record /nonexistent/dir/s.rrd: directory "
+                                             "/nonexistent/dir does not exist; create it first"),
 ])
 def test_bad_input_is_one_line_and_starts_nothing(args, message, tmp_path):
     r = hil("up", "--workdir", str(tmp_path), *args)
@@ -66,6 +68,7 @@ def test_bad_input_is_one_line_and_starts_nothing(args, message, tmp_path):
     assert message in r.stderr
     assert "Traceback" not in r.stderr
     assert not (tmp_path / "pids.json").exists()
+    assert not Path("/nonexistent").exists()
 
 
 def test_port_in_use_names_the_holder(tmp_path):
@@ -87,7 +90,9 @@ def _alive(pid):
     return "zombie" not in status
 
 
-def test_ctrl_c_stops_both_children_in_order(tmp_path):
+@pytest.mark.parametrize("sig,said,code", [(signal.SIGINT, "interrupted (Ctrl-C)", 130),
+                                           (signal.SIGTERM, "interrupted (SIGTERM)", 143)])
+def test_ctrl_c_stops_both_children_in_order(tmp_path, sig, said, code):
     p = subprocess.Popen([sys.executable, "-m", "hil", "up", "--mode", "realtime", "--port", "0",
                           "--admin-port", "0", "--duration", "0", "--workdir", str(tmp_path)],
                          cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -97,10 +102,10 @@ def test_ctrl_c_stops_both_children_in_order(tmp_path):
         time.sleep(0.05)
     pids = json.loads(pids_file.read_text())
     time.sleep(2.0)  # both running
-    p.send_signal(signal.SIGINT)
+    p.send_signal(sig)
     out, err = p.communicate(timeout=30)
-    assert p.returncode == 130, err
-    assert "interrupted (Ctrl-C)" in out
+    assert p.returncode == code, err
+    assert said in out
     assert not _alive(pids["plant"]) and not _alive(pids["controller"])
     report = json.loads((tmp_path / "controller_report.json").read_text())
     assert report["timing"]["ticks"] > 500

@@ -354,3 +354,19 @@ def test_merge_joins_every_part_with_the_blueprint_and_a_proxy_part(recorded, tm
     assert len(rec.ticks) == TICKS
     from rerun.chunk import RrdReader
     assert len(RrdReader(session).blueprints()) == 1
+
+
+def test_a_record_path_in_a_missing_directory_is_refused_not_created(tmp_path):
+    missing = tmp_path / "no" / "such" / "s.rrd"
+    with pytest.raises(R.RecordPathError, match=r"directory .*/no/such does not exist; create it"):
+        R.check_record_path(missing)
+    assert not (tmp_path / "no").exists()
+    assert R.check_record_path(tmp_path / "s.rrd") == tmp_path / "s.rrd"
+
+
+def test_a_program_given_a_missing_record_directory_says_so_in_one_line(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "plant_server", "--port", "0", "--record",
+                        str(tmp_path / "no" / "s.rrd")], cwd=REPO, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "does not exist; create it first" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "no").exists()
