@@ -6,6 +6,8 @@ import argparse
 
 from protocol import config as C
 
+from .errors import UserError
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("config", help="print or check the effective configuration",
@@ -14,7 +16,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", metavar="FILE", help="TOML config file to merge over the defaults")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--dump", action="store_true", help="print the effective config (default)")
-    g.add_argument("--check", action="store_true", help="only validate; print 'ok' or the error")
+    g.add_argument("--check", nargs="?", const="", default=None, metavar="FILE",
+                   help="only validate FILE (or the --config FILE); print 'ok' or the error")
     g.add_argument("--markdown", action="store_true",
                    help="print the table of every key (docs/configuration.md embeds it)")
     p.set_defaults(func=run)
@@ -24,9 +27,15 @@ def run(args: argparse.Namespace) -> int:
     if args.markdown:
         print(key_table(), end="")
         return 0
-    cfg = C.load(args.config)
-    if args.check:
-        print(f"{args.config or 'defaults'}: ok")
+    path = args.config
+    if args.check:  # hil config --check FILE, the same as --check --config FILE
+        if args.config and args.config != args.check:
+            raise UserError(f"--check {args.check} and --config {args.config}: give the file to "
+                            "check once, e.g. hil config --check FILE")
+        path = args.check
+    cfg = C.load(path)
+    if args.check is not None:
+        print(f"{path or 'defaults'}: ok")
     else:
         print(C.dumps(cfg), end="")
     return 0
