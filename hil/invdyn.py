@@ -226,7 +226,20 @@ def _sigma_min(m: RobotModel, q: np.ndarray) -> np.ndarray:
 
 def _spans(t: np.ndarray, mask: np.ndarray) -> str:
     idx = np.flatnonzero(mask)
-    return f"{idx.size} sample(s), t = {t[idx[0]]:g} .. {t[idx[-1]]:g} s"
+    count = "every sample" if idx.size == mask.size else f"{idx.size} sample(s)"
+    return f"{count}, t = {t[idx[0]]:g} .. {t[idx[-1]]:g} s"
+
+
+def _lost_motion(m: RobotModel, q_rad: np.ndarray) -> str:
+    """Which joints a singularity involves at one pose ``q_rad`` (n,): the large entries of
+    the right singular vector of jacob0 for its smallest singular value (the joint motion
+    that moves the tool least), e.g. "4, 6" at a PUMA wrist singularity (q5 = 0: the axes
+    of joints 4 and 6 aligned)."""
+    _, s, vt = np.linalg.svd(m.jacob0(q_rad))
+    v = np.abs(vt[len(s) - 1])
+    joints = ", ".join(str(j + 1) for j in np.flatnonzero(v >= 0.25 * v.max()))
+    pose = ", ".join(f"{x:.3g}" for x in q_rad)
+    return f"there joint(s) {joints} can turn without moving the tool (q = [{pose}] rad)"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -250,8 +263,10 @@ def run(args: argparse.Namespace) -> int:
     sig = _sigma_min(m, q)
     near = sig < args.sigma_threshold
     if near.any():
+        worst = int(np.argmin(sig))
         print(f"near a singularity (sigma_min < {args.sigma_threshold:g}): {_spans(t, near)}; "
-              f"lowest sigma_min {sig.min():.3g} at t = {t[int(np.argmin(sig))]:g} s")
+              f"lowest sigma_min {sig.min():.3g} at t = {t[worst]:g} s; "
+              f"{_lost_motion(m, q[worst])}")
     else:
         print(f"near a singularity (sigma_min < {args.sigma_threshold:g}): none "
               f"(lowest {sig.min():.3g})")

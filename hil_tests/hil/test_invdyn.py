@@ -28,7 +28,11 @@ def test_jtraj_to_csv_matches_rne_batch(tmp_path, capsys):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20000
     text = capsys.readouterr().out
     assert "5001 samples" in text and "peak |tau|" in text
-    assert "near a singularity (sigma_min < 0.01): 5001 sample(s)" in text   # q5 = 0 throughout
+    # q5 = 0 throughout (a wrist singularity): one line that says so, with the joints and pose
+    line = next(ln for ln in text.splitlines() if ln.startswith("near a singularity"))
+    assert line.startswith("near a singularity (sigma_min < 0.01): every sample, t = 0 .. 5 s; ")
+    assert "there joint(s) 4, 6 can turn without moving the tool (q = [0, " in line
+    assert line.endswith(", 0, 0, 0] rad)")
     assert "above the joint peak torque: none" in text
 
 
