@@ -429,7 +429,45 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(results, indent=1))
     else:
-        for name in names:
-            print(f"\n== {name}")
-            print(json.dumps(results[name], indent=1))
+        print(summary_table(results, names))
     return 0
+
+
+def _headline(result: Any, path: str = "") -> tuple[str, dict] | None:
+    """The first spread figure (median/min/max/unit) in a benchmark's result, depth first."""
+    if isinstance(result, dict):
+        if {"median", "unit"} <= set(result):
+            return path, result
+        items = result.items()
+    elif isinstance(result, list):
+        items = ((f"[{i}]", v) for i, v in enumerate(result))
+    else:
+        return None
+    for key, value in items:
+        found = _headline(value, f"{path}.{key}" if path and not key.startswith("[") else
+                          f"{path}{key}")
+        if found is not None:
+            return found
+    return None
+
+
+def summary_table(results: dict, names: list[str]) -> str:
+    """One line per benchmark (wall time and its first figure: median, min..max); every
+    figure is in ``--json``."""
+    m = results["machine"]
+    lines = [f"hil bench on {m['cpu']} ({m['cpus']} cpus), Python {m['python']}, {m['date']}",
+             f"{'benchmark':<13} {'wall [s]':>8}  first figure: median (min .. max) unit"]
+    for name in names:
+        r = results[name]
+        found = _headline(r)
+        if found is None:
+            text = "-"
+        else:
+            key, f = found
+            text = (f"{key}: {f['median']:g} ({f.get('min', f['median']):g} .. "
+                    f"{f.get('max', f['median']):g}) {f['unit']}")
+        lines.append(f"{name:<13} {r.get('bench_wall_s', 0):>8.1f}  {text}")
+    total = sum(results[n].get("bench_wall_s", 0) for n in names)
+    lines.append(f"{'total':<13} {total:>8.1f}  (every figure: hil bench --json; "
+                 "docs/benchmarks.md explains them)")
+    return "\n".join(lines)

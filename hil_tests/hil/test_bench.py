@@ -30,6 +30,17 @@ def test_quick_bench_runs_every_benchmark_and_prints_json():
     assert out["sweep"]["runs"] > 0
 
 
+def test_without_json_it_prints_one_summary_line_per_benchmark():
+    r = subprocess.run([sys.executable, "-m", "hil", "bench", "--quick", "--only", "codec", "plant"],
+                       cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    lines = r.stdout.splitlines()
+    assert len(lines) == 5 and "{" not in r.stdout, r.stdout        # no raw JSON
+    assert lines[0].startswith("hil bench on ") and lines[1].startswith("benchmark")
+    assert lines[2].startswith("codec ") and "raw_encode_state_us: " in lines[2] and " us per frame" in lines[2]
+    assert lines[3].startswith("plant ") and lines[4].startswith("total ")
+
+
 def test_bad_benchmark_name_is_a_usage_error():
     r = subprocess.run([sys.executable, "-m", "hil", "bench", "--only", "nope"], cwd=REPO,
                        capture_output=True, text=True, timeout=60)
