@@ -117,7 +117,7 @@ b=$(ticks) || fail "hil tune --show --json from the host failed"
 [ "$b" -gt "$a" ] || fail "the controller's ticks did not advance ($a -> $b)"
 show=$("${HILCMD[@]}" tune --show --admin 127.0.0.1:50002) || fail "hil tune --show from the host failed"
 echo "$show" | head -n 3 >&2
-say "frames exchanged: controller ticks $a -> $b in 1 s; hil tune --show works from the host"
+say "frames exchanged: controller ticks $a -> $b between two status requests; hil tune --show works from the host"
 
 # healthchecks: every service healthy
 deadline=$((SECONDS + 90))
