@@ -96,8 +96,10 @@ else
 fi
 
 logs() { "${COMPOSE[@]}" logs --no-color "$@" 2>&1; }
+# the whole log first, then grep: `logs | grep -q` would end logs with SIGPIPE (pipefail)
+log_has() { local text; text=$(logs "$1"); grep -q -- "$2" <<<"$text"; }
 deadline=$((SECONDS + ${HIL_SMOKE_TIMEOUT:-180}))
-until logs controller | grep -q -- "-> RUNNING"; do
+until log_has controller "-> RUNNING"; do
     if [ $SECONDS -ge $deadline ]; then
         logs | tail -n 40 >&2
         fail "the controller did not reach RUNNING within ${HIL_SMOKE_TIMEOUT:-180} s"
@@ -106,7 +108,7 @@ until logs controller | grep -q -- "-> RUNNING"; do
 done
 running_s=$((SECONDS - t_up))
 say "controller RUNNING ${running_s} s after up"
-logs plant | grep -q "controller connected" || { logs plant | tail -n 20 >&2; fail "the plant log shows no controller connection"; }
+log_has plant "controller connected" || { logs plant | tail -n 20 >&2; fail "the plant log shows no controller connection"; }
 
 # frames flow: the controller's tick count grows between two status requests
 status() { "${HILCMD[@]}" tune --show --json --admin 127.0.0.1:50002; }
@@ -116,7 +118,7 @@ sleep 1
 b=$(ticks) || fail "hil tune --show --json from the host failed"
 [ "$b" -gt "$a" ] || fail "the controller's ticks did not advance ($a -> $b)"
 show=$("${HILCMD[@]}" tune --show --admin 127.0.0.1:50002) || fail "hil tune --show from the host failed"
-echo "$show" | head -n 3 >&2
+head -n 3 <<<"$show" >&2
 say "frames exchanged: controller ticks $a -> $b between two status requests; hil tune --show works from the host"
 
 # healthchecks: every service healthy
@@ -135,7 +137,7 @@ with urllib.request.urlopen("http://127.0.0.1:9090/", timeout=5) as r:
     assert r.status == 200 and r.read(1 << 16), r.status
 EOF
 for svc in plant controller; do
-    logs "$svc" | grep -q "recording to viewer rerun+http://viewer:9876/proxy" \
+    log_has "$svc" "recording to viewer rerun+http://viewer:9876/proxy" \
         || fail "the $svc does not stream to the viewer (record.viewer in docker/session.toml)"
 done
 say "viewer serves http://127.0.0.1:9090/ and both programs stream to it"

@@ -69,7 +69,9 @@ def test_dockerignore_keeps_git_and_venv_out_of_the_context():
         if any(w.startswith("--from=") for w in words):
             continue
         for src in [w for w in words if not w.startswith("--")][:-1]:
-            assert src == "." or src.split("/")[0] in allowed, f"COPY {src}: not in the context"
+            src = src.rstrip("/")
+            assert src == "." or src in allowed or src.split("/")[0] in allowed, \
+                f"COPY {src}: not in the build context"
 
 
 def test_health_checks_and_start_order(compose):

@@ -46,3 +46,4 @@ def test_the_smoke_script_passes_on_a_real_engine():
     tail = "\n".join((r.stdout + r.stderr).splitlines()[-40:])
     assert r.returncode == 0, tail
     assert "smoke: PASS" in r.stderr, tail
+    print("\n".join(ln for ln in r.stderr.splitlines() if ln.startswith("smoke: ")))  # -rP shows it
