@@ -6,7 +6,8 @@ ratio is reported. ``--json`` prints one object keyed by benchmark name. Figures
 commands that reproduce them are in docs/benchmarks.md.
 
     hil bench                 # everything (a few minutes)
-    hil bench --quick         # everything, small, in under a minute (the suite's smoke test)
+    hil bench --quick         # everything, small, in under a minute (the suite's smoke test;
+                              # its figures are too short to quote)
     hil bench --only codec lockstep_tcp --json
 """
 
@@ -207,7 +208,7 @@ EVERYTHING_ON = {"controller.smith.enabled": True, "controller.smith.delay_s": 0
 
 def bench_lockstep_tcp(quick: bool, workdir: Path) -> dict:
     duration = 1.0 if quick else 5.0
-    runs = 2 if quick else 5
+    runs = 1 if quick else 5
     out: dict[str, Any] = {}
 
     def full(wire: str) -> Callable[[], float]:
@@ -243,7 +244,7 @@ def _realtime_once(duration: float, workdir: Path, extra: dict) -> dict:
 def bench_realtime(quick: bool, workdir: Path) -> dict:
     """The default pacing (the plant's physics thread keeps its core, the controller sleeps
     to 100 us before each release), then the controller keeping its core as well."""
-    duration = 2.0 if quick else 10.0
+    duration = 1.0 if quick else 10.0
     out: dict[str, Any] = {"duration_s": duration}
     out.update(_realtime_once(duration, workdir / "realtime", {}))
     out["controller_keeps_core"] = _realtime_once(duration, workdir / "realtime_spin",
@@ -302,7 +303,7 @@ def bench_scaling(quick: bool, workdir: Path) -> dict:
         t0 = time.perf_counter()
         with concurrent.futures.ThreadPoolExecutor(k) as pool:
             reps = list(pool.map(lambda i: _session({"link.mode": "lockstep"}, workdir / f"s{k}_{i}",
-                                                    1.0 if quick else 3.0), range(k)))
+                                                    0.5 if quick else 3.0), range(k)))
         total = sum(r["timing"]["ticks"] for r in reps)
         per = [r["timing"]["ticks"] / r["timing"]["wall_s"] for r in reps]
         sessions.append({"sessions": k, "steps_per_s_each_median": round(statistics.median(per)),
@@ -368,7 +369,8 @@ def bench_proxy(quick: bool) -> dict:
 
 def bench_sweep(quick: bool) -> dict:
     from .sweep_bench import run_sweep_bench
-    return run_sweep_bench(quick=quick)
+    # quick: no Dask LocalCluster (its start-up alone is ~10 s; test_sweep.py runs one)
+    return run_sweep_bench(quick=quick, dask=not quick)
 
 
 def machine() -> dict:

@@ -134,11 +134,11 @@ def lockstep_rates(short_s: float, long_s: float, pairs: int, workdir: Path) -> 
 
 
 def run_recording_bench(quick: bool = False, workdir: str | Path | None = None) -> dict:
-    """All recording figures as one dict (``quick``: shorter runs, one repeat, ~30 s)."""
+    """All recording figures as one dict (``quick``: short runs, one pair, ~12 s)."""
     from hil.replay import check
     from protocol.record_reader import read_session
 
-    short_s, long_s, pairs = (1.0, 3.0, 2) if quick else (2.0, 10.0, 5)
+    short_s, long_s, pairs = (0.5, 1.5, 1) if quick else (2.0, 10.0, 5)
     tmp = None
     if workdir is None:
         tmp = tempfile.TemporaryDirectory(prefix="hil-bench-recording-")

@@ -2,6 +2,7 @@
 not the speed: speed is never asserted in tests)."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -10,6 +11,7 @@ from hil_tests.programs import REPO
 
 
 def test_quick_bench_runs_every_benchmark_and_prints_json():
+    load_before = os.getloadavg()[0]
     r = subprocess.run([sys.executable, "-m", "hil", "bench", "--quick", "--json"], cwd=REPO,
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -28,6 +30,10 @@ def test_quick_bench_runs_every_benchmark_and_prints_json():
     assert out["recording"]["bytes_per_sim_minute"] > 0
     assert out["proxy"]["added_us"]["p99"] is not None
     assert out["sweep"]["runs"] > 0
+    # "under a minute" (it took 84 s): checked when nothing else keeps the cores busy
+    total = sum(out[name]["bench_wall_s"] for name in BENCHMARKS)
+    if load_before < 0.5 * (os.cpu_count() or 1):
+        assert total < 60, {name: out[name]["bench_wall_s"] for name in BENCHMARKS}
 
 
 def test_without_json_it_prints_one_summary_line_per_benchmark():
