@@ -156,7 +156,7 @@ def test_hil_up_needs_the_proxy_for_link_faults():
     assert "--via-proxy" in r.stderr, r.stderr
 
 
-def test_a_sweep_checks_link_faults_once_and_leaves_other_bad_values_to_their_runs():
+def test_a_sweep_checks_link_faults_once_and_refuses_bad_grid_values_in_any_order():
     def dry(*grid):
         args = [sys.executable, "-m", "hil", "sweep", "--dry-run"]
         for g in grid:
@@ -164,7 +164,8 @@ def test_a_sweep_checks_link_faults_once_and_leaves_other_bad_values_to_their_ru
         return subprocess.run(args, cwd=REPO, capture_output=True, text=True, timeout=60)
     bad = dry('link.faults=[],["latency:sideways,ms=1"]')
     assert bad.returncode == 2 and "run 2: link.faults[1]" in bad.stderr, bad.stderr
-    # a bad gain is the business of its own run, whatever the order of the runs
+    # a --grid gain the config refuses is bad usage, whatever the order of the runs
     for kp in ("controller.kp[2]=-5,80", "controller.kp[2]=80,-5"):
-        ok = dry('link.faults=["latency:downstream,ms=2"]', kp)
-        assert ok.returncode == 0, ok.stderr
+        refused = dry('link.faults=["latency:downstream,ms=2"]', kp)
+        assert refused.returncode == 2, refused.stderr
+        assert "--grid controller.kp[2]: value -5 is refused" in refused.stderr, refused.stderr

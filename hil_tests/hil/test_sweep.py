@@ -134,8 +134,10 @@ def test_the_same_grid_on_a_dask_local_cluster_gives_the_same_table(tmp_path):
 
 
 def test_a_bad_value_and_a_timeout_fail_their_runs_only(tmp_path, capsys):
-    rc, path = sweep(tmp_path, "--grid", "controller.kp[2]=80,-5", "--grid",
-                     "scenario.duration_s=0.2,30", "--run-timeout", "0.5", "--workers", "2")
+    # a spec file's bad value fails its runs (a --grid value is refused up front instead)
+    spec = tmp_path / "bad.toml"
+    spec.write_text('[grid]\n"controller.kp[2]" = [80, -5]\n"scenario.duration_s" = [0.2, 30]\n')
+    rc, path = sweep(tmp_path, str(spec), "--run-timeout", "0.5", "--workers", "2")
     assert rc == 1
     rows = {r["run_id"]: r for r in table(path)}
     assert rows[1]["status"] == "ok" and rows[1]["rmse_rad_j2"] is not None
