@@ -453,22 +453,45 @@ def _headline(result: Any, path: str = "") -> tuple[str, dict] | None:
     return None
 
 
+# benchmarks whose headline is not their first spread: (path in the result, unit of a number)
+HEADLINES = {
+    "dynamics": ("robot_model.rne_us", "us per rne call"),
+    "lockstep_tcp": ("raw_steps_per_s", ""),
+    "realtime": ("release_lateness_us.p99", "us controller release lateness, p99"),
+    "recording": ("lockstep.overhead_pct", "% slower control loop when recording"),
+    "proxy": ("added_us.p99", "us added by the fault proxy, p99"),
+    "sweep": ("scaling", "x runs/s on all cores vs one"),
+}
+
+
+def _figure(name: str, result: dict) -> str:
+    if name in HEADLINES:
+        path, unit = HEADLINES[name]
+        value: Any = result
+        for key in path.split("."):
+            value = value.get(key) if isinstance(value, dict) else None
+        if isinstance(value, (int, float)):
+            return f"{path}: {value:g} {unit}"
+        if isinstance(value, dict) and "median" in value:
+            return _spread_text(path, value)
+    found = _headline(result)
+    return "-" if found is None else _spread_text(*found)
+
+
+def _spread_text(key: str, f: dict) -> str:
+    return (f"{key}: {f['median']:g} ({f.get('min', f['median']):g} .. "
+            f"{f.get('max', f['median']):g}) {f['unit']}")
+
+
 def summary_table(results: dict, names: list[str]) -> str:
-    """One line per benchmark (wall time and its first figure: median, min..max); every
-    figure is in ``--json``."""
+    """One line per benchmark (wall time and its headline figure: a median with min..max,
+    or a named figure); every figure is in ``--json``."""
     m = results["machine"]
     lines = [f"hil bench on {m['cpu']} ({m['cpus']} cpus), Python {m['python']}, {m['date']}",
-             f"{'benchmark':<13} {'wall [s]':>8}  first figure: median (min .. max) unit"]
+             f"{'benchmark':<13} {'wall [s]':>8}  headline figure"]
     for name in names:
         r = results[name]
-        found = _headline(r)
-        if found is None:
-            text = "-"
-        else:
-            key, f = found
-            text = (f"{key}: {f['median']:g} ({f.get('min', f['median']):g} .. "
-                    f"{f.get('max', f['median']):g}) {f['unit']}")
-        lines.append(f"{name:<13} {r.get('bench_wall_s', 0):>8.1f}  {text}")
+        lines.append(f"{name:<13} {r.get('bench_wall_s', 0):>8.1f}  {_figure(name, r)}")
     total = sum(results[n].get("bench_wall_s", 0) for n in names)
     lines.append(f"{'total':<13} {total:>8.1f}  (every figure: hil bench --json; "
                  "docs/benchmarks.md explains them)")

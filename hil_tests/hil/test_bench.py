@@ -6,7 +6,7 @@ import os
 import subprocess
 import sys
 
-from hil.bench import BENCHMARKS, chain_urdf
+from hil.bench import BENCHMARKS, chain_urdf, summary_table
 from hil_tests.programs import REPO
 
 
@@ -30,6 +30,10 @@ def test_quick_bench_runs_every_benchmark_and_prints_json():
     assert out["recording"]["bytes_per_sim_minute"] > 0
     assert out["proxy"]["added_us"]["p99"] is not None
     assert out["sweep"]["runs"] > 0
+    # the table printed without --json: a headline figure for every benchmark
+    table = summary_table(out, list(BENCHMARKS)).splitlines()
+    assert len(table) == 3 + len(BENCHMARKS)
+    assert all(not line.endswith("  -") for line in table), table
     # "under a minute" (it took 84 s): checked when nothing else keeps the cores busy
     total = sum(out[name]["bench_wall_s"] for name in BENCHMARKS)
     if load_before < 0.5 * (os.cpu_count() or 1):
