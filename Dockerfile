@@ -38,8 +38,9 @@ ARG EXTRA_CA_CERT=
 COPY docker/ca/ /tmp/ca/
 COPY docker/pip-env.sh /tmp/pip-env.sh
 USER hil
-# Dependencies first (from pyproject.toml), so that a source change reuses this layer.
-COPY --chown=hil:hil pyproject.toml README.md /src/
+# Dependencies first (from pyproject.toml alone), so that a change to the sources or the
+# README reuses this layer.
+COPY --chown=hil:hil pyproject.toml /src/
 RUN set -eu; . /tmp/pip-env.sh; \
     python3 -m venv /opt/hil; \
     python3 -c 'import tomllib; print("\n".join(tomllib.load(open("/src/pyproject.toml", "rb"))["project"]["dependencies"]))' > /tmp/requirements.txt; \
