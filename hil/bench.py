@@ -6,7 +6,8 @@ ratio is reported. ``--json`` prints one object keyed by benchmark name. Figures
 commands that reproduce them are in docs/benchmarks.md.
 
     hil bench                 # everything (a few minutes)
-    hil bench --quick         # everything, small, in under a minute (the suite's smoke test)
+    hil bench --quick         # everything, small, in under a minute (the suite's smoke test;
+                              # its figures are too short to quote)
     hil bench --only codec lockstep_tcp --json
 """
 
@@ -207,7 +208,7 @@ EVERYTHING_ON = {"controller.smith.enabled": True, "controller.smith.delay_s": 0
 
 def bench_lockstep_tcp(quick: bool, workdir: Path) -> dict:
     duration = 1.0 if quick else 5.0
-    runs = 2 if quick else 5
+    runs = 1 if quick else 5
     out: dict[str, Any] = {}
 
     def full(wire: str) -> Callable[[], float]:
@@ -243,7 +244,7 @@ def _realtime_once(duration: float, workdir: Path, extra: dict) -> dict:
 def bench_realtime(quick: bool, workdir: Path) -> dict:
     """The default pacing (the plant's physics thread keeps its core, the controller sleeps
     to 100 us before each release), then the controller keeping its core as well."""
-    duration = 2.0 if quick else 10.0
+    duration = 1.0 if quick else 10.0
     out: dict[str, Any] = {"duration_s": duration}
     out.update(_realtime_once(duration, workdir / "realtime", {}))
     out["controller_keeps_core"] = _realtime_once(duration, workdir / "realtime_spin",
@@ -302,7 +303,7 @@ def bench_scaling(quick: bool, workdir: Path) -> dict:
         t0 = time.perf_counter()
         with concurrent.futures.ThreadPoolExecutor(k) as pool:
             reps = list(pool.map(lambda i: _session({"link.mode": "lockstep"}, workdir / f"s{k}_{i}",
-                                                    1.0 if quick else 3.0), range(k)))
+                                                    0.5 if quick else 3.0), range(k)))
         total = sum(r["timing"]["ticks"] for r in reps)
         per = [r["timing"]["ticks"] / r["timing"]["wall_s"] for r in reps]
         sessions.append({"sessions": k, "steps_per_s_each_median": round(statistics.median(per)),
@@ -368,7 +369,8 @@ def bench_proxy(quick: bool) -> dict:
 
 def bench_sweep(quick: bool) -> dict:
     from .sweep_bench import run_sweep_bench
-    return run_sweep_bench(quick=quick)
+    # quick: no Dask LocalCluster (its start-up alone is ~10 s; test_sweep.py runs one)
+    return run_sweep_bench(quick=quick, dask=not quick)
 
 
 def machine() -> dict:
@@ -431,7 +433,68 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(results, indent=1))
     else:
-        for name in names:
-            print(f"\n== {name}")
-            print(json.dumps(results[name], indent=1))
+        print(summary_table(results, names))
     return 0
+
+
+def _headline(result: Any, path: str = "") -> tuple[str, dict] | None:
+    """The first spread figure (median/min/max/unit) in a benchmark's result, depth first."""
+    if isinstance(result, dict):
+        if {"median", "unit"} <= set(result):
+            return path, result
+        items = result.items()
+    elif isinstance(result, list):
+        items = ((f"[{i}]", v) for i, v in enumerate(result))
+    else:
+        return None
+    for key, value in items:
+        found = _headline(value, f"{path}.{key}" if path and not key.startswith("[") else
+                          f"{path}{key}")
+        if found is not None:
+            return found
+    return None
+
+
+# benchmarks whose headline is not their first spread: (path in the result, unit of a number)
+HEADLINES = {
+    "dynamics": ("robot_model.rne_us", "us per rne call"),
+    "lockstep_tcp": ("raw_steps_per_s", ""),
+    "realtime": ("release_lateness_us.p99", "us controller release lateness, p99"),
+    "recording": ("lockstep.overhead_pct", "% slower control loop when recording"),
+    "proxy": ("added_us.p99", "us added by the fault proxy, p99"),
+    "sweep": ("scaling", "x runs/s on all cores vs one"),
+}
+
+
+def _figure(name: str, result: dict) -> str:
+    if name in HEADLINES:
+        path, unit = HEADLINES[name]
+        value: Any = result
+        for key in path.split("."):
+            value = value.get(key) if isinstance(value, dict) else None
+        if isinstance(value, (int, float)):
+            return f"{path}: {value:g} {unit}"
+        if isinstance(value, dict) and "median" in value:
+            return _spread_text(path, value)
+    found = _headline(result)
+    return "-" if found is None else _spread_text(*found)
+
+
+def _spread_text(key: str, f: dict) -> str:
+    return (f"{key}: {f['median']:g} ({f.get('min', f['median']):g} .. "
+            f"{f.get('max', f['median']):g}) {f['unit']}")
+
+
+def summary_table(results: dict, names: list[str]) -> str:
+    """One line per benchmark (wall time and its headline figure: a median with min..max,
+    or a named figure); every figure is in ``--json``."""
+    m = results["machine"]
+    lines = [f"hil bench on {m['cpu']} ({m['cpus']} cpus), Python {m['python']}, {m['date']}",
+             f"{'benchmark':<13} {'wall [s]':>8}  headline figure"]
+    for name in names:
+        r = results[name]
+        lines.append(f"{name:<13} {r.get('bench_wall_s', 0):>8.1f}  {_figure(name, r)}")
+    total = sum(results[n].get("bench_wall_s", 0) for n in names)
+    lines.append(f"{'total':<13} {total:>8.1f}  (every figure: hil bench --json; "
+                 "docs/benchmarks.md explains them)")
+    return "\n".join(lines)

@@ -2,14 +2,16 @@
 not the speed: speed is never asserted in tests)."""
 
 import json
+import os
 import subprocess
 import sys
 
-from hil.bench import BENCHMARKS, chain_urdf
+from hil.bench import BENCHMARKS, chain_urdf, summary_table
 from hil_tests.programs import REPO
 
 
 def test_quick_bench_runs_every_benchmark_and_prints_json():
+    load_before = os.getloadavg()[0]
     r = subprocess.run([sys.executable, "-m", "hil", "bench", "--quick", "--json"], cwd=REPO,
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -28,6 +30,25 @@ def test_quick_bench_runs_every_benchmark_and_prints_json():
     assert out["recording"]["bytes_per_sim_minute"] > 0
     assert out["proxy"]["added_us"]["p99"] is not None
     assert out["sweep"]["runs"] > 0
+    # the table printed without --json: a headline figure for every benchmark
+    table = summary_table(out, list(BENCHMARKS)).splitlines()
+    assert len(table) == 3 + len(BENCHMARKS)
+    assert all(not line.endswith("  -") for line in table), table
+    # "under a minute" (it took 84 s): checked when nothing else keeps the cores busy
+    total = sum(out[name]["bench_wall_s"] for name in BENCHMARKS)
+    if load_before < 0.5 * (os.cpu_count() or 1):
+        assert total < 60, {name: out[name]["bench_wall_s"] for name in BENCHMARKS}
+
+
+def test_without_json_it_prints_one_summary_line_per_benchmark():
+    r = subprocess.run([sys.executable, "-m", "hil", "bench", "--quick", "--only", "codec", "plant"],
+                       cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    lines = r.stdout.splitlines()
+    assert len(lines) == 5 and "{" not in r.stdout, r.stdout        # no raw JSON
+    assert lines[0].startswith("hil bench on ") and lines[1].startswith("benchmark")
+    assert lines[2].startswith("codec ") and "raw_encode_state_us: " in lines[2] and " us per frame" in lines[2]
+    assert lines[3].startswith("plant ") and lines[4].startswith("total ")
 
 
 def test_bad_benchmark_name_is_a_usage_error():

@@ -576,3 +576,19 @@ def test_a_full_disk_stops_the_recording_and_hil_up_reports_it(small_disk):
     rec = read_session(session)   # the parts, up to where each stopped
     for role, st in stopped.items():
         assert rec.last_time_s(role) >= st["stopped_at_s"] - 1e-6   # rerun keeps ns
+
+
+def test_a_record_path_in_a_missing_directory_is_refused_not_created(tmp_path):
+    missing = tmp_path / "no" / "such" / "s.rrd"
+    with pytest.raises(R.RecordPathError, match=r"directory .*/no/such does not exist; create it"):
+        R.check_record_path(missing)
+    assert not (tmp_path / "no").exists()
+    assert R.check_record_path(tmp_path / "s.rrd") == tmp_path / "s.rrd"
+
+
+def test_a_program_given_a_missing_record_directory_says_so_in_one_line(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "plant_server", "--port", "0", "--record",
+                        str(tmp_path / "no" / "s.rrd")], cwd=REPO, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "does not exist; create it first" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "no").exists()
