@@ -66,6 +66,11 @@ services:
               "--connect", "plant:50001", "--admin-host", "0.0.0.0", "--admin-port", "50002"]
     volumes:
       - ./docker/session.toml:/config/session.toml:ro
+    environment:
+      # the admin session token (changes need it, status/estop do not): set HIL_ADMIN_TOKEN
+      # on the host (or in .env) and hil tune/start/reset there use the same one;
+      # unset, the controller makes a random one inside the container (docs/containers.md)
+      HIL_ADMIN_TOKEN: ${HIL_ADMIN_TOKEN:-}
     ports:
       - "127.0.0.1:50002:50002"
     restart: on-failure
