@@ -243,6 +243,9 @@ class AdminServer:
             req = parse_request(raw, self.n, self.period_s)
         except RequestError as exc:
             return self._bad(str(exc))
+        except (ValueError, OverflowError, TypeError) as exc:   # e.g. a number 10**400
+            return self._bad(f"request has a value that cannot be used ({str(exc)[:80]}); "
+                             "send numbers as plain decimals")
         if req.cmd in MUTATING:
             problem = self._check_token(raw.get("token"), req.cmd)
             if problem is not None:
@@ -268,7 +271,7 @@ class AdminServer:
             return (f"{cmd} needs the session token (\"token\" in the request); hil tune/start/"
                     "stop/reset read it from the token file the controller printed at start. "
                     "estop needs none")
-        if not hmac.compare_digest(given.encode(), self.token.encode()):
+        if not given.isascii() or not hmac.compare_digest(given.encode(), self.token.encode()):
             return f"{cmd} refused: wrong session token (is it from another session?)"
         return None
 
@@ -285,6 +288,9 @@ class AdminServer:
                 await asyncio.wait_for(fut, SNAPSHOT_WAIT_S)
             except asyncio.TimeoutError:
                 pass
+            finally:
+                if fut in self._waiters:
+                    self._waiters.remove(fut)
             snap = self._snapshot
         if snap is None:
             return {"ok": False, "error": "the controller has not published its state yet "
@@ -326,7 +332,7 @@ class AdminServer:
                 req, fut = q.get_nowait()
             except queue.Empty:
                 break
-            if fut.done():  # the client gave up
+            if not fut.set_running_or_notify_cancel():  # the client gave up: not applied
                 continue
             try:
                 reply = apply(req)

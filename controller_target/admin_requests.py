@@ -50,7 +50,8 @@ def _cause(v: Any) -> str | None:
     if v is None:
         return None
     text = v if isinstance(v, str) else repr(v)
-    return text[:MAX_CAUSE_CHARS]
+    # lone surrogates and the like would fail later, in the log or the recording
+    return text[:MAX_CAUSE_CHARS].encode("utf-8", "replace").decode("utf-8")
 
 
 def parse_request(raw: Any, n: int, period_s: float) -> Request:
@@ -80,7 +81,8 @@ def parse_set(raw: dict, n: int) -> Request:
     smith = None
     if "smith_delay_s" in raw:
         v = raw["smith_delay_s"]
-        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) \
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or \
+                (isinstance(v, int) and abs(v) > SMITH_MAX_S) or not math.isfinite(v) \
                 or not 0 <= v <= SMITH_MAX_S:
             raise RequestError(f"smith_delay_s = {str(v)[:40]!r}: expected seconds in "
                                f"[0, {SMITH_MAX_S:g}] (0 turns the predictor off)")
@@ -110,8 +112,10 @@ def vector_patch(key: str, value: Any, n: int) -> tuple[tuple[int, float], ...]:
                                f"are 1..{n}") from None
         if not 1 <= j <= n:
             raise RequestError(f"{key}: joint {j} is out of range; joints are 1..{n}")
-        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
-            raise RequestError(f"{key}[{j}] = {str(v)[:40]!r}: expected a finite number")
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or \
+                (isinstance(v, int) and abs(v) > GAIN_MAX) or not math.isfinite(v):
+            raise RequestError(f"{key}[{j}] = {str(v)[:40]!r}: expected a finite number in "
+                               f"[0, {GAIN_MAX:g}]")
         if not 0 <= v <= GAIN_MAX:
             raise RequestError(f"{key}[{j}] = {v!r}: expected a value in [0, {GAIN_MAX:g}]")
         out.append((j - 1, float(v)))

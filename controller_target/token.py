@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import secrets
 import stat
+import tempfile
 from pathlib import Path
 
 ENV_TOKEN = "HIL_ADMIN_TOKEN"
@@ -50,8 +51,7 @@ def write_token(path: Path, token: str) -> Path:
     """Write ``token`` to ``path`` with mode 0600 (replacing a stale file of ours)."""
     path = Path(path)
     _private_dir(path.parent) if path.parent == runtime_dir() else path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)  # 0600
     try:
         os.write(fd, token.encode() + b"\n")
     finally:

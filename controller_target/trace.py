@@ -35,8 +35,10 @@ class TraceRing:
         row[2 + 2 * n:] = duty
         self.written += 1   # publish after the row is complete
 
-    def since(self, index: int, limit: int = 1000) -> dict:
-        """Rows with index >= ``index`` still in the ring (at most ``limit``, oldest first)."""
+    def since(self, index: int, limit: int = 100) -> dict:
+        """Rows with index >= ``index`` still in the ring (at most ``limit``, oldest first:
+        a reply of 100 rows is ~40 kB of JSON, about 1 ms of GIL on the admin thread; ask
+        again with ``next`` for more)."""
         end = self.written
         start = max(index, end - self.rows + 1, 0)
         start = max(start, end - limit)

@@ -15,11 +15,25 @@ from .errors import UserError
 DEFAULT_ADMIN = ("127.0.0.1", 50002)
 
 
+def _is_loopback(host: str) -> bool:
+    import ipaddress
+    if host in ("localhost", "localhost."):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
 def find_token(address: tuple[str, int], token_file: str | os.PathLike | None = None) -> str:
     """The session token for the controller at ``address``: ``token_file`` if given, else
     ``$HIL_ADMIN_TOKEN``, else the file the controller wrote for that port."""
     if token_file is None and os.environ.get(ENV_TOKEN):
         return os.environ[ENV_TOKEN]
+    if token_file is None and not _is_loopback(address[0]):
+        # the default file is this machine's session on that port: never send it elsewhere
+        raise UserError(f"the controller at {address[0]}:{address[1]} is on another host: give "
+                        f"its session's token with --token-file FILE or ${ENV_TOKEN}", exit_code=1)
     path = Path(token_file) if token_file is not None else default_token_path(address[1])
     try:
         return read_token(path)

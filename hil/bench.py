@@ -463,6 +463,8 @@ HEADLINES = {
     "recording": ("lockstep.overhead_pct", "% slower control loop when recording"),
     "proxy": ("added_us.p99", "us added by the fault proxy, p99"),
     "sweep": ("scaling", "x runs/s on all cores vs one"),
+    "admin": ("realtime_after_1800s.flooded_over_quiet",
+              "x realtime loop rate under a 1000/s status flood after 30 min"),
 }
 
 

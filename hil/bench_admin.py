@@ -113,8 +113,8 @@ def _one_run(cfg, plant_addr, history_s: float, duration_s: float, rate_hz: floa
 def bench_admin(quick: bool, workdir: Path) -> dict:
     from .session import effective_config, write_config
 
-    histories = (60.0, 1800.0)
-    duration = {"lockstep": 1.0 if quick else 4.0, "realtime": 1.0 if quick else 3.0}
+    histories = (1800.0,) if quick else (60.0, 1800.0)
+    duration = {"lockstep": 0.5 if quick else 4.0, "realtime": 0.5 if quick else 3.0}
     runs = 1 if quick else 3
     rate = 1000.0
     out: dict[str, Any] = {"rate_hz": rate, "runs": runs}

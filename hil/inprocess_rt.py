@@ -13,9 +13,9 @@ deterministic (the same config and seed give the same bytes):
   controller at their release time plus ``link.delay_ms`` (whole ticks, as the executive);
 * the firmware ticks at ``k T`` with the newest frame that has arrived, or none (its
   stale-data watchdog counts those), and sends its command ``sensor + compute +
-  actuation`` later through the upstream faults; on the raw wire it is silent in SAFE_STOP,
-  as the realtime executive is; the plant applies a command at the first substep at or
-  after its arrival;
+  actuation`` later through the upstream faults, every tick as the realtime executive
+  (all-zero duty when not driving, which the plant's standstill brake parks); the plant
+  applies a command at the first substep at or after its arrival;
 * bytes that do not decode end the connection as they do over TCP: the controller drops
   it on bad state data (the firmware gets the decoder's code, e.g. ``byte_order``), the
   plant closes it on bad command data (a NaN/Inf command is only rejected); the plant's
@@ -266,8 +266,7 @@ def run_realtime_sim(cfg: Config, duration_s: float | None = None, *, on_step=No
                 fw.link_event(exc.code, f"bad data from the plant: {exc}")
         duty, enable = fw.tick(k, t, frame)
         cmd = None
-        silent = wire == "raw" and fw.state is State.SAFE_STOP
-        if link is not None and not silent:
+        if link is not None:   # every tick, as the executive: all-zero duty parks the arm
             cmd = command_frame(seq, duty, ack=frame.seq if frame is not None else 0,
                                 sim_time_s=t, enable=enable)
             seq += 1

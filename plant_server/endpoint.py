@@ -11,7 +11,7 @@ Rules for a command (times are the plant's simulated time, so lockstep stays det
   disables the drives, as a servo drive's standstill brake does; while they are disabled an
   all-zero command leaves them so, and the first command with a non-zero duty enables them.
   The raw wire has no drives-off flag: this is how a firmware that is not driving the arm
-  (BOOT, INIT_CHECK, READY, SAFE_STOP, after the ESTOP ramp) parks it on its brakes;
+  (BOOT, INIT_CHECK, SAFE_STOP, after the ESTOP ramp) parks it on its brakes;
 * otherwise the drives are enabled and the duty applied.
 In lockstep the new duty lands ``switch_substeps`` physics substeps into the period: the
 firmware's sensor + compute + actuation latency (``[controller.delays]``, seed 002 section

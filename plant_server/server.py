@@ -477,8 +477,12 @@ class PlantServer:
             if self._rt is not rt or rt.closed:
                 return
             self._send(rt, self.endpoint.state_frame(self.plant.state), self.plant.state)
+        # the step timeout runs from the last state frame sent, whatever trickles in meanwhile
+        # (a byte every 0.3 s, or framed duplicates, must not hold the slot)
+        deadline = time.perf_counter() + timeout
         while self._rt is rt and rt.lost is None:
-            if not rt.wait(timeout, LOCKSTEP_SPIN_S):
+            if not rt.wait(max(0.0, deadline - time.perf_counter()), LOCKSTEP_SPIN_S) or \
+                    time.perf_counter() >= deadline:
                 if self._rt is rt:
                     self._stream_close_from_thread(rt, (
                         f"no command for {timeout:g} s in lockstep (step timeout after state "
@@ -497,7 +501,9 @@ class PlantServer:
                                                        "plant keeps its state")
                     return
                 if item is not None:
-                    self._lockstep_command(rt, *item)
+                    if not self._lockstep_command(rt, *item):
+                        return
+                    deadline = time.perf_counter() + timeout
                 if self.failure is not None:
                     return
         if rt.lost is not None and self._rt is rt:
@@ -549,19 +555,32 @@ class PlantServer:
             self.recorder.wire_frame("upstream", frame, self.plant.t_s, tick=self.endpoint.seq - 1)
 
     def _lockstep_command(self, rt: "_RealtimeStream", frame: CommandFrame | None,
-                          problem: str | None) -> None:
-        """Lockstep thread, under the state lock: step one period, answer with the state."""
+                          problem: str | None) -> bool:
+        """Lockstep thread, under the state lock: step one period, answer with the state.
+        False if the connection is to end (the controller ran ahead, or the plant failed)."""
         self._count_command(frame)
         try:
             state_frame, problem = self.endpoint.lockstep(frame, problem, deduplicated=True)
         except PlantDiverged as exc:
             self.failure = str(exc)
             self.call_on_loop(self.fail, str(exc))
-            return
+            return False
         self._seq_stats()
         self.stats.steps += 1
+        # a command already here, before the state it should answer was sent, is one ahead
+        early = [it for it in rt.receive(LOCKSTEP_MAX_FRAMES) if not self.endpoint.duplicate(it[0])]
+        if early:
+            self.stats.commands += len(early)
+            self._stream_close_from_thread(rt, (
+                f"controller ran ahead in lockstep: a command arrived before state frame "
+                f"{self.endpoint.seq - 1} was sent, expected exactly one command per state frame "
+                "(send command k only after receiving state k; for a free-running controller "
+                "start both programs with --mode realtime); closing the connection, the plant "
+                "keeps its state"))
+            return False
         self._send(rt, state_frame, self.plant.state)
         self._rejected(problem)
+        return True
 
     def _realtime_command(self, rt: "_RealtimeStream", frame: CommandFrame | None,
                           problem: str | None) -> None:

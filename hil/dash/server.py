@@ -22,6 +22,7 @@ the token file for each change and never sent to the browser.
 from __future__ import annotations
 
 import hmac
+import ipaddress
 import json
 import logging
 import os
@@ -54,7 +55,14 @@ ASSET_TYPES = {".js": "text/javascript; charset=utf-8", ".css": "text/css; chars
 
 
 def is_loopback(host: str) -> bool:
-    return host in LOOPBACK_NAMES or host.startswith("127.")
+    """localhost, ::1 or an IPv4 address in 127.0.0.0/8 (not a name that merely starts with
+    "127.", such as 127.0.0.1.attacker.example: DNS rebinding)."""
+    if host in LOOPBACK_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def split_host(value: str) -> tuple[str, int | None] | None:

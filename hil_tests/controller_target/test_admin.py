@@ -203,3 +203,15 @@ def test_a_status_flood_costs_the_loop_one_snapshot_per_tick(rig):
         s.close()
     assert replies == 400
     assert calls["n"] <= ticks + 1       # never more than one snapshot per tick boundary
+
+
+def test_values_json_allows_but_python_cannot_use_get_a_reply(rig):
+    with connect(rig) as s:
+        r = ask(s, b'{"cmd": "set", "kp": 1' + b"0" * 400 + b', "token": "' + TOKEN.encode()
+                + b'"}\n')
+        assert not r["ok"] and "kp" in r["error"]
+        r = ask(s, b'{"cmd": "set", "kp": 1, "token": "\\ud800"}\n')
+        assert not r["ok"] and "wrong session token" in r["error"]
+        r = ask(s, b'{"cmd": "estop", "cause": "\\ud800 pressed"}\n')
+        assert r["ok"]
+    assert rig.applied == ["estop"]

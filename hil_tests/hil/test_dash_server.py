@@ -22,7 +22,9 @@ from hil_tests.controller_target.test_admin import TOKEN, Rig
     ("[::1]:8080", True), ("127.0.0.2:8080", True),
     ("127.0.0.1:8081", False), ("127.0.0.1", False), ("evil.example:8080", False),
     ("localhost.evil.example:8080", False), ("::1:8080", False), ("", False), (None, False),
-    ("[::1:8080", False), ("localhost:80x", False)])
+    ("[::1:8080", False), ("localhost:80x", False),
+    # DNS rebinding: names that merely start like a loopback address
+    ("127.0.0.1.nip.io:8080", False), ("127.evil.example:8080", False)])
 def test_host_must_be_a_loopback_name_with_our_port(host, ok):
     assert host_allowed(host, 8080, "127.0.0.1") is ok
 
@@ -35,7 +37,8 @@ def test_a_non_loopback_bind_address_is_its_own_allowed_name():
 @pytest.mark.parametrize("origin, ok", [
     (None, True), ("http://127.0.0.1:8080", True), ("http://localhost:8080", True),
     ("https://127.0.0.1:8080", False), ("http://127.0.0.1:9090", False), ("null", False),
-    ("http://evil.example", False), ("http://evil.example:8080", False), ("", False)])
+    ("http://evil.example", False), ("http://evil.example:8080", False), ("", False),
+    ("http://127.0.0.1.nip.io:8080", False)])
 def test_origin_is_absent_or_our_own(origin, ok):
     assert origin_allowed(origin, 8080, "127.0.0.1") is ok
 

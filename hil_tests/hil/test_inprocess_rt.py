@@ -63,8 +63,9 @@ def test_a_downstream_stall_trips_the_stale_data_estop_after_5_ms():
     # seed's 5 ms limit trips on the sixth tick without a new frame
     assert t == pytest.approx(1.005, abs=1e-9)
     assert rep["final_state"] == "SAFE_STOP"
-    # raw wire, SAFE_STOP: the firmware falls silent, the plant's watchdog brakes the arm
-    assert s.link_stats.watchdog_trips == 1
+    # SAFE_STOP: the firmware sends all-zero duty, the plant's standstill brake parks the
+    # arm (its drive watchdog has no reason to trip: the commands keep coming)
+    assert s.link_stats.watchdog_trips == 0 and not s.plant.drives_enabled
 
 
 def test_an_upstream_stall_trips_the_plants_drive_watchdog_after_50_ms():

@@ -433,3 +433,52 @@ def test_plant_stats_stay_bounded_however_long_the_run():
     assert d["disconnects_dropped"] == 950
     assert d["physics_lateness_us"]["count"] == 1000
     json.dumps(d)  # what --stats writes
+
+
+def _recv_exact(sock, n):
+    buf = b""
+    while len(buf) < n:
+        chunk = sock.recv(n - len(buf))
+        assert chunk, f"closed after {len(buf)} of {n} bytes"
+        buf += chunk
+    return buf
+
+
+def test_a_lockstep_client_one_command_ahead_is_closed_with_the_reason():
+    with plant("--mode", "lockstep") as p:
+        s = socket.create_connection(("127.0.0.1", p.port), timeout=5)
+        _recv_exact(s, 48)                                   # state 0
+        cmd = struct.pack("<6f", 0.01, 0, 0, 0, 0, 0)
+        s.sendall(cmd)                                       # command 0 and, before state 1
+        s.sendall(cmd)                                       # has come back, command 1
+        data = _read_until_closed(s)
+        s.close()
+        line = p.wait_for_stderr("controller ran ahead in lockstep")
+        assert "expected exactly one" in line            # both paths: one read or two
+        assert len(data) <= 48                               # at most the state it had earned
+
+
+def test_a_lockstep_client_trickling_bytes_is_closed_at_the_step_timeout(tmp_path):
+    cfg = tmp_path / "step.toml"
+    cfg.write_text("[plant]\nstep_timeout_s = 0.5\n")
+    with plant("--mode", "lockstep", "--config", str(cfg)) as p:
+        s = socket.create_connection(("127.0.0.1", p.port), timeout=5)
+        _recv_exact(s, 48)
+        t0 = time.monotonic()
+        s.settimeout(0.3)
+        closed = False
+        for _ in range(20):                                  # one byte every 0.3 s: never a command
+            try:
+                s.sendall(b"\x00")
+                if s.recv(100) == b"":
+                    closed = True
+                    break
+            except socket.timeout:
+                continue
+            except OSError:
+                closed = True
+                break
+        waited = time.monotonic() - t0
+        s.close()
+        assert closed and waited < 2.0, waited
+        assert "step timeout" in p.wait_for_stderr("no command for 0.5 s")
