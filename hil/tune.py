@@ -13,6 +13,9 @@ def _admin_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--admin", default=f"{DEFAULT_ADMIN[0]}:{DEFAULT_ADMIN[1]}", metavar="HOST:PORT",
                    help="controller admin endpoint (default %(default)s)")
     p.add_argument("--json", action="store_true", help="print the controller's reply as JSON")
+    p.add_argument("--session", metavar="DIR",
+                   help="a session started with hil up --workdir DIR: its admin address and "
+                        "token file are read from DIR/admin.json")
     p.add_argument("--token-file", metavar="FILE",
                    help="the session's admin token file (default: the one the controller wrote "
                         "for that port, <runtime dir>/admin-PORT.token; see its ready line)")
@@ -76,8 +79,27 @@ def _show(reply: dict) -> str:
     return "\n".join(lines)
 
 
+def _target(args: argparse.Namespace) -> tuple[tuple[str, int], str | None]:
+    """(admin address, token file): from --session DIR's controller ready line, else the
+    flags."""
+    if args.session is None:
+        return parse_address(args.admin, DEFAULT_ADMIN[1]), args.token_file
+    from pathlib import Path
+    info_path = Path(args.session) / "admin.json"
+    try:
+        info = json.loads(info_path.read_text())
+        address = parse_address(info["admin"], DEFAULT_ADMIN[1])
+    except OSError as exc:
+        raise UserError(f"--session {args.session}: cannot read {info_path} ({exc.strerror}); "
+                        "give the directory of a running session (hil up --workdir DIR)") from None
+    except (ValueError, KeyError, TypeError):
+        raise UserError(f"--session {args.session}: {info_path} is not a session's admin file "
+                        "(hil up --workdir DIR writes it when the session is ready)") from None
+    return address, args.token_file or info.get("token_file")
+
+
 def run_tune(args: argparse.Namespace) -> int:
-    address = parse_address(args.admin, DEFAULT_ADMIN[1])
+    address, token_file = _target(args)
     req: dict = {"cmd": "set"}
     for key, field in (("kp", "kp"), ("kd", "kd"), ("ki", "ki"), ("kf", "friction_comp_kf")):
         items = getattr(args, key)
@@ -89,7 +111,7 @@ def run_tune(args: argparse.Namespace) -> int:
         if not args.show:
             raise UserError("nothing to change: give --kp/--kd/--ki/--kf/--smith-delay, or --show")
         req = {"cmd": "status"}
-    reply = request(address, req, token_file=args.token_file)
+    reply = request(address, req, token_file=token_file)
     if args.json:
         print(json.dumps(reply))
     if not reply.get("ok"):
@@ -105,8 +127,8 @@ def run_tune(args: argparse.Namespace) -> int:
 
 
 def run_simple(args: argparse.Namespace) -> int:
-    address = parse_address(args.admin, DEFAULT_ADMIN[1])
-    reply = request(address, {"cmd": args.admin_cmd}, token_file=args.token_file)
+    address, token_file = _target(args)
+    reply = request(address, {"cmd": args.admin_cmd}, token_file=token_file)
     if args.json:
         print(json.dumps(reply))
     if not reply.get("ok"):

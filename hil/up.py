@@ -176,6 +176,10 @@ def run_session(cfg, workdir: Path, *, tty: bool, label: str = "",
                   f"control {c[0]}:{c[1]} (hil fault add latency --ms 20 --stream downstream "
                   f"--control {c[0]}:{c[1]})", file=sys.stderr)
         print(ready_text(launcher.admin_address, launcher.token_file), file=sys.stderr, flush=True)
+        if launcher.admin_address is not None:   # hil tune --session DIR reads this
+            (workdir / "admin.json").write_text(json.dumps(
+                {"admin": f"{launcher.admin_address[0]}:{launcher.admin_address[1]}",
+                 "token_file": launcher.token_file}))
         if dash_port is not None and launcher.admin_address is not None:
             from .dash.command import start_dash
             dash = start_dash(launcher.admin_address, port=dash_port,

@@ -31,6 +31,11 @@ def test_tune_uses_the_session_token_and_estop_needs_none(tmp_path, free_port):
         r = hil("tune", "--kp", "2=120", "--admin", admin)
         assert r.returncode == 0, r.stderr
         assert "-> [100.0, 120.0" in r.stdout
+        # the session directory alone (hil up --workdir): address and token from its log
+        r = hil("tune", "--kp", "2=125", "--session", str(tmp_path))
+        assert r.returncode == 0 and "-> [100.0, 125.0" in r.stdout, r.stderr
+        r = hil("tune", "--show", "--session", str(tmp_path / "nope"))
+        assert r.returncode == 2 and "cannot read" in r.stderr and "Traceback" not in r.stderr
         missing = tmp_path / "no.token"
         r = hil("tune", "--kp", "2=130", "--admin", admin, "--token-file", str(missing))
         assert r.returncode == 1 and "Traceback" not in r.stderr
