@@ -113,6 +113,7 @@ class AdminServer:
         self._formatted: tuple | None = None   # (snapshot, reply bytes): formatted once
         self._published_state = None
         self._refresh_next = False
+        self._settling = False
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -279,7 +280,9 @@ class AdminServer:
         """Serve the newest snapshot, asking the control thread for a fresh one if needed."""
         from .status import status_reply
         snap = self._snapshot
-        if snap is None or time.perf_counter() - snap[0] > STATUS_MAX_AGE_S:
+        if snap is None or self._settling or time.perf_counter() - snap[0] > STATUS_MAX_AGE_S:
+            # (settling: a change was applied at the last boundary; its consequences, e.g.
+            # ESTOP -> SAFE_STOP, show in the next tick's snapshot)
             # the state at the next tick boundary; one snapshot serves every status waiting
             fut = asyncio.get_running_loop().create_future()
             self._waiters.append(fut)
@@ -322,6 +325,7 @@ class AdminServer:
         if q.empty():
             if self.snapshot_wanted or state is not self._published_state or self._refresh_next:
                 self._refresh_next = False
+                self._settling = False
                 self._publish(snapshot, state)
             return
         # only what was pending at this boundary: a request sent after seeing a reply from
@@ -342,6 +346,7 @@ class AdminServer:
             done.append((fut, reply))
         self._publish(snapshot, state)   # before the replies: a status after one sees the change
         self._refresh_next = True
+        self._settling = True
         for fut, reply in done:
             try:
                 fut.set_result(reply)
