@@ -49,6 +49,7 @@ import logging
 import math
 import os
 import sys
+import shutil
 import tempfile
 import threading
 import time
@@ -276,6 +277,7 @@ WRITE_ERRORS = (OSError, RuntimeError)   # rerun reports a dead file writer as R
 # writer died is never disconnected (that waits forever too), and the blueprint is sent
 # as a message, not through set_sinks(default_blueprint=...) (which waits forever as well)
 FLUSH_TIMEOUT_S = 5.0
+MERGE_SPARE_BYTES = 256 * 1024   # headroom a merge wants beyond the parts' own size
 
 
 def describe_write_error(exc: BaseException, path: Path | None) -> tuple[str, str]:
@@ -1029,6 +1031,15 @@ def merge_parts(session_path: str | Path, *, n: int, recording_id: str,
         raise RecordError(f"no recording parts for {session_path} (expected "
                           f"{', '.join(str(part_path(session_path, r)) for r in ROLES[:2])})")
     tmp = session_path.with_name(session_path.name + ".merging")
+    # the merged file is about the parts' size: on a disk without that much room rerun's
+    # file writer dies mid-merge (and can block), so refuse up front and keep the parts
+    need = sum(p.stat().st_size for p in parts)
+    free = shutil.disk_usage(session_path.parent).free
+    if free < need + MERGE_SPARE_BYTES:
+        raise RecordError(f"merging the parts into {session_path} needs about "
+                          f"{need / 1e6:.1f} MB, {free / 1e6:.1f} MB free on that disk; the parts "
+                          f"are kept: {', '.join(map(str, parts))} (hil replay {session_path} reads "
+                          "them); free space and merge later, or record to another disk")
     import warnings
 
     try:

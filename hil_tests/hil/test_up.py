@@ -241,8 +241,10 @@ def _wait_state(admin, states, timeout_s=30.0):
 
 # a loaded machine stalls now and then for tens of ms (docs/benchmarks.md has the floor);
 # these tests are about recovering and running on, so they tolerate stalls the defaults
-# (the seed's 5 ms) would e-stop on
-TOLERANT = ("--set", "controller.safety.stale_ticks=1000", "--set", "plant.cmd_timeout_s=2.0")
+# (the seed's 5 ms) would e-stop on, and the torque spike a stall leaves behind (the
+# reference ran on while the loop did not: Kp x the error trips the torque assertion)
+TOLERANT = ("--set", "controller.safety.stale_ticks=1000", "--set", "plant.cmd_timeout_s=2.0",
+            "--set", "controller.safety.torque_assert_nm=1e6")
 
 
 def test_realtime_estop_reset_start_recovers_and_duration_0_runs_on(tmp_path, free_port):

@@ -568,8 +568,9 @@ def test_a_full_disk_stops_the_recording_and_hil_up_reports_it(small_disk):
         part = R.part_path(session, role)
         assert st["error"].endswith(f" to {part} failed: No space left on device (ENOSPC)")
         assert 0.0 < st["stopped_at_s"] < 3.0
-    assert (f"hil up: warning: merging the parts into {session} failed: No space left on device "
-            f"(ENOSPC); the parts are kept: {R.part_path(session, 'plant')}, "
+    # the merge is refused up front (the disk has no room for it), the parts kept
+    assert f"hil up: warning: merging the parts into {session} needs about " in r.stderr
+    assert (f"MB free on that disk; the parts are kept: {R.part_path(session, 'plant')}, "
             f"{R.part_path(session, 'controller')}") in r.stderr
     assert "Traceback" not in r.stderr
     assert sorted(p.name for p in small_disk.iterdir()) == ["s.controller.rrd", "s.plant.rrd"]
