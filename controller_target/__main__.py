@@ -11,8 +11,8 @@ import signal
 import sys
 
 from protocol import ProtocolError
-from protocol.config import ConfigError, load, with_flags
-from protocol.record import add_arguments as add_record_arguments
+from hil_config.schema import ConfigError, load, with_flags
+from hil_recording import add_arguments as add_record_arguments
 
 log = logging.getLogger("controller")
 
@@ -84,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
                         stream=sys.stderr)
     try:
         cfg = config_from_args(args)
-        from .program import Program
+        from controller_target.program import Program
         program = Program(cfg, admin=not args.no_admin)
     except (ConfigError, ProtocolError, ValueError) as exc:
         print(f"controller_target: error: {exc}", file=sys.stderr)

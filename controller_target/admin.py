@@ -45,7 +45,7 @@ import re
 import threading
 import time
 
-from .admin_requests import RequestError, parse_request
+from controller_target.admin_requests import RequestError, parse_request
 
 log = logging.getLogger("controller")
 
@@ -278,7 +278,7 @@ class AdminServer:
 
     async def _status(self) -> bytes | dict:
         """Serve the newest snapshot, asking the control thread for a fresh one if needed."""
-        from .status import status_reply
+        from controller_target.status import status_reply
         snap = self._snapshot
         if snap is None or self._settling or time.perf_counter() - snap[0] > STATUS_MAX_AGE_S:
             # (settling: a change was applied at the last boundary; its consequences, e.g.

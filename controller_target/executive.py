@@ -1,6 +1,6 @@
 """The executive: the firmware's timer interrupt, around the pure firmware core.
 
-realtime: absolute deadlines ``t0 + k T`` with a precise sleep (``protocol.clock.RealClock``;
+realtime: absolute deadlines ``t0 + k T`` with a precise sleep (``hil_timing.clock.RealClock``;
 never ``asyncio.sleep``, whose timers round to 1 ms). An overrun (a tick released after the
 next deadline) is handled as ros2_control does: the missed cycles are counted, the deadline
 skips forward to the next one in the future, and a warning is printed at most once a second.
@@ -28,12 +28,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.clock import RealClock, reduce_timer_slack
-from protocol.config import Config
-from protocol.stats import BoundedLog, LatencyStats
+from hil_timing.clock import RealClock, reduce_timer_slack
+from hil_config.schema import Config
+from hil_timing.stats import BoundedLog, LatencyStats
 
-from .link import LinkError, LinkLost, LinkMismatch, PlantLink
-from .lockstep import LockstepController, transport_delay_s, transport_ticks
+from controller_target.link import LinkError, LinkLost, LinkMismatch, PlantLink
+from controller_target.lockstep import LockstepController, transport_delay_s, transport_ticks
 
 log = logging.getLogger("controller")
 
@@ -80,7 +80,7 @@ class Executive:
         self.fw = firmware
         self.link = link
         self.admin = admin
-        self.recorder = recorder  # protocol.record.ControllerRecorder (or None)
+        self.recorder = recorder  # hil_recording.writer.ControllerRecorder (or None)
         self.trace = trace        # controller_target.trace.TraceRing (or None)
         self.period_s = cfg.controller.period_s
         self.stats = TickStats()

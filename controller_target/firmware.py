@@ -27,30 +27,30 @@ from typing import Any
 
 import numpy as np
 
-from protocol.config import Config, ConfigError, joint_vector
-from protocol.stats import BoundedLog
+from hil_config.schema import Config, ConfigError, joint_vector
+from hil_timing.stats import BoundedLog
 from robot_model import RobotModel
 
-from .control.feedforward import coulomb_feedforward, rne_nominal
-from .control.friction import FrictionCompParams, friction_compensation
-from .control.pd import pd_gravity
-from .hal import ParameterError
-from .control.pid import PidParams, pid_init, pid_step
-from .control.smith import (AUTO_DELAY_FACTOR, NominalDynamics, SmithParams, SmithPredictor,
+from controller_target.control.feedforward import coulomb_feedforward, rne_nominal
+from controller_target.control.friction import FrictionCompParams, friction_compensation
+from controller_target.control.pd import pd_gravity
+from controller_target.hal import ParameterError
+from controller_target.control.pid import PidParams, pid_init, pid_step
+from controller_target.control.smith import (AUTO_DELAY_FACTOR, NominalDynamics, SmithParams, SmithPredictor,
                             fractional_ticks)
-from .estimation.velocity_observers import ObserverParams, VelocityObserver
-from .gains import default_gains
-from .hal.encoder import EncoderParams, EncoderReader, counter_value
-from .hal.pwm import PwmParams, duty_to_torque, torque_to_duty
-from .hal.velocity import VelocityParams, velocity_init, velocity_step
-from .admin_requests import Request, RequestError, parse_request
-from .metrics import TrackingAccumulator
-from .reference import CartesianTarget, ReferencePlan
-from .scheduler import RateTable
-from .safety import (DRIVES_ON, Event, SafetyMachine, SafetyParams, State, check_soft_limits,
+from controller_target.estimation.velocity_observers import ObserverParams, VelocityObserver
+from controller_target.gains import default_gains
+from controller_target.hal.encoder import EncoderParams, EncoderReader, counter_value
+from controller_target.hal.pwm import PwmParams, duty_to_torque, torque_to_duty
+from controller_target.hal.velocity import VelocityParams, velocity_init, velocity_step
+from controller_target.admin_requests import Request, RequestError, parse_request
+from controller_target.metrics import TrackingAccumulator
+from controller_target.reference import CartesianTarget, ReferencePlan
+from controller_target.scheduler import RateTable
+from controller_target.safety import (DRIVES_ON, Event, SafetyMachine, SafetyParams, State, check_soft_limits,
                      check_stale, check_temperature, check_torque, estop_duty,
                      estop_ramp_ticks)
-from .thermal import ThermalParams, derating_factor, thermal_init, thermal_step
+from controller_target.thermal import ThermalParams, derating_factor, thermal_init, thermal_step
 
 log = logging.getLogger("controller")
 
@@ -547,7 +547,7 @@ class Firmware:
                 return {"ok": False, "error": str(exc)}
         cmd = req.cmd
         if cmd == "status":
-            from .status import status_reply
+            from controller_target.status import status_reply
             return {"ok": True, **status_reply({"firmware": self.snapshot()})}
         if cmd == "set":
             return self._set(req)

@@ -18,7 +18,7 @@ import numpy as np
 
 from robot_model import RobotModel
 
-from .control.pd import PUMA560_KD, PUMA560_KP
+from controller_target.control.pd import PUMA560_KD, PUMA560_KP
 
 AUTO_BANDWIDTH_HZ = 3.0
 AUTO_DAMPING = 0.7

@@ -22,9 +22,9 @@ import numpy as np
 from protocol import (CLOSED, NEED_DATA, CommandFrame, Decoder, FrameKind, HelloFrame, Mode,
                       RefuseFrame, RemoteProtocolError, Role, StateFrame, Wire, check_hello,
                       encode)
-from protocol.clock import yield_cpu
+from hil_timing.clock import yield_cpu
 
-from .lockstep import command_frame
+from controller_target.lockstep import command_frame
 
 
 SPIN_S = 1e-3  # lockstep: busy-poll this long for the plant's answer before blocking

@@ -20,7 +20,7 @@ from collections import deque
 import numpy as np
 
 from protocol import CommandFrame, StateFrame
-from protocol.config import Config
+from hil_config.schema import Config
 from protocol.frames import FLAG_DRIVES_ENABLED
 
 

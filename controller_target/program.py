@@ -6,16 +6,16 @@ import logging
 import sys
 
 from protocol import describe_sizes
-from protocol.config import Config, dumps
-from protocol.record import ControllerRecorder, destination, open_recorder
+from hil_config.schema import Config, dumps
+from hil_recording import ControllerRecorder, destination, open_recorder
 from robot_model import RobotModel
 
-from . import token as session_token
-from .admin import AdminServer
-from .executive import Executive
-from .firmware import Firmware
-from .link import LinkRefused, PlantLink
-from .trace import TraceRing
+from controller_target import token as session_token
+from controller_target.admin import AdminServer
+from controller_target.executive import Executive
+from controller_target.firmware import Firmware
+from controller_target.link import LinkRefused, PlantLink
+from controller_target.trace import TraceRing
 
 log = logging.getLogger("controller")
 

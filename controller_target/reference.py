@@ -36,7 +36,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .hal import ParameterError, joint_array
+from controller_target.hal import ParameterError, joint_array
 
 
 @dataclass(frozen=True, eq=False)

@@ -47,9 +47,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from protocol.stats import BoundedLog
+from hil_timing.stats import BoundedLog
 
-from .hal import ParameterError, joint_array, set_frozen, whole_number
+from controller_target.hal import ParameterError, joint_array, set_frozen, whole_number
 
 
 class State(str, enum.Enum):
@@ -330,7 +330,7 @@ class SafetyParams:
                     period_s: float) -> "SafetyParams":
         """From ``[controller.safety]``, the robot's joint limits, the drive peak torque
         (the default of ``torque_assert_nm``) and the control period."""
-        from protocol.config import joint_vector
+        from hil_config.schema import joint_vector
 
         qlim = np.asarray(qlim_rad, dtype=np.float64)
         tau = joint_vector(safety.torque_assert_nm, qlim.shape[0],

@@ -31,9 +31,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from protocol.stats import LatencyStats
+from hil_timing.stats import LatencyStats
 
-from .hal import ParameterError
+from controller_target.hal import ParameterError
 
 TASKS = ("position", "trajectory")
 

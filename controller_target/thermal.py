@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from .hal import ParameterError, joint_array, set_frozen
+from controller_target.hal import ParameterError, joint_array, set_frozen
 
 
 @dataclass(frozen=True, eq=False)
@@ -68,7 +68,7 @@ class ThermalParams:
     def from_config(cls, thermal: Any, safety: Any, drive: Any) -> "ThermalParams":
         """From ``[plant.thermal]`` (the motors' data, shared with the plant),
         ``[controller.safety]`` (temp_warn_c, temp_limit_c) and the robot's drive defaults."""
-        from protocol.config import joint_vector
+        from hil_config.schema import joint_vector
 
         n = np.asarray(drive.gear_ratio).shape[0]
         return cls(

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .safety import State
+from controller_target.safety import State
 
 STATES = [s.value for s in State]
 

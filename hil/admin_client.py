@@ -10,7 +10,7 @@ from pathlib import Path
 from controller_target.admin import MUTATING
 from controller_target.token import ENV_TOKEN, TokenError, default_token_path, read_token
 
-from .errors import UserError
+from hil.errors import UserError
 
 DEFAULT_ADMIN = ("127.0.0.1", 50002)
 

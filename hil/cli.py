@@ -11,19 +11,19 @@ import importlib
 import sys
 
 from protocol import ProtocolError
-from protocol.config import ConfigError
+from hil_config.schema import ConfigError
 
-from . import __version__
-from .errors import UserError
+from hil import __version__
+from hil.errors import UserError
 
 # (module, summary) in the order --help lists them.
 COMMANDS = [
-    ("hil.up", "up"),
-    ("hil.tune", "tune"),
-    ("hil.dash.command", "dash"),
-    ("hil.config_cmd", "config"),
-    ("hil.invdyn", "invdyn"),
-    ("hil.faults.commands", "proxy, fault"),
+    ("hil.commands.up", "up"),
+    ("hil.commands.tune", "tune"),
+    ("hil.commands.dash", "dash"),
+    ("hil.commands.config", "config"),
+    ("hil.commands.invdyn", "invdyn"),
+    ("hil.commands.faults", "proxy, fault"),
     ("hil.replay", "replay"),
     ("hil.faults.matrix", "faults"),
     ("hil.bench", "bench"),

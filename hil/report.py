@@ -17,7 +17,7 @@ import math
 def merge(controller: dict | None, plant: dict | None, *, mode: str, scenario: str,
           exit_reason: str | None = None) -> dict:
     """One session report from the controller's report and the plant's statistics. Their
-    ``recording`` status (protocol.record.RecordWriter.status) is reported only when a part
+    ``recording`` status (hil_recording.writer.RecordWriter.status) is reported only when a part
     stopped early (``recording_stopped``: role -> status), so that a healthy session's report
     is what ``hil replay`` recomputes from the recording."""
     c = controller or {}
@@ -104,7 +104,7 @@ def fixed_point(cfg) -> dict | None:
     from controller_target.control.pd import hold_fixed_point
     from controller_target.gains import default_gains
     from controller_target.program import nominal_model
-    from protocol.config import joint_vector
+    from hil_config.schema import joint_vector
     from robot_model import RobotModel
 
     true = RobotModel.from_config(cfg.robot)

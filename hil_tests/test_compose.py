@@ -11,7 +11,7 @@ import sys
 import pytest
 import yaml
 
-from protocol import config as C
+import hil_config.schema as C
 from hil_tests.programs import REPO
 
 
@@ -133,7 +133,7 @@ def test_viewer_image_runs_the_rerun_binary_with_flags_it_knows():
     viewer = dockerfile[dockerfile.index("AS viewer"):]
     cmd = re.search(r"^CMD (\[.*\])$", viewer, re.M).group(1)
     flags = [f for f in yaml.safe_load(cmd) if f.startswith("--")]
-    from protocol.record_viewer import rerun_binary
+    from hil_recording.viewer import rerun_binary
     r = subprocess.run([rerun_binary(), "--help"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     for flag in flags:

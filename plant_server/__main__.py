@@ -11,12 +11,12 @@ import signal
 import sys
 
 from protocol import ProtocolError, describe_sizes
-from protocol.config import ConfigError, dumps, load, with_flags
-from protocol.record import PlantRecorder, destination, open_recorder
-from protocol.record import add_arguments as add_record_arguments
+from hil_config.schema import ConfigError, dumps, load, with_flags
+from hil_recording import PlantRecorder, destination, open_recorder
+from hil_recording import add_arguments as add_record_arguments
 
-from .core import Plant, PlantParams
-from .server import PlantServer
+from plant_server.core import Plant, PlantParams
+from plant_server.server import PlantServer
 
 log = logging.getLogger("plant")
 

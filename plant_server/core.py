@@ -27,12 +27,12 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from protocol.config import Config, joint_vector
+from hil_config.schema import Config, joint_vector
 from robot_model import RobotModel
 
-from .actuator import Actuator, ActuatorParams
-from .friction import Friction, FrictionParams
-from .stops import StopParams, stop_torque
+from plant_server.actuator import Actuator, ActuatorParams
+from plant_server.friction import Friction, FrictionParams
+from plant_server.stops import StopParams, stop_torque
 
 
 # Bounds used to skip the end-stop check when no joint can reach a stop within a step.

@@ -28,10 +28,10 @@ from typing import Callable
 import numpy as np
 
 from protocol import CommandFrame, StateFrame, Wire
-from protocol.config import Config
+from hil_config.schema import Config
 from protocol.frames import FLAG_DRIVES_ENABLED
 
-from .core import Plant, PlantState
+from plant_server.core import Plant, PlantState
 
 DUTY_LIMIT = 1.0
 

@@ -41,12 +41,12 @@ import numpy as np
 from protocol import (CLOSED, NEED_DATA, CommandFrame, Decoder, FrameKind, HelloFrame, Mode,
                       RefuseFrame, RemoteProtocolError, Role, StateFrame, Wire, check_hello,
                       encode)
-from protocol.clock import RealClock, reduce_timer_slack, yield_cpu
-from protocol.config import Config
-from protocol.stats import LatencyStats
+from hil_timing.clock import RealClock, reduce_timer_slack, yield_cpu
+from hil_config.schema import Config
+from hil_timing.stats import LatencyStats
 
-from .core import Plant, PlantDiverged
-from .endpoint import ControllerRanAhead, PlantEndpoint
+from plant_server.core import Plant, PlantDiverged
+from plant_server.endpoint import ControllerRanAhead, PlantEndpoint
 
 log = logging.getLogger("plant")
 

@@ -1,15 +1,17 @@
 """The contract between plant_server and controller_target.
 
-Sans-IO: frame types, the v1 "raw" and v2 "framed" byte layouts, an incremental decoder,
-and the framed-mode handshake. Nothing here opens a socket or imports asyncio.
+Only the wire, sans-IO: frame types, the v1 "raw" and v2 "framed" byte layouts, an
+incremental decoder, the framed-mode handshake, sequence-gap tracking and the error codes.
+Nothing here opens a socket, starts a thread or imports asyncio. Configuration, clocks and
+statistics, and recording live in ``hil_config``, ``hil_timing`` and ``hil_recording``.
 """
 
-from .codec import describe_sizes, encode, frame_size, payload_size
-from .decoder import CLOSED, NEED_DATA, Decoder, Plausibility
-from .errors import LocalProtocolError, ProtocolError, RemoteProtocolError
-from .frames import (CommandFrame, FrameKind, HelloFrame, Mode, RefuseFrame, Role,
+from protocol.codec import describe_sizes, encode, frame_size, payload_size
+from protocol.decoder import CLOSED, NEED_DATA, Decoder, Plausibility
+from protocol.errors import LocalProtocolError, ProtocolError, RemoteProtocolError
+from protocol.frames import (CommandFrame, FrameKind, HelloFrame, Mode, RefuseFrame, Role,
                      StateFrame, Wire)
-from .handshake import check_hello
+from protocol.handshake import check_hello
 
 __all__ = [
     "CLOSED", "NEED_DATA", "CommandFrame", "Decoder", "FrameKind", "HelloFrame",

@@ -31,8 +31,8 @@ import zlib
 
 import numpy as np
 
-from .errors import LocalProtocolError
-from .frames import CommandFrame, Frame, FrameKind, HelloFrame, RefuseFrame, StateFrame, Wire
+from protocol.errors import LocalProtocolError
+from protocol.frames import CommandFrame, Frame, FrameKind, HelloFrame, RefuseFrame, StateFrame, Wire
 
 F32 = np.dtype("<f4")
 F32_TINY = float(np.finfo(np.float32).tiny)  # smallest normal float32, 1.1754944e-38

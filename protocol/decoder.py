@@ -29,11 +29,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import errors as E
-from .codec import (CRC, CRC_SIZE, F32, F32_TINY, HEADER, HEADER_SIZE, HELLO, MAGIC,
+from protocol import errors as E
+from protocol.codec import (CRC, CRC_SIZE, F32, F32_TINY, HEADER, HEADER_SIZE, HELLO, MAGIC,
                     MAX_REFUSE_BYTES, VERSION, payload_size)
-from .errors import LocalProtocolError, RemoteProtocolError
-from .frames import (CommandFrame, FrameKind, HelloFrame, Mode, RefuseFrame, Role,
+from protocol.errors import LocalProtocolError, RemoteProtocolError
+from protocol.frames import (CommandFrame, FrameKind, HelloFrame, Mode, RefuseFrame, Role,
                      StateFrame, Wire)
 
 

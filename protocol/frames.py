@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import LocalProtocolError
+from protocol.errors import LocalProtocolError
 
 
 class Wire(str, enum.Enum):

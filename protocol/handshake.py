@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import math
 
-from . import errors as E
-from .errors import RemoteProtocolError
-from .frames import HelloFrame, Role
+from protocol import errors as E
+from protocol.errors import RemoteProtocolError
+from protocol.frames import HelloFrame, Role
 
 # Periods are equal when they agree to a nanosecond (they travel as float64 seconds).
 PERIOD_TOLERANCE_S = 1e-9

@@ -7,9 +7,9 @@ arm loads through Pinocchio. See docs/robot_model.md for sources, conventions an
     from robot_model.trajectory import jtraj, ctraj, ctraj_to_joints, Trajectory
 """
 
-from .drive import DriveParams
-from .errors import RobotModelError, URDFError
-from .ik import IKResult
-from .model import RobotModel
+from robot_model.drive import DriveParams
+from robot_model.errors import RobotModelError, URDFError
+from robot_model.ik import IKResult
+from robot_model.model import RobotModel
 
 __all__ = ["RobotModel", "DriveParams", "IKResult", "RobotModelError", "URDFError"]

@@ -26,7 +26,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from .errors import RobotModelError
+from robot_model.errors import RobotModelError
 
 _VECTOR_FIELDS = ("gear_ratio", "motor_inertia_kgm2", "viscous_motor_nms_rad",
                   "peak_torque_nm", "torque_constant_nm_a", "encoder_lines",

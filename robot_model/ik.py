@@ -19,11 +19,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pinocchio as pin
 
-from .errors import RobotModelError
-from .validate import transform, vector
+from robot_model.errors import RobotModelError
+from robot_model.validate import transform, vector
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .model import RobotModel
+    from robot_model.model import RobotModel
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _TWO_PI = 2.0 * math.pi

@@ -34,11 +34,11 @@ from typing import Any, Callable, Iterable
 import numpy as np
 import pinocchio as pin
 
-from . import puma560 as _puma
-from .dh import DHLink, build_dh_model
-from .drive import DriveParams
-from .errors import RobotModelError
-from .validate import check_finite_result, is_vec, matrix, positive, vector
+from robot_model import puma560 as _puma
+from robot_model.dh import DHLink, build_dh_model
+from robot_model.drive import DriveParams
+from robot_model.errors import RobotModelError
+from robot_model.validate import check_finite_result, is_vec, matrix, positive, vector
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 _LOCAL = pin.ReferenceFrame.LOCAL
@@ -123,7 +123,7 @@ class RobotModel:
         4096 encoder lines, thermal data like the PUMA wrist. A file that does not parse
         raises :class:`robot_model.errors.URDFError` naming the file and the parser message.
         """
-        from .urdf import load_urdf
+        from robot_model.urdf import load_urdf
 
         loaded = load_urdf(path, tool_frame)
         model = loaded.model
@@ -136,7 +136,7 @@ class RobotModel:
 
     @classmethod
     def from_config(cls, robot_cfg: Any, armature: bool = True) -> "RobotModel":
-        """From a ``protocol.config.RobotConfig``: model name or URDF path, and payload.
+        """From a ``hil_config.schema.RobotConfig``: model name or URDF path, and payload.
 
         ``robot_cfg.model`` is ``'puma560'`` or a path to a URDF file; ``payload_kg`` at
         ``payload_com_m`` (tool frame) is attached at the tool flange.
@@ -320,7 +320,7 @@ class RobotModel:
         Exact for the rigid-body part: ``RobotModel.from_urdf`` of it gives the same
         kinematics and ``rne`` as this model without armature (URDF has no rotor inertia).
         """
-        from .urdf import model_to_urdf
+        from robot_model.urdf import model_to_urdf
 
         return model_to_urdf(self)
 
@@ -374,14 +374,14 @@ class RobotModel:
     def ikine(self, T: Any, q0: Any = None, mask: Any = None, tol: float = 1e-10,
               ilimit: int = 500, check_limits: bool = True, **kwargs: Any) -> "IKResult":
         """Numerical inverse kinematics (damped least squares); see ``robot_model.ik.ikine``."""
-        from .ik import ikine
+        from robot_model.ik import ikine
 
         return ikine(self, T, q0=q0, mask=mask, tol=tol, ilimit=ilimit,
                      check_limits=check_limits, **kwargs)
 
     def ikine_a(self, T: Any, config: str = "lun", **kwargs: Any) -> "IKResult":
         """Analytic PUMA560 inverse kinematics (Paul & Zhang 1986); see ``robot_model.ik``."""
-        from .ik import ikine_puma
+        from robot_model.ik import ikine_puma
 
         return ikine_puma(self, T, config=config, **kwargs)
 

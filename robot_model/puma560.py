@@ -21,8 +21,8 @@ from math import pi
 
 import numpy as np
 
-from .dh import DHLink, inertia_from_rtb
-from .drive import DriveParams
+from robot_model.dh import DHLink, inertia_from_rtb
+from robot_model.drive import DriveParams
 
 NAME = "puma560"
 _DEG = pi / 180.0

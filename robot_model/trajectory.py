@@ -18,11 +18,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pinocchio as pin
 
-from .errors import RobotModelError
-from .validate import matrix, transform, vector
+from robot_model.errors import RobotModelError
+from robot_model.validate import matrix, transform, vector
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .model import RobotModel
+    from robot_model.model import RobotModel
 
 
 @dataclass(frozen=True, eq=False)
@@ -199,7 +199,7 @@ def ctraj_to_joints(model: "RobotModel", Ts: Any, q0: Any, sigma_threshold: floa
     restarts, no 2 pi shifts), so the arm stays on its branch; problems are reported in the
     :class:`CtrajReport` instead of being papered over. Returns Q (N, n) [rad] and the report.
     """
-    from .ik import ikine
+    from robot_model.ik import ikine
 
     T = matrix(Ts, (None, 4, 4), "Ts")
     q = model.pose(q0) if isinstance(q0, str) else vector(q0, model.n, "q0", "rad")

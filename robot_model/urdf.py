@@ -23,11 +23,11 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 import pinocchio as pin
 
-from .drive import DriveParams
-from .errors import URDFError
+from robot_model.drive import DriveParams
+from robot_model.errors import URDFError
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .model import RobotModel
+    from robot_model.model import RobotModel
 
 DEFAULT_PEAK_TORQUE_NM = 100.0
 DEFAULT_TORQUE_CONSTANT_NM_A = 0.1

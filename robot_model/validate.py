@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import RobotModelError
+from robot_model.errors import RobotModelError
 
 _F64 = np.dtype(np.float64)
 

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from ..hal import ParameterError, joint_array, set_frozen
+from controller_target.hal import ParameterError, joint_array, set_frozen
 
 
 @dataclass(frozen=True, eq=False)

@@ -30,8 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from ..hal import ParameterError, joint_array, set_frozen
-from .saturation import saturate
+from controller_target.hal import ParameterError, joint_array, set_frozen
+from controller_target.control.saturation import saturate
 
 ANTI_WINDUP = ("back_calculation", "conditional", "none")
 
@@ -70,7 +70,7 @@ class PidParams:
     def from_config(cls, controller: Any, n: int, kp_default: Any = None,
                     kd_default: Any = None) -> "PidParams":
         """From ``[controller]`` (kp, ki, kd, anti_windup); None gains take the defaults."""
-        from protocol.config import joint_vector
+        from hil_config.schema import joint_vector
 
         return cls(kp=np.array(joint_vector(controller.kp, n, "controller.kp", kp_default)),
                    ki=np.array(joint_vector(controller.ki, n, "controller.ki", 0.0)),

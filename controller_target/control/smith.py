@@ -65,7 +65,7 @@ from typing import Any
 
 import numpy as np
 
-from ..hal import ParameterError, joint_array, set_frozen, whole_number
+from controller_target.hal import ParameterError, joint_array, set_frozen, whole_number
 
 AUTO_DELAY_FACTOR = 1.2  # seed 002 section 6.2: model 1.2 x the measured delay
 MAX_DELAY_TICKS = 10_000

@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from ..hal import ParameterError
+from controller_target.hal import ParameterError
 
 OBSERVERS = ("difference", "ekf", "smo", "switched")
 

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from . import ParameterError, whole_number
+from controller_target.hal import ParameterError, whole_number
 
 
 class DelayLine:

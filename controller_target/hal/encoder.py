@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from . import ParameterError, joint_array, set_frozen
+from controller_target.hal import ParameterError, joint_array, set_frozen
 
 _TWO_32 = 1 << 32
 _TWO_31 = 1 << 31
@@ -66,7 +66,7 @@ class EncoderParams:
         ``encoder.lines`` (float, tuple or None = ``drive.encoder_lines``); the gear ratio is
         always the robot's ``drive.gear_ratio``.
         """
-        from protocol.config import joint_vector
+        from hil_config.schema import joint_vector
 
         g = np.asarray(drive.gear_ratio, dtype=np.float64)
         lines = joint_vector(encoder.lines, g.shape[0], "controller.encoder.lines",

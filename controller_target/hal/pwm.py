@@ -30,7 +30,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from . import ParameterError, joint_array, set_frozen, whole_number
+from controller_target.hal import ParameterError, joint_array, set_frozen, whole_number
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,7 +75,7 @@ class PwmParams:
         and ``actuator.torque_constant_nm_a`` (None = the robot's ``drive`` values), so that
         duty 1 means the same torque on both sides of the wire.
         """
-        from protocol.config import joint_vector
+        from hil_config.schema import joint_vector
 
         g = np.asarray(drive.gear_ratio, dtype=np.float64)
         n = g.shape[0]

@@ -35,7 +35,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from . import ParameterError
+from controller_target.hal import ParameterError
 
 
 @dataclass(frozen=True)

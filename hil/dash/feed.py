@@ -20,8 +20,8 @@ import threading
 import time
 from collections import deque
 
-from ..admin_client import AdminConnection
-from ..errors import UserError
+from hil.admin_client import AdminConnection
+from hil.errors import UserError
 
 TRACE_HZ = 20.0          # trace polls per second (the ring holds ~40 s at 100 Hz)
 STATUS_HZ = 5.0          # status polls per second

@@ -36,9 +36,9 @@ from urllib.parse import parse_qs, urlsplit
 
 from controller_target.admin_requests import RequestError, parse_set
 
-from ..admin_client import request
-from ..errors import UserError
-from .feed import AdminFeed
+from hil.admin_client import request
+from hil.errors import UserError
+from hil.dash.feed import AdminFeed
 
 log = logging.getLogger("hil.dash")
 

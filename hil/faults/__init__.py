@@ -7,10 +7,10 @@
 * :mod:`.process`: the proxy as a child process; :mod:`.bench`: what the proxy costs.
 """
 
-from .api import ControlClient, ControlError
-from .models import Close, Framing, Pipeline
-from .proxy import FaultProxy, ProxyConfig
-from .spec import (DOWNSTREAM, FAULT_TYPES, UPSTREAM, FaultError, FaultSet, FaultSpec,
+from hil.faults.api import ControlClient, ControlError
+from hil.faults.models import Close, Framing, Pipeline
+from hil.faults.proxy import FaultProxy, ProxyConfig
+from hil.faults.spec import (DOWNSTREAM, FAULT_TYPES, UPSTREAM, FaultError, FaultSet, FaultSpec,
                    parse_fault_spec)
 
 __all__ = [

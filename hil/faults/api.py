@@ -40,7 +40,7 @@ from urllib.parse import quote, unquote, urlsplit
 
 from hil.errors import UserError
 
-from .spec import (FAULT_TYPES, FaultError, FaultExists, FaultLimit, FaultNotFound,
+from hil.faults.spec import (FAULT_TYPES, FaultError, FaultExists, FaultLimit, FaultNotFound,
                    FaultSpec, parse_fault_spec)
 
 log = logging.getLogger("hil.proxy")

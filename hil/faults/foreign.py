@@ -24,11 +24,11 @@ import subprocess
 import time
 from pathlib import Path
 
-from ..errors import UserError
-from ..launcher import Child, _die_with_parent, address_of
-from ..session import effective_config, write_config
-from .process import ProxyProcess
-from .spec import FaultSpec
+from hil.errors import UserError
+from hil.runners.launcher import Child, _die_with_parent, address_of
+from hil.scenarios.assemble import effective_config, write_config
+from hil.faults.process import ProxyProcess
+from hil.faults.spec import FaultSpec
 
 SETTLE_S = 1.5  # the controller's start-up before a fault is injected
 

@@ -21,12 +21,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..admin_client import request
-from ..errors import UserError
-from ..launcher import Child, address_of
-from ..session import effective_config, write_config
-from .process import ProxyProcess
-from .spec import FaultSpec
+from hil.admin_client import request
+from hil.errors import UserError
+from hil.runners.launcher import Child, address_of
+from hil.scenarios.assemble import effective_config, write_config
+from hil.faults.process import ProxyProcess
+from hil.faults.spec import FaultSpec
 
 # Rows where staleness is not the subject tolerate VM stalls of this many ticks.
 TOLERANT_STALE_TICKS = 200
@@ -468,8 +468,8 @@ def corruption_detection(wire: str, frames: int = 10_000, probability: float = 0
     from protocol import Decoder, FrameKind, StateFrame, encode
     from protocol.errors import RemoteProtocolError
 
-    from .models import Framing, Pipeline
-    from .spec import FaultSet
+    from hil.faults.models import Framing, Pipeline
+    from hil.faults.spec import FaultSet
 
     rng = np.random.default_rng(seed)
     fs = FaultSet()
@@ -698,7 +698,7 @@ def run_rows(names: list[str] | None = None, workdir: Path | None = None,
     cache: dict = {}
     out = []
     if controller_cmd:
-        from .foreign import run_foreign
+        from hil.faults.foreign import run_foreign
         try:
             return run_foreign(controller_cmd, names, Path(workdir), Outcome, ROWS, on_result)
         finally:

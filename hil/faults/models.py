@@ -34,7 +34,7 @@ import numpy.random  # noqa: F401  imported now: a lazy import on the first faul
 from protocol import FrameKind, Wire, frame_size
 from protocol.codec import CRC_SIZE, HEADER_SIZE, MAGIC
 
-from .spec import INF, STREAMS, UPSTREAM, FaultEntry, FaultSet
+from hil.faults.spec import INF, STREAMS, UPSTREAM, FaultEntry, FaultSet
 
 
 @dataclass(frozen=True)

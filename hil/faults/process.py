@@ -8,10 +8,10 @@
 
 from __future__ import annotations
 
-from ..launcher import Child, address_of
-from .api import ControlClient
-from .commands import format_address
-from .spec import FaultSpec
+from hil.runners.launcher import Child, address_of
+from hil.faults.api import ControlClient
+from hil.commands.faults import format_address
+from hil.faults.spec import FaultSpec
 
 READY_TIMEOUT_S = 20.0
 

@@ -31,11 +31,11 @@ import struct
 from collections import deque
 from dataclasses import dataclass, field
 
-from protocol.clock import RealClock
+from hil_timing.clock import RealClock
 
-from .api import ControlAPI, serve_control
-from .models import Close, Framing, Pipeline
-from .spec import (DOWNSTREAM, INF, UPSTREAM, FaultEntry, FaultError, FaultLimit, FaultSet,
+from hil.faults.api import ControlAPI, serve_control
+from hil.faults.models import Close, Framing, Pipeline
+from hil.faults.spec import (DOWNSTREAM, INF, UPSTREAM, FaultEntry, FaultError, FaultLimit, FaultSet,
                    FaultSpec, parse_fault_spec)
 
 log = logging.getLogger("hil.proxy")

@@ -15,7 +15,7 @@ from controller_target.admin import MAX_CLIENTS, AdminServer, json_depth_ok
 from controller_target.firmware import Firmware
 from controller_target.program import nominal_model
 from controller_target.trace import TraceRing
-from protocol.config import from_dict
+from hil_config.schema import from_dict
 
 TOKEN = "s3cret-token"
 

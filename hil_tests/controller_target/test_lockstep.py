@@ -7,7 +7,7 @@ import pytest
 
 from controller_target.lockstep import LockstepController
 from protocol import StateFrame
-from protocol.config import from_dict
+from hil_config.schema import from_dict
 
 
 class Echo:
@@ -58,7 +58,7 @@ def test_whole_tick_delays_pass_the_frames_unchanged():
 
 
 def test_a_smith_predictor_under_half_a_tick_says_so_once(caplog):
-    from hil.inprocess import make_session
+    from hil.runners.inprocess import make_session
     with caplog.at_level(logging.WARNING, logger="controller"):
         make_session(from_dict({"controller": {"smith": {"enabled": True}}}))
     notes = [r.getMessage() for r in caplog.records if "Smith" in r.getMessage()]

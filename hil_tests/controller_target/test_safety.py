@@ -192,7 +192,7 @@ def test_non_finite_and_temperature_messages():
 
 
 def test_safety_params_from_config_and_validation():
-    from protocol.config import SafetyConfig
+    from hil_config.schema import SafetyConfig
 
     p = SafetyParams.from_config(SafetyConfig(), QLIM, [97.6, 186.4], 1e-3)
     assert p.stale_ticks == 5 and p.estop_ramp_ms == 0.0

@@ -65,7 +65,7 @@ def test_bad_parameters():
 
 
 def test_from_config_takes_the_drive_defaults(puma):
-    from protocol.config import SafetyConfig, ThermalConfig
+    from hil_config.schema import SafetyConfig, ThermalConfig
 
     p = ThermalParams.from_config(ThermalConfig(), SafetyConfig(), puma.drive)
     assert_allclose(p.resistance_ohm, puma.drive.winding_resistance_ohm)

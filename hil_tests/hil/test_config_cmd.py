@@ -3,9 +3,9 @@
 import subprocess
 import sys
 
-from protocol import config as C
+import hil_config.schema as C
 from hil.cli import main
-from hil.config_cmd import key_table
+from hil.commands.config import key_table
 from hil_tests.programs import REPO
 
 

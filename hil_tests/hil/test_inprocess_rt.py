@@ -8,11 +8,11 @@ import sys
 import pytest
 
 from hil.errors import UserError
-from hil.inprocess import run_lockstep
-from hil.inprocess_rt import run_realtime_sim, run_session
-from hil.sweep_run import session_report
+from hil.runners.inprocess import run_lockstep
+from hil.runners.inprocess_rt import run_realtime_sim, run_session
+from hil.sweep.run import session_report
 from hil_tests.programs import REPO
-from protocol.config import ConfigError, from_dict
+from hil_config.schema import ConfigError, from_dict
 
 
 def report(faults, duration_s=3.0, on_step=None, **extra):

@@ -14,12 +14,12 @@ import time
 import numpy as np
 import pytest
 
-from hil.inprocess import run_lockstep
+from hil.runners.inprocess import run_lockstep
 from hil_tests.programs import REPO, Program, plant
 from protocol import encode
-from protocol import record as R
-from protocol.config import with_overrides
-from protocol.record_reader import read_session
+import hil_recording as R
+from hil_config.schema import with_overrides
+from hil_recording.reader import read_session
 
 
 def hil(*args, timeout=120):
@@ -115,7 +115,7 @@ def test_check_reports_the_first_divergence_of_an_injected_admin_request(session
         if k == 899:
             holder["fw"].apply_admin(req)
 
-    import hil.inprocess as ip
+    import hil.runners.inprocess as ip
     real = ip.make_session
 
     def make(cfg):

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from hil import report as R
-from hil.inprocess import run_lockstep
-from hil.session import apply_variant, effective_config
+from hil.runners.inprocess import run_lockstep
+from hil.scenarios.assemble import apply_variant, effective_config
 
 
 def run(scenario, overrides=None, variant=None):

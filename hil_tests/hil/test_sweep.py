@@ -15,14 +15,14 @@ from pathlib import Path
 
 import pytest
 
-from hil import sweep_table as T
+from hil.sweep import table as T
 from hil.cli import main
-from hil.inprocess import run_lockstep
-from hil.session import effective_config
+from hil.runners.inprocess import run_lockstep
+from hil.scenarios.assemble import effective_config
 from hil.sweep import plan
-from hil.sweep_backends import LocalPool, dispatch
-from hil.sweep_run import RunTask, execute
-from hil.sweep_spec import inline_spec, load_spec, parse_grid_item
+from hil.sweep.backends import LocalPool, dispatch
+from hil.sweep.run import RunTask, execute
+from hil.sweep.spec import inline_spec, load_spec, parse_grid_item
 
 GRID = ["--grid", "controller.kp[2]=80,120", "--grid", "link.delay_ms=0,10"]
 SHORT = ["--duration", "0.3"]

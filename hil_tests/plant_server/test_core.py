@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from protocol.config import from_dict
+from hil_config.schema import from_dict
 from robot_model import RobotModel
 from plant_server.core import Plant, PlantParams
 from plant_server.stops import StopParams

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from protocol import CommandFrame
-from protocol.config import from_dict
+from hil_config.schema import from_dict
 from robot_model import RobotModel
 from plant_server.core import Plant, PlantParams
 from plant_server.endpoint import ControllerRanAhead, PlantEndpoint

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from protocol.config import RobotConfig
+from hil_config.schema import RobotConfig
 from robot_model import RobotModel, RobotModelError
 
-from .conftest import ARM7_URDF, numeric_jacobian
+from hil_tests.robot_model.conftest import ARM7_URDF, numeric_jacobian
 
 RTOL = 1e-9
 

@@ -8,7 +8,7 @@ from numpy.testing import assert_allclose
 
 from robot_model import RobotModel, URDFError
 
-from .conftest import ARM7_URDF, numeric_jacobian
+from hil_tests.robot_model.conftest import ARM7_URDF, numeric_jacobian
 
 
 def test_arm7_loads_and_works(arm7):

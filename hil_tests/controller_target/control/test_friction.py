@@ -58,8 +58,8 @@ def test_bad_parameters_say_what_is_expected(kw, match):
 
 
 def test_the_firmware_applies_the_thermal_gain_of_its_estimate():
-    from hil.inprocess import make_session
-    from protocol.config import from_dict
+    from hil.runners.inprocess import make_session
+    from hil_config.schema import from_dict
     cfg = from_dict({"controller": {"friction": {"temp_points_c": [25.0, 85.0],
                                                  "gain_points": [1.0, 0.5]}}})
     fw = make_session(cfg).firmware

@@ -103,7 +103,7 @@ def test_bad_parameters():
 
 
 def test_from_config_uses_defaults_for_unset_gains():
-    from protocol.config import ControllerConfig
+    from hil_config.schema import ControllerConfig
 
     p = PidParams.from_config(ControllerConfig(ki=2.0, anti_windup="conditional"), 2,
                               kp_default=(10.0, 20.0), kd_default=(1.0, 2.0))

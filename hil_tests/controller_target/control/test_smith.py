@@ -108,7 +108,7 @@ def test_nominal_friction_by_hand():
 
 
 def test_from_config_delay():
-    from protocol.config import SmithConfig
+    from hil_config.schema import SmithConfig
 
     assert SmithParams.from_config(SmithConfig(), DT, 0.02).delay_ticks == 0  # disabled
     assert SmithParams.from_config(SmithConfig(enabled=True), DT, 0.02).delay_ticks == 24
@@ -219,7 +219,7 @@ def test_a_fractional_delay_interpolates_the_model_history():
 
 
 def test_auto_delay_is_1_2_x_the_loop_delay_in_fractional_ticks():
-    from protocol.config import Config
+    from hil_config.schema import Config
     sm = Config().controller.smith
     on = type(sm)(enabled=True)
     assert SmithParams.from_config(on, DT, 125e-6).delay_ticks == pytest.approx(0.15)

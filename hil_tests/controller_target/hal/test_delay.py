@@ -55,7 +55,7 @@ def test_unit_helpers():
 
 
 def test_substep_offset_of_the_seed_delays_at_5_khz():
-    from protocol.config import DelayConfig
+    from hil_config.schema import DelayConfig
 
     total = firmware_delay_us(DelayConfig())
     assert total == 125.0  # 5 + 20 + 100 us, seed 002 section 6.2

@@ -106,7 +106,7 @@ def test_bad_parameters_say_what_was_expected():
 
 
 def test_from_config_takes_lines_from_the_drive_unless_set():
-    from protocol.config import EncoderConfig
+    from hil_config.schema import EncoderConfig
 
     class Drive:
         gear_ratio = np.array([10.0, -20.0])

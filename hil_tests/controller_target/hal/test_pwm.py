@@ -81,7 +81,7 @@ def test_bad_parameters(kw, match):
 
 
 def test_from_config_uses_the_drive_unless_the_actuator_overrides():
-    from protocol.config import ActuatorConfig, PwmConfig
+    from hil_config.schema import ActuatorConfig, PwmConfig
 
     class Drive:
         gear_ratio = np.array([-50.0, 80.0])

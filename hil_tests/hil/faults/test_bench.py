@@ -3,7 +3,7 @@ docs/faults.md; a loaded CI machine cannot promise them)."""
 
 import pytest
 
-from hil.faults.bench import run_proxy_bench
+from hil.bench.faults import run_proxy_bench
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -10,10 +10,10 @@ import pytest
 
 from hil.cli import main
 from hil.errors import UserError
-from hil.faults.commands import exposure_warning, format_address, parse_address
+from hil.commands.faults import exposure_warning, format_address, parse_address
 from hil.faults.process import ProxyProcess
 
-from .conftest import EchoServer, connect, recv_exactly
+from hil_tests.hil.faults.conftest import EchoServer, connect, recv_exactly
 
 pytestmark = pytest.mark.timeout(30)
 

@@ -10,7 +10,7 @@ from hil.errors import UserError
 from hil.faults.process import ProxyProcess
 from hil.faults.spec import FaultSpec
 
-from .conftest import connect, recv_exactly, recv_until_closed
+from hil_tests.hil.faults.conftest import connect, recv_exactly, recv_until_closed
 
 pytestmark = pytest.mark.timeout(30)
 

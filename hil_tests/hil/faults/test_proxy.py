@@ -17,7 +17,7 @@ from hil.faults.models import swap_words
 from hil.faults.proxy import FaultProxy, ProxyConfig
 from hil.faults.spec import FaultSpec
 
-from .conftest import connect, recv_exactly, recv_until_closed
+from hil_tests.hil.faults.conftest import connect, recv_exactly, recv_until_closed
 
 pytestmark = pytest.mark.timeout(20)
 

@@ -1,0 +1,502 @@
+"""``hil bench``: how fast and how steadily the workbench closes the loop.
+
+Every benchmark runs several times after a warm-up and reports the median and the spread
+(min, max); where a figure is compared, the baseline runs in the same invocation and the
+ratio is reported. ``--json`` prints one object keyed by benchmark name. Figures and the
+commands that reproduce them are in docs/benchmarks.md.
+
+    hil bench                 # everything (a few minutes)
+    hil bench --quick         # everything, small, in under a minute (the suite's smoke test;
+                              # its figures are too short to quote)
+    hil bench --only codec lockstep_tcp --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from hil.errors import UserError
+from hil.runners.launcher import Child, address_of
+
+BENCHMARKS = ("dynamics", "plant", "codec", "inprocess", "lockstep_tcp", "realtime", "scaling",
+              "recording", "proxy", "sweep", "admin")
+
+
+def _spread(values: list[float], unit: str, digits: int = 3) -> dict:
+    return {"median": round(statistics.median(values), digits), "min": round(min(values), digits),
+            "max": round(max(values), digits), "runs": len(values), "unit": unit}
+
+
+def _repeat(fn: Callable[[], float], runs: int, warmup: int = 1) -> list[float]:
+    for _ in range(warmup):
+        fn()
+    return [fn() for _ in range(runs)]
+
+
+# ----------------------------------------------------------------------------- codec
+def bench_codec(quick: bool) -> dict:
+    import timeit
+
+    from protocol import CommandFrame, Decoder, FrameKind, StateFrame, encode
+
+    q = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6])
+    tau = np.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    state, cmd = StateFrame(q, tau), CommandFrame(q / 10)
+    runs = 3 if quick else 7
+    number = 5_000 if quick else 30_000
+    out: dict[str, Any] = {}
+    for wire in ("raw", "framed"):
+        sb, cb = encode(state, wire), encode(cmd, wire)
+        ds, dc = Decoder(FrameKind.STATE, 6, wire), Decoder(FrameKind.COMMAND, 6, wire)
+
+        def dec_s():
+            ds.feed(sb)
+            ds.next_frame()
+
+        def dec_c():
+            dc.feed(cb)
+            dc.next_frame()
+
+        for name, fn in (("encode_state", lambda: encode(state, wire)),
+                         ("encode_command", lambda: encode(cmd, wire)),
+                         ("decode_state", dec_s), ("decode_command", dec_c)):
+            vals = [timeit.timeit(fn, number=number) / number * 1e6 for _ in range(runs)]
+            out[f"{wire}_{name}_us"] = _spread(vals, "us per frame")
+    # throughput: many frames in one chunk
+    chunk = encode(state) * (2_000 if quick else 20_000)
+    d = Decoder(FrameKind.STATE, 6)
+
+    def drain_frames() -> float:
+        from protocol import NEED_DATA
+        t = time.perf_counter()
+        d.feed(chunk)
+        while d.next_frame() is not NEED_DATA:
+            pass
+        return len(chunk) / (time.perf_counter() - t) / 1e6
+
+    def batch_mb_s() -> float:
+        t = time.perf_counter()
+        d.feed(chunk)
+        d.next_batch()
+        return len(chunk) / (time.perf_counter() - t) / 1e6
+
+    out["raw_stream_frames_mb_s"] = _spread(_repeat(drain_frames, runs), "MB/s (next_frame)", 1)
+    out["raw_stream_batch_mb_s"] = _spread(_repeat(batch_mb_s, runs), "MB/s (next_batch)", 1)
+    return out
+
+
+# ----------------------------------------------------------------------------- plant core
+def bench_plant(quick: bool) -> dict:
+    """Physics substeps per second of the plant core for the PUMA560: the duties of a
+    closed-loop run of the default scenario (the arm moving, drives on) replayed into a
+    fresh plant, one substep per call as the realtime physics thread steps and one 1 ms
+    control period (5 substeps) per call as lockstep steps; both integrators."""
+    from hil_config.schema import from_dict
+    from hil.runners.inprocess import make_session, run_lockstep
+    runs = 3 if quick else 7
+    duration_s = 0.5 if quick else 2.0
+    out: dict[str, Any] = {}
+    for integ in ("semi_implicit_euler", "rk4"):
+        cfg = from_dict({"plant": {"integrator": integ}})
+        duties: list[np.ndarray] = []
+        run_lockstep(cfg, duration_s, on_step=lambda k, frame, cmd: duties.append(cmd.duty))
+        T = cfg.controller.period_s
+        h = 1.0 / cfg.plant.physics_rate_hz
+        per = int(round(T / h))
+        for label, dt, calls in (("per_substep", h, per), ("per_period", T, 1)):
+            def one() -> float:
+                plant = make_session(cfg).plant
+                plant.set_drives(True)
+                step = plant.step
+                t = time.perf_counter()
+                for d in duties:
+                    for _ in range(calls):
+                        step(d, dt)
+                return len(duties) * per / (time.perf_counter() - t)
+            out[f"{integ}_{label}_substeps_per_s"] = _spread(_repeat(one, runs), "substeps/s", 0)
+    out["target_substeps_per_s"] = 50_000
+    out["note"] = ("per_period: one Plant.step per 1 ms control period (lockstep); per_substep: one "
+                   "call per 1/5000 s substep (the realtime physics thread)")
+    return out
+
+
+# ----------------------------------------------------------------------------- in-process
+def _inprocess_steps_per_s(cfg, duration_s: float) -> float:
+    from hil.runners.inprocess import run_lockstep
+    t = time.perf_counter()
+    s = run_lockstep(cfg, duration_s)
+    return s.firmware.tick_k / (time.perf_counter() - t)
+
+
+def bench_inprocess(quick: bool) -> dict:
+    from hil_config.schema import from_dict
+    duration = 0.5 if quick else 3.0
+    runs = 3 if quick else 5
+    cfg = from_dict({})
+    smith = from_dict({"controller": {"smith": {"enabled": True, "delay_s": 0.02}}})
+    return {"steps_per_s": _spread(_repeat(lambda: _inprocess_steps_per_s(cfg, duration), runs),
+                                   "control steps/s (plant core + firmware core, 5 physics "
+                                   "substeps each, through the codec)", 0),
+            "steps_per_s_smith_on": _spread(_repeat(lambda: _inprocess_steps_per_s(smith, duration),
+                                                    runs), "control steps/s", 0)}
+
+
+# ----------------------------------------------------------------------------- two processes
+def _session(overrides: dict, workdir: Path, duration_s: float) -> dict:
+    """plant + controller processes (no hil up overhead in the figure): the controller report."""
+    from hil.scenarios.assemble import effective_config, write_config
+    o = {"link.port": 0, "link.admin_port": 0, "scenario.duration_s": duration_s, **overrides}
+    cfg, _ = effective_config(None, None, o)
+    workdir.mkdir(parents=True, exist_ok=True)
+    cfg_path = write_config(cfg, workdir / "bench.toml")
+    plant = Child("plant", "plant_server", ["--config", str(cfg_path), "--stats",
+                                            str(workdir / "plant.json"), "--log-level", "warning"])
+    try:
+        addr = address_of(plant.wait_ready())
+        ctrl = Child("controller", "controller_target",
+                     ["--config", str(cfg_path), "--connect", f"{addr[0]}:{addr[1]}", "--report",
+                      str(workdir / "report.json"), "--no-admin", "--log-level", "warning"])
+        ctrl.wait_ready()
+        code = ctrl.proc.wait(600)
+        if code != 0:
+            raise UserError(f"benchmark controller exited with {code}: {ctrl.last_error()}", 1)
+    finally:
+        plant.stop()
+    rep = json.loads((workdir / "report.json").read_text())
+    try:
+        rep["plant"] = json.loads((workdir / "plant.json").read_text())
+    except (OSError, ValueError):
+        rep["plant"] = {}
+    return rep
+
+
+def _baseline_steps_per_s(steps: int, workdir: Path) -> float:
+    port_file = workdir / "baseline.port"
+    workdir.mkdir(parents=True, exist_ok=True)
+    port_file.unlink(missing_ok=True)
+    import subprocess
+    plant = subprocess.Popen([sys.executable, "-m", "hil.bench.baseline", "plant", str(port_file)])
+    try:
+        deadline = time.monotonic() + 30
+        while not (port_file.exists() and port_file.read_text()):
+            if time.monotonic() > deadline:
+                raise UserError("baseline plant did not start", 1)
+            time.sleep(0.01)
+        out = subprocess.run([sys.executable, "-m", "hil.bench.baseline", "controller",
+                              port_file.read_text(), str(steps)], capture_output=True, text=True,
+                             timeout=300, check=True)
+        return json.loads(out.stdout)["steps_per_s"]
+    finally:
+        plant.kill()
+        plant.wait()
+
+
+EVERYTHING_ON = {"controller.smith.enabled": True, "controller.smith.delay_s": 0.005}
+
+
+def bench_lockstep_tcp(quick: bool, workdir: Path) -> dict:
+    duration = 1.0 if quick else 5.0
+    runs = 1 if quick else 5
+    out: dict[str, Any] = {}
+
+    def full(wire: str) -> Callable[[], float]:
+        def one() -> float:
+            rep = _session({"link.mode": "lockstep", "link.wire": wire, **EVERYTHING_ON},
+                           workdir / f"lockstep_{wire}", duration)
+            return rep["timing"]["ticks"] / rep["timing"]["wall_s"]
+        return one
+
+    base = _repeat(lambda: _baseline_steps_per_s(int(duration * 1000), workdir / "baseline"), runs)
+    out["baseline_steps_per_s"] = _spread(base, "round trips/s: minimal two-process loop, "
+                                                "blocking sockets, trivial plant and controller", 0)
+    for wire in ("raw", "framed"):
+        vals = _repeat(full(wire), runs, warmup=0)
+        out[f"{wire}_steps_per_s"] = _spread(vals, f"control steps/s, full system, {wire} wire, "
+                                                    "everything on", 0)
+        out[f"{wire}_ratio_to_baseline"] = round(statistics.median(vals) / statistics.median(base), 3)
+    return out
+
+
+def _realtime_once(duration: float, workdir: Path, extra: dict) -> dict:
+    rep = _session({"link.mode": "realtime", "link.wire": "framed", **EVERYTHING_ON,
+                    "controller.safety.stale_ticks": 1000, **extra}, workdir, duration)
+    t, p = rep["timing"], rep["plant"]
+    return {"overrides": extra, "ticks": t["ticks"], "overruns": t["overruns"],
+            "release_lateness_us": t["lateness_us"], "compute_us": t["compute_us"],
+            "loop_latency_us": t["rtt_us"],
+            "plant_physics_lateness_us": p.get("physics_lateness_us"),
+            "plant_state_send_lateness_us": p.get("send_lateness_us"),
+            "state_frames_dropped": p.get("state_frames_dropped")}
+
+
+def bench_realtime(quick: bool, workdir: Path) -> dict:
+    """The default pacing (the plant's physics thread keeps its core, the controller sleeps
+    to 100 us before each release), then the controller keeping its core as well."""
+    duration = 1.0 if quick else 10.0
+    out: dict[str, Any] = {"duration_s": duration}
+    out.update(_realtime_once(duration, workdir / "realtime", {}))
+    out["controller_keeps_core"] = _realtime_once(duration, workdir / "realtime_spin",
+                                                  {"controller.wake_spin_s": 1e-3})
+    out["note"] = ("loop latency = command sent -> first state frame whose ack shows it applied "
+                   "(framed wire); lateness = release time - deadline; the stale-data limit is "
+                   "raised so that a VM stall does not end the measurement in SAFE_STOP")
+    return out
+
+
+# ----------------------------------------------------------------------------- scaling
+def chain_urdf(n: int) -> str:
+    """A planar serial chain of ``n`` revolute pitch joints (y axes), 1 kg links, 1.5 m long."""
+    length = 1.5 / n
+    links = ['<link name="base"/>']
+    joints = []
+    for i in range(n):
+        links.append(f'''<link name="l{i}"><inertial><origin xyz="0 0 {length / 2}"/><mass value="1.0"/>
+<inertia ixx="{length ** 2 / 12 + 1e-4}" iyy="{length ** 2 / 12 + 1e-4}" izz="1e-4" ixy="0" ixz="0" iyz="0"/>
+</inertial></link>''')
+        parent = "base" if i == 0 else f"l{i - 1}"
+        z = 0.0 if i == 0 else length
+        axis = "0 1 0"
+        joints.append(f'''<joint name="j{i}" type="revolute"><parent link="{parent}"/><child link="l{i}"/>
+<origin xyz="0 0 {z}"/><axis xyz="{axis}"/><limit lower="-3" upper="3" effort="200" velocity="10"/>
+</joint>''')
+    return '<?xml version="1.0"?>\n<robot name="chain">' + "".join(links + joints) + "</robot>\n"
+
+
+def bench_scaling(quick: bool, workdir: Path) -> dict:
+    from hil_config.schema import from_dict
+    repo = Path(__file__).resolve().parents[2]
+    workdir.mkdir(parents=True, exist_ok=True)
+    duration = 0.3 if quick else 1.5
+    runs = 2 if quick else 3
+    models = [("puma560", "puma560", 6)]
+    arm7 = repo / "hil_tests" / "robot_model" / "fixtures" / "arm7.urdf"
+    if arm7.exists():
+        models.append(("arm7", str(arm7), 7))
+    for n in (12, 24) if not quick else (12,):
+        p = workdir / f"chain{n}.urdf"
+        p.write_text(chain_urdf(n))
+        models.append((f"chain{n}", str(p), n))
+    joints = []
+    for name, model, n in models:
+        scen = {} if name == "puma560" else {
+            "scenario": {"q0": [0.0] * n, "waypoints": [[0.3] * n, [0.0] * n], "move_s": 0.5,
+                         "hold_s": 0.2}}
+        cfg = from_dict({"robot": {"model": model}, **scen})
+        vals = _repeat(lambda: 1e6 / _inprocess_steps_per_s(cfg, duration), runs)
+        joints.append({"model": name, "joints": n, **_spread(vals, "us per control step")})
+    # concurrent lockstep sessions on this machine (two processes per session)
+    sessions = []
+    import concurrent.futures
+    for k in ((1, 2) if quick else (1, 2, 4)):
+        t0 = time.perf_counter()
+        with concurrent.futures.ThreadPoolExecutor(k) as pool:
+            reps = list(pool.map(lambda i: _session({"link.mode": "lockstep"}, workdir / f"s{k}_{i}",
+                                                    0.5 if quick else 3.0), range(k)))
+        total = sum(r["timing"]["ticks"] for r in reps)
+        per = [r["timing"]["ticks"] / r["timing"]["wall_s"] for r in reps]
+        sessions.append({"sessions": k, "steps_per_s_each_median": round(statistics.median(per)),
+                         "steps_per_s_total": round(sum(per)), "ticks": total,
+                         "wall_s": round(time.perf_counter() - t0, 2)})
+    return {"per_joint_count": joints, "concurrent_sessions": sessions}
+
+
+def plot_scaling(result: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
+    pj = result["per_joint_count"]
+    urdf = [r for r in pj if r["model"] != "puma560"]
+    a.plot([r["joints"] for r in urdf], [r["median"] for r in urdf], "o-",
+           label="URDF arms (0.3 rad move)")
+    for r in pj:
+        a.annotate(r["model"], (r["joints"], r["median"]), textcoords="offset points", xytext=(4, 4))
+    puma = [r for r in pj if r["model"] == "puma560"]
+    if puma:
+        a.plot([puma[0]["joints"]], [puma[0]["median"]], "s", color="C3",
+               label="built-in PUMA560 (default scenario)")
+    a.set_xlim(left=0)
+    a.set_ylim(bottom=0)
+    a.legend(loc="lower right")
+    a.set_xlabel("joints")
+    a.set_ylabel("us per control step (in-process)")
+    a.set_title("cost per step vs joint count")
+    a.grid(True, alpha=0.3)
+    cs = result["concurrent_sessions"]
+    b.plot([r["sessions"] for r in cs], [r["steps_per_s_total"] for r in cs], "o-", label="total")
+    b.plot([r["sessions"] for r in cs], [r["steps_per_s_each_median"] for r in cs], "s--",
+           label="per session")
+    b.set_xlabel("concurrent lockstep sessions (2 processes each)")
+    b.set_ylabel("control steps/s")
+    b.set_title("sessions on a 2-core machine")
+    b.legend()
+    b.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------- others
+def bench_dynamics(quick: bool, rtb_python: str | None = None) -> dict:
+    from hil.bench.robot_model import run_dynamics_bench
+    return run_dynamics_bench(repeats=3 if quick else 9, rtb_python=rtb_python)
+
+
+def bench_recording(quick: bool) -> dict:
+    try:
+        from hil.bench.recording import run_recording_bench
+    except ImportError as exc:
+        raise UserError(f"the recording benchmark is not available: {exc}", 1) from None
+    return run_recording_bench(quick=quick)
+
+
+def bench_proxy(quick: bool) -> dict:
+    from hil.bench.faults import run_proxy_bench
+    return run_proxy_bench(round_trips=2_000 if quick else 20_000, throughput_s=0.3 if quick else 1.0)
+
+
+def bench_sweep(quick: bool) -> dict:
+    from hil.bench.sweep import run_sweep_bench
+    # quick: no Dask LocalCluster (its start-up alone is ~10 s; test_sweep.py runs one)
+    return run_sweep_bench(quick=quick, dask=not quick)
+
+
+def machine() -> dict:
+    return {"date": datetime.date.today().isoformat(), "python": platform.python_version(),
+            "machine": platform.machine(), "cpus": os.cpu_count(),
+            "cpu": _cpu_model(), "platform": platform.platform()}
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("bench", help="benchmarks: speed and timing figures (docs/benchmarks.md)",
+                       description=__doc__.split("\n\n")[1].strip() if __doc__ else None)
+    p.add_argument("--quick", action="store_true", help="small runs, under a minute (smoke test)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--only", nargs="+", metavar="NAME", choices=BENCHMARKS,
+                   help=f"run only these: {', '.join(BENCHMARKS)}")
+    p.add_argument("--plot", metavar="PNG", help="write the scaling curves to PNG (needs scaling)")
+    p.add_argument("--rtb-python", metavar="PYTHON",
+                   help="an interpreter with roboticstoolbox-python installed, to measure it side "
+                        "by side in the dynamics benchmark (it is not a dependency)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    names = args.only or list(BENCHMARKS)
+    results: dict[str, Any] = {"machine": machine()}
+    with tempfile.TemporaryDirectory(prefix="hil-bench-") as tmp:
+        work = Path(tmp)
+        table = {
+            "dynamics": lambda: bench_dynamics(args.quick, args.rtb_python),
+            "plant": lambda: bench_plant(args.quick),
+            "codec": lambda: bench_codec(args.quick),
+            "inprocess": lambda: bench_inprocess(args.quick),
+            "lockstep_tcp": lambda: bench_lockstep_tcp(args.quick, work),
+            "realtime": lambda: bench_realtime(args.quick, work),
+            "scaling": lambda: bench_scaling(args.quick, work),
+            "recording": lambda: bench_recording(args.quick),
+            "proxy": lambda: bench_proxy(args.quick),
+            "sweep": lambda: bench_sweep(args.quick),
+            "admin": lambda: __import__("hil.bench.admin", fromlist=["x"]).bench_admin(
+                args.quick, work / "admin"),
+        }
+        for name in names:
+            t0 = time.perf_counter()
+            if not args.json:
+                print(f"hil bench: {name} ...", file=sys.stderr, flush=True)
+            results[name] = table[name]()
+            results[name]["bench_wall_s"] = round(time.perf_counter() - t0, 2)
+        if args.plot and "scaling" in results:
+            plot_scaling(results["scaling"], Path(args.plot))
+    if args.json:
+        print(json.dumps(results, indent=1))
+    else:
+        print(summary_table(results, names))
+    return 0
+
+
+def _headline(result: Any, path: str = "") -> tuple[str, dict] | None:
+    """The first spread figure (median/min/max/unit) in a benchmark's result, depth first."""
+    if isinstance(result, dict):
+        if {"median", "unit"} <= set(result):
+            return path, result
+        items = result.items()
+    elif isinstance(result, list):
+        items = ((f"[{i}]", v) for i, v in enumerate(result))
+    else:
+        return None
+    for key, value in items:
+        found = _headline(value, f"{path}.{key}" if path and not key.startswith("[") else
+                          f"{path}{key}")
+        if found is not None:
+            return found
+    return None
+
+
+# benchmarks whose headline is not their first spread: (path in the result, unit of a number)
+HEADLINES = {
+    "dynamics": ("robot_model.rne_us", "us per rne call"),
+    "lockstep_tcp": ("raw_steps_per_s", ""),
+    "realtime": ("release_lateness_us.p99", "us controller release lateness, p99"),
+    "recording": ("lockstep.overhead_pct", "% slower control loop when recording"),
+    "proxy": ("added_us.p99", "us added by the fault proxy, p99"),
+    "sweep": ("scaling", "x runs/s on all cores vs one"),
+    "admin": ("realtime_after_1800s.flooded_over_quiet",
+              "x realtime loop rate under a 1000/s status flood after 30 min"),
+}
+
+
+def _figure(name: str, result: dict) -> str:
+    if name in HEADLINES:
+        path, unit = HEADLINES[name]
+        value: Any = result
+        for key in path.split("."):
+            value = value.get(key) if isinstance(value, dict) else None
+        if isinstance(value, (int, float)):
+            return f"{path}: {value:g} {unit}"
+        if isinstance(value, dict) and "median" in value:
+            return _spread_text(path, value)
+    found = _headline(result)
+    return "-" if found is None else _spread_text(*found)
+
+
+def _spread_text(key: str, f: dict) -> str:
+    return (f"{key}: {f['median']:g} ({f.get('min', f['median']):g} .. "
+            f"{f.get('max', f['median']):g}) {f['unit']}")
+
+
+def summary_table(results: dict, names: list[str]) -> str:
+    """One line per benchmark (wall time and its headline figure: a median with min..max,
+    or a named figure); every figure is in ``--json``."""
+    m = results["machine"]
+    lines = [f"hil bench on {m['cpu']} ({m['cpus']} cpus), Python {m['python']}, {m['date']}",
+             f"{'benchmark':<13} {'wall [s]':>8}  headline figure"]
+    for name in names:
+        r = results[name]
+        lines.append(f"{name:<13} {r.get('bench_wall_s', 0):>8.1f}  {_figure(name, r)}")
+    total = sum(results[n].get("bench_wall_s", 0) for n in names)
+    lines.append(f"{'total':<13} {total:>8.1f}  (every figure: hil bench --json; "
+                 "docs/benchmarks.md explains them)")
+    return "\n".join(lines)
