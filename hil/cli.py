@@ -25,7 +25,7 @@ COMMANDS = [
     ("hil.commands.invdyn", "invdyn"),
     ("hil.commands.faults", "proxy, fault"),
     ("hil.replay", "replay"),
-    ("hil.faults.matrix", "faults"),
+    ("hil.faults.rows", "faults"),
     ("hil.bench", "bench"),
     ("hil.sweep", "sweep"),
 ]

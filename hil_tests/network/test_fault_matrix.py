@@ -4,7 +4,7 @@ asserting the expected outcome and its timing figure."""
 
 import pytest
 
-from hil.faults.matrix import ROWS, run_rows
+from hil.faults.rows import ROWS, run_rows
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,7 @@
 """hil/faults/matrix.py without running a row: the closing summary line of ``hil faults
 matrix`` (the rows themselves are tested in hil_tests/network/)."""
 
-from hil.faults.matrix import Outcome, summary
+from hil.faults.rows import Outcome, summary
 
 
 def outcome(row, passed=True, skipped=False):
