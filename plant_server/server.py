@@ -117,6 +117,7 @@ class _Connection(asyncio.Protocol):
         self.hello_ok = server.wire is Wire.RAW
         self.closed = False
         self.close_reason = ""
+        self.close_code: str | None = None  # the protocol error code behind the close, if any
         self.realtime: _RealtimeStream | None = None
         self.hello_timer: asyncio.TimerHandle | None = None
 
@@ -141,6 +142,7 @@ class _Connection(asyncio.Protocol):
             except RemoteProtocolError as exc:
                 if dec.skip_bad_frame():  # NaN/Inf in a command before the hello: ignored
                     continue
+                self.close_code = exc.code
                 self.close(f"undecodable data from the controller: {exc}", refuse=True)
                 return
             if frame.__class__ is CommandFrame:
@@ -213,6 +215,7 @@ class _RealtimeStream:
         self.decoder = conn.decoder
         self.out = bytearray()
         self.lost: str | None = None
+        self.lost_code: str | None = None  # the protocol error code behind ``lost``, if any
         self.closed = False
         self.closing = False      # a close has been handed to the loop thread
         self.valid_t_s = 0.0      # realtime: simulated time of the last valid command
@@ -243,7 +246,7 @@ class _RealtimeStream:
                 if self.decoder.skip_bad_frame():
                     out.append((None, f"command rejected: {exc}"))
                     continue
-                self.lost = f"undecodable data from the controller: {exc}"
+                self.lost, self.lost_code = f"undecodable data from the controller: {exc}", exc.code
                 return out
             if frame.__class__ is CommandFrame:
                 out.append((frame, None))
@@ -534,6 +537,7 @@ class PlantServer:
         """Loop thread, from the physics thread: the stream ended; close the connection."""
         conn = rt.conn
         if conn.realtime is rt and not conn.closed:
+            conn.close_code = rt.lost_code
             conn.close(rt.lost or "connection lost")
 
     def on_disconnect(self, conn: _Connection, reason: str) -> None:
@@ -543,7 +547,7 @@ class PlantServer:
         with self._state_lock:
             self.endpoint.disconnect("no controller connected")
         self.stats.add_disconnect({"t_s": round(self.plant.t_s, 6), "peer": conn.peer,
-                                   "reason": reason})
+                                   "reason": reason, "code": conn.close_code})
         log.info("controller %s disconnected: %s; drives disabled, waiting for a controller",
                  conn.peer, reason)
         self._event("disconnect", f"controller {conn.peer} disconnected: {reason}")
