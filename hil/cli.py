@@ -25,7 +25,7 @@ COMMANDS = [
     ("hil.commands.invdyn", "invdyn"),
     ("hil.commands.faults", "proxy, fault"),
     ("hil.replay", "replay"),
-    ("hil.faults.rows", "faults"),
+    ("hil.commands.faults_matrix", "faults"),
     ("hil.bench", "bench"),
     ("hil.sweep", "sweep"),
 ]

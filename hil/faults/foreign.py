@@ -24,6 +24,8 @@ import subprocess
 import time
 from pathlib import Path
 
+from protocol.errors import BYTE_ORDER
+
 from hil.errors import UserError
 from hil.runners.launcher import Child, _die_with_parent, address_of
 from hil.scenarios.assemble import effective_config, write_config
@@ -142,7 +144,7 @@ def _byte_swap(command: str, workdir: Path) -> tuple[bool, str, dict]:
         time.sleep(SETTLE_S)
     finally:
         stats = rig.stop()
-    closes = [d for d in stats.get("disconnects", []) if "big-endian" in d["reason"]]
+    closes = [d for d in stats.get("disconnects", []) if d.get("code") == BYTE_ORDER]
     ok = bool(closes)
     return ok, (f"the plant refused the swapped commands and closed {len(closes)}x" if closes else
                 f"the plant accepted {stats.get('commands', 0)} swapped commands: read back they "
@@ -199,7 +201,7 @@ PLANT_SIDE_ROWS = {
 }
 
 
-def run_foreign(command: str, names: list[str], workdir: Path, outcome_cls, rows: dict,
+def run_foreign(command: str, names: list[str], workdir: Path, result_cls, rows: dict,
                 on_result=None) -> list:
     command_argv(command, "127.0.0.1", 0, workdir / "session.toml")  # a bad template: say so once
     out = []
@@ -208,19 +210,19 @@ def run_foreign(command: str, names: list[str], workdir: Path, outcome_cls, rows
         fn = PLANT_SIDE_ROWS.get(name)
         t0 = time.monotonic()
         if fn is None:
-            result = outcome_cls(name, fault, expected, "not judged: the expected outcome is inside "
+            result = result_cls(name, fault, expected, "not judged: the expected outcome is inside "
                                  "the controller (needs controller_target's admin port)", False)
             result.figures["skipped"] = True
         else:
             try:
                 ok, text, stats = fn(command, workdir / name)
-                result = outcome_cls(name, fault, expected, text, ok)
+                result = result_cls(name, fault, expected, text, ok)
                 result.figures["plant"] = {k: stats.get(k) for k in ("watchdog_trips", "refused",
                                                                        "connections", "commands")}
             except UserError:
                 raise   # the command itself is wrong (cannot start, never connects): stop here
             except Exception as exc:
-                result = outcome_cls(name, fault, expected, f"error: {type(exc).__name__}: {exc}", False)
+                result = result_cls(name, fault, expected, f"error: {type(exc).__name__}: {exc}", False)
         result.figures["wall_s"] = round(time.monotonic() - t0, 2)
         out.append(result)
         if on_result is not None:

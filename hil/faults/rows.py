@@ -1,11 +1,13 @@
-"""The network-fault matrix: each row injects one fault between the real processes and
-checks the expected outcome and its timing (docs/faults.md has the table with figures).
+"""The rows of the network-fault matrix: for each, the fault, the expected outcome and the
+rule that judges it (docs/faults.md has the table with figures).
 
-A row runs on a :class:`Rig`: plant_server, the fault proxy and controller_target as three
-OS processes on loopback, the controller connected through the proxy. Rows read what
-happened from the controller's admin port and report, the plant's counters and the proxy's
-statistics. ``hil faults matrix`` runs them all and prints the table; the suite in
-``hil_tests/network/`` runs one test per row.
+A row runs on a :class:`~hil.faults.rig.Rig` (plant_server, the fault proxy and
+controller_target as three processes), injects its fault and judges what happened by codes
+and counters only, never by log text: the controller's report (state transitions and their
+events, ``link_losses`` with their protocol error ``code``, the link's counters), the
+plant's ``--stats`` (counters, ``disconnects`` with their ``code``) and the admin port's
+status. The codes are the ones :mod:`protocol.errors` and
+:class:`controller_target.safety.Event` define. :mod:`hil.faults.run` runs the rows.
 """
 
 from __future__ import annotations
@@ -13,19 +15,17 @@ from __future__ import annotations
 import json
 import math
 import struct
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 
-from hil.admin_client import request
-from hil.errors import UserError
-from hil.runners.launcher import Child, address_of
-from hil.scenarios.assemble import effective_config, write_config
-from hil.faults.process import ProxyProcess
+from controller_target.safety import Event, State
+from protocol import errors as codes
+
+from hil.faults.rig import Rig, lockstep_baseline, running_rig
 from hil.faults.spec import FaultSpec
 
 # Rows where staleness is not the subject tolerate VM stalls of this many ticks.
@@ -33,7 +33,10 @@ TOLERANT_STALE_TICKS = 200
 
 
 @dataclass
-class Outcome:
+class RowResult:
+    """What one row found: its outcome in words, the verdict, the timing figures and the
+    row's own figures (counters, codes); :meth:`as_dict` is its entry in ``--json``."""
+
     row: str
     fault: str
     expected: str
@@ -60,126 +63,30 @@ class Outcome:
                 "figures": self.figures}
 
 
-class Rig:
-    """plant + proxy + controller for one row, all three real processes on loopback."""
-
-    def __init__(self, workdir: Path, *, mode: str = "lockstep", wire: str = "raw",
-                 overrides: dict | None = None, faults: tuple = (), seed: int = 1) -> None:
-        self.workdir = Path(workdir)
-        self.workdir.mkdir(parents=True, exist_ok=True)
-        # the seed's bare PD + G: the matrix's figures (docs/faults.md) judge the feedback loop
-        # against delays and stalls, which the default law's feed-forwards would mask
-        o = {"link.mode": mode, "link.wire": wire, "link.port": 0, "link.admin_port": 0,
-             "controller.computed_torque_ff": False, "controller.friction.compensation": "none"}
-        o.update(overrides or {})
-        cfg, _ = effective_config(None, None, o)
-        self.cfg = cfg
-        self.cfg_path = write_config(cfg, self.workdir / "session.toml")
-        self.stats_path = self.workdir / "plant_stats.json"
-        self.report_path = self.workdir / "controller_report.json"
-        self.plant = Child("plant", "plant_server", ["--config", str(self.cfg_path), "--stats",
-                                                     str(self.stats_path)],
-                           log_path=self.workdir / "plant.log")
-        self.plant_address = address_of(self.plant.wait_ready())
-        self.proxy = ProxyProcess(upstream=self.plant_address, n=6, wire=wire, seed=seed,
-                                  faults=faults)
-        host, port = self.proxy.listen
-        self.controller = Child("controller", "controller_target",
-                                ["--config", str(self.cfg_path), "--connect", f"{host}:{port}",
-                                 "--report", str(self.report_path)],
-                                log_path=self.workdir / "controller.log")
-        self.admin = address_of(self.controller.wait_ready(), "admin")
-        self.t_start = time.monotonic()
-
-    # ------------------------------------------------------------------ observation
-    def status(self) -> dict:
-        return request(self.admin, {"cmd": "status"}, timeout_s=5.0)
-
-    def command(self, cmd: str) -> dict:
-        return request(self.admin, {"cmd": cmd}, timeout_s=5.0)
-
-    def wait_state(self, states: tuple[str, ...] | str, timeout_s: float = 20.0,
-                   min_t_s: float = 0.0) -> dict:
-        states = (states,) if isinstance(states, str) else states
-        deadline = time.monotonic() + timeout_s
-        st: dict = {}
-        while time.monotonic() < deadline:
-            try:
-                st = self.status()
-            except UserError:
-                st = {}
-            if st.get("state") in states and st.get("t_s", 0) >= min_t_s:
-                return st
-            if self.controller.returncode is not None:
-                break
-            time.sleep(0.02)
-        raise RowFailed(f"controller did not reach {'/'.join(states)} within {timeout_s:g} s "
-                        f"(last state {st.get('state')}, t = {st.get('t_s')}); {self.log_tails()}")
-
-    def log_tails(self, lines: int = 3) -> str:
-        """The last lines each process logged, for a row that failed."""
-        parts = []
-        for name, child in (("plant", self.plant), ("proxy", self.proxy.child),
-                            ("controller", self.controller)):
-            tail = [x.strip() for x in list(child.err)[-lines:] if x.strip()]
-            parts.append(f"{name}: " + (" | ".join(tail) if tail else "(nothing)"))
-        return "; ".join(parts)
-
-    def inject(self, spec: FaultSpec) -> float:
-        """Add a fault now; returns the controller's time (t_s) at injection."""
-        before = self.status() if self.admin else {"t_s": 0.0}
-        t0 = time.monotonic()
-        self.proxy.add_fault(spec)
-        return before["t_s"] + (time.monotonic() - t0) / 2
-
-    def finish(self, timeout_s: float = 60.0) -> tuple[dict | None, dict | None]:
-        """Wait for the controller to end (or stop it), then stop the plant; (report, stats)."""
-        try:
-            self.controller.proc.wait(timeout_s)
-        except Exception:
-            pass
-        self.controller.stop()
-        self.proxy.stop()
-        self.plant.stop()
-        return _read(self.report_path), _read(self.stats_path)
-
-    def stop(self) -> tuple[dict | None, dict | None]:
-        self.controller.stop()
-        self.proxy.stop()
-        self.plant.stop()
-        return _read(self.report_path), _read(self.stats_path)
-
-    def kill(self) -> None:
-        for p in (self.controller, self.plant):
-            p.kill()
-        try:
-            self.proxy.stop()
-        except Exception:
-            pass
-
-
-class RowFailed(AssertionError):
-    pass
-
-
-def _read(path: Path) -> dict | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-
-
-SHUTDOWN_CAUSE = "controller shutting down"
+# No row sends an e-stop over the admin port, so an operator e-stop in a row's report is
+# the controller's own at shutdown (drives off before it exits): not a fault.
+SHUTDOWN_EVENT = Event.ESTOP_REQUEST.value
+STALE = Event.STALE_DATA.value
 
 
 def _transition(report: dict, state: str, after_t: float = -math.inf, event: str | None = None):
-    """The first transition into ``state`` at or after ``after_t`` (the final shutdown e-stop
-    is not a fault and does not count)."""
+    """The first transition into ``state`` at or after ``after_t`` (with ``event``, if
+    given); the final shutdown e-stop is not a fault and does not count."""
     for s in report.get("states", []):
         if s["state"] == state and s["t_s"] >= after_t and (event is None or s["event"] == event) \
-                and s["cause"] != SHUTDOWN_CAUSE:
+                and s["event"] != SHUTDOWN_EVENT:
             return s
     return None
+
+
+def _losses(report: dict, code: str) -> list[dict]:
+    """The controller's link losses with protocol error ``code``."""
+    return [x for x in report["link_losses"] if x["code"] == code]
+
+
+def _disconnects(stats: dict | None, code: str) -> list[dict]:
+    """The plant's disconnects caused by protocol error ``code``."""
+    return [d for d in (stats or {}).get("disconnects", []) if d.get("code") == code]
 
 
 def _max_rmse(report: dict) -> float:
@@ -187,23 +94,23 @@ def _max_rmse(report: dict) -> float:
 
 
 # ====================================================================== the rows
-ROWS: dict[str, tuple[str, str, Callable[..., Outcome]]] = {}
+ROWS: dict[str, tuple[str, str, Callable[[Path, dict], RowResult]]] = {}
 
 
 def row(name: str, fault: str, expected: str):
+    """Register ``fn(workdir, cache) -> RowResult`` as row ``name`` (``cache``: runs that
+    rows share, the fault-free baselines)."""
     def deco(fn):
         ROWS[name] = (fault, expected, fn)
         return fn
     return deco
 
 
-def _lockstep_baseline(workdir: Path, cache: dict, wire: str = "raw", duration: float = 1.5) -> dict:
-    key = ("baseline", wire, duration)
-    if key not in cache:
-        rig = Rig(workdir / f"baseline-{wire}", mode="lockstep", wire=wire,
-                  overrides={"scenario.duration_s": duration})
-        cache[key], _ = rig.finish()
-    return cache[key]
+def _result(name: str, outcome: str, passed: bool, detection_ms: float | None = None,
+            recovery_ms: float | None = None, figures: dict | None = None) -> RowResult:
+    fault, expected, _ = ROWS[name]
+    return RowResult(name, fault, expected, outcome, bool(passed), detection_ms, recovery_ms,
+                     figures or {})
 
 
 # Stiff enough that a 20 ms round trip destabilises the wrist; the torque assertion is
@@ -217,7 +124,7 @@ STIFF = {"controller.kp": [1200.0, 1800.0, 960.0, 480.0, 360.0, 240.0],
      "tracking degrades (the stiff loop goes unstable: e-stop, or RMSE > 2x); with the Smith "
      "predictor set to the delay it stays stable and near the no-delay run (RMSE against the "
      "delayed reference < 1.5x)")
-def row_latency(workdir: Path, cache: dict) -> Outcome:
+def row_latency(workdir: Path, cache: dict) -> RowResult:
     base = {"scenario.duration_s": 2.4, "scenario.start_delay_s": 0.2,
             "controller.safety.stale_ticks": TOLERANT_STALE_TICKS, **STIFF}
     runs = {}
@@ -234,9 +141,9 @@ def row_latency(workdir: Path, cache: dict) -> Outcome:
         # the two runs that must stay stable are run again (up to 3 times, counted) when they
         # e-stop: with 12x Kp a multi-ms VM stall alone can trip the torque assertion
         for attempt in range(1 if label == "delay" else 3):
-            rig = Rig(workdir / f"{label.replace(' ', '_').replace('+', 'plus')}_{attempt}",
-                      mode="realtime", overrides={**base, **extra}, faults=faults)
-            runs[label], _ = rig.finish()
+            with Rig(workdir / f"{label.replace(' ', '_').replace('+', 'plus')}_{attempt}",
+                     mode="realtime", overrides={**base, **extra}, faults=faults) as rig:
+                runs[label], _ = rig.finish()
             if label == "delay" or _transition(runs[label], "ESTOP", event=None) is None:
                 break
             reruns += 1
@@ -257,47 +164,23 @@ def row_latency(workdir: Path, cache: dict) -> Outcome:
                + f"; + Smith (22 ms): RMSE {e2:.4f} rad against the reference delayed by 22 ms "
                f"({_max_rmse(r2):.4f} plain)"
                + (f", e-stop ({estop2['event']})" if estop2 else ""))
-    return Outcome("latency", *ROWS["latency"][:2], outcome, bool(degraded and recovered),
+    return _result("latency", outcome, bool(degraded and recovered),
                    figures=figures)
 
 
-def _running_rig(workdir: Path, attempts: int = 3, **kw) -> tuple[Rig, int]:
-    """A realtime rig that reached RUNNING (t >= 0.5 s) without tripping on its own.
-
-    With the seed's 5 ms stale-data limit a multi-millisecond VM stall trips the e-stop by
-    itself now and then; a row must see the fault it injects, not that. Such a start is
-    discarded (and counted in the row's figures) and the session started again."""
-    spurious = 0
-    for attempt in range(attempts):
-        rig = Rig(workdir / f"attempt{attempt}", **kw)
-        try:
-            rig.wait_state(("RUNNING", "SAFE_STOP"), min_t_s=0.5)
-            if rig.status()["state"] == "RUNNING":
-                return rig, spurious
-        except Exception:
-            rig.kill()
-            raise
-        spurious += 1
-        rig.stop()
-    raise RowFailed(f"the session tripped by itself {spurious} times before the fault was "
-                    "injected (VM stalls longer than the stale-data limit)")
-
 
 def _stale_row(name: str, spec: FaultSpec, workdir: Path, expect_event: str,
-               limit_ms: float) -> Outcome:
-    rig, spurious = _running_rig(workdir, mode="realtime", overrides={"scenario.duration_s": 30.0})
-    try:
+               limit_ms: float) -> RowResult:
+    rig, spurious = running_rig(workdir, mode="realtime", overrides={"scenario.duration_s": 30.0})
+    with rig:
         t_fault = rig.inject(spec)
         rig.wait_state("SAFE_STOP", timeout_s=5.0)
         rig.proxy.remove_fault(spec.name or f"{spec.type}_{spec.stream}")
         time.sleep(0.2)
         t_reset = rig.status()["t_s"]
         rig.command("reset")
-        ready = rig.wait_state("READY", timeout_s=5.0)
+        rig.wait_state("READY", timeout_s=5.0)
         report, stats = rig.stop()
-    except Exception:
-        rig.kill()
-        raise
     estop = _transition(report, "ESTOP", after_t=t_fault - 0.01)
     safe = _transition(report, "SAFE_STOP", after_t=t_fault - 0.01)
     ready_tr = _transition(report, "READY", after_t=t_reset)
@@ -306,7 +189,7 @@ def _stale_row(name: str, spec: FaultSpec, workdir: Path, expect_event: str,
           and init_tr is not None and ready_tr is not None and init_tr["t_s"] <= ready_tr["t_s"])
     detection = estop.get("value") if estop and estop.get("value") is not None else \
         (None if estop is None else (estop["t_s"] - t_fault) * 1e3)
-    if detection is not None and expect_event == "stale_data":
+    if detection is not None and expect_event == STALE:
         ok = ok and detection <= limit_ms + 1.0
     duty_zero_ms = None if (estop is None or safe is None) else (safe["t_s"] - estop["t_s"]) * 1e3
     recovery = None if ready_tr is None else (ready_tr["t_s"] - t_reset) * 1e3
@@ -316,31 +199,31 @@ def _stale_row(name: str, spec: FaultSpec, workdir: Path, expect_event: str,
     figures = {"watchdog_trips": (stats or {}).get("watchdog_trips"),
                "spurious_trips_before_fault": spurious,
                "estop_event": None if estop is None else estop["event"]}
-    return Outcome(name, *ROWS[name][:2], outcome, bool(ok), detection, recovery, figures)
+    return _result(name, outcome, bool(ok), detection, recovery, figures)
 
 
 @row("stall_downstream", "stall plant -> controller (state frames stop)",
      "stale-data watchdog: ESTOP within stale_ticks (5 ms), duty zero, SAFE_STOP; back to READY "
      "only through reset and INIT_CHECK")
-def row_stall_down(workdir: Path, cache: dict) -> Outcome:
-    return _stale_row("stall_downstream", FaultSpec("stall", "downstream"), workdir, "stale_data", 6.0)
+def row_stall_down(workdir: Path, cache: dict) -> RowResult:
+    return _stale_row("stall_downstream", FaultSpec("stall", "downstream"), workdir, STALE, 6.0)
 
 
 @row("blackhole_downstream", "blackhole plant -> controller (half-open: data swallowed)",
      "as stall: ESTOP within 5 ms, SAFE_STOP; reset and INIT_CHECK to recover")
-def row_blackhole_down(workdir: Path, cache: dict) -> Outcome:
+def row_blackhole_down(workdir: Path, cache: dict) -> RowResult:
     return _stale_row("blackhole_downstream", FaultSpec("blackhole", "downstream"), workdir,
-                      "stale_data", 6.0)
+                      STALE, 6.0)
 
 
-def _upstream_row(name: str, spec: FaultSpec, workdir: Path, attempts: int = 3) -> Outcome:
+def _upstream_row(name: str, spec: FaultSpec, workdir: Path, attempts: int = 3) -> RowResult:
     """An upstream fault leaves the state frames alone, so a stale-data e-stop during it is
     a VM stall of the state stream (this VM stalls a sleeping thread for 2-10 ms several
     times a second, docs/benchmarks.md); such a run is counted and the row run again."""
     during = 0
     for attempt in range(attempts):
-        out = _stale_row(name, spec, workdir / f"try{attempt}", "drives_off", math.inf)
-        if out.passed or out.figures.get("estop_event") != "stale_data":
+        out = _stale_row(name, spec, workdir / f"try{attempt}", Event.DRIVES_OFF.value, math.inf)
+        if out.passed or out.figures.get("estop_event") != STALE:
             break
         during += 1
     out.figures["spurious_stale_trips_during_fault"] = during
@@ -353,22 +236,22 @@ def _upstream_row(name: str, spec: FaultSpec, workdir: Path, attempts: int = 3) 
 @row("stall_upstream", "stall controller -> plant (commands stop)",
      "plant's drive watchdog disables the drives after 50 ms (brakes on); the controller sees no "
      "torque applied: drives_off ESTOP, SAFE_STOP; reset and INIT_CHECK to recover")
-def row_stall_up(workdir: Path, cache: dict) -> Outcome:
+def row_stall_up(workdir: Path, cache: dict) -> RowResult:
     return _upstream_row("stall_upstream", FaultSpec("stall", "upstream"), workdir)
 
 
 @row("blackhole_upstream", "blackhole controller -> plant", "as stall upstream")
-def row_blackhole_up(workdir: Path, cache: dict) -> Outcome:
+def row_blackhole_up(workdir: Path, cache: dict) -> RowResult:
     return _upstream_row("blackhole_upstream", FaultSpec("blackhole", "upstream"), workdir)
 
 
 @row("reset_peer", "TCP reset of the connection (RST)",
      "both processes survive; the controller reconnects with backoff, SAFE_STOP -> INIT_CHECK -> "
      "READY; the session goes on")
-def row_reset(workdir: Path, cache: dict) -> Outcome:
-    rig = Rig(workdir, mode="realtime", overrides={"scenario.duration_s": 30.0,
-                                                  "controller.safety.stale_ticks": TOLERANT_STALE_TICKS})
-    try:
+def row_reset(workdir: Path, cache: dict) -> RowResult:
+    with Rig(workdir, mode="realtime",
+             overrides={"scenario.duration_s": 30.0,
+                        "controller.safety.stale_ticks": TOLERANT_STALE_TICKS}) as rig:
         rig.wait_state("RUNNING", min_t_s=0.3)
         t_fault = rig.inject(FaultSpec("reset_peer", "downstream", name="rst"))
         time.sleep(0.05)
@@ -378,10 +261,7 @@ def row_reset(workdir: Path, cache: dict) -> Outcome:
         time.sleep(0.3)
         ticks_after = rig.status()["tick"]
         report, stats = rig.stop()
-    except Exception:
-        rig.kill()
-        raise
-    lost = [x for x in report["link_losses"]]
+    lost = report["link_losses"]
     ready = _transition(report, "READY", after_t=t_fault)
     ok = (bool(lost) and report["timing"]["reconnects"] >= 1 and ready is not None
           and ticks_after > ticks_before and rig.plant.returncode == 0)
@@ -389,75 +269,82 @@ def row_reset(workdir: Path, cache: dict) -> Outcome:
     outcome = (f"link lost ({lost[0]['code'] if lost else '-'}), reconnected "
                f"{report['timing']['reconnects']}x, READY after {recovery:.0f} ms, ticks go on; "
                f"plant exit {rig.plant.returncode}" if ok else f"failed: {report['states']}")
-    return Outcome("reset_peer", *ROWS["reset_peer"][:2], outcome, bool(ok), None, recovery)
+    return _result("reset_peer", outcome, bool(ok), None, recovery)
 
 
 @row("slicer", "slicer: both directions cut into 1-byte pieces",
      "identical behaviour: in lockstep the same report, tick for tick, as without the fault")
-def row_slicer(workdir: Path, cache: dict) -> Outcome:
-    base = _lockstep_baseline(workdir, cache)
-    rig = Rig(workdir / "sliced", mode="lockstep", overrides={"scenario.duration_s": 1.5},
-              faults=(FaultSpec("slicer", "downstream", {"size": 1}),
-                      FaultSpec("slicer", "upstream", {"size": 1})))
-    report, _ = rig.finish()
+def row_slicer(workdir: Path, cache: dict) -> RowResult:
+    base = lockstep_baseline(workdir, cache)
+    with Rig(workdir / "sliced", mode="lockstep", overrides={"scenario.duration_s": 1.5},
+             faults=(FaultSpec("slicer", "downstream", {"size": 1}),
+                     FaultSpec("slicer", "upstream", {"size": 1}))) as rig:
+        report, _ = rig.finish()
     same = report["joints"] == base["joints"] and report["timing"]["ticks"] == base["timing"]["ticks"]
-    return Outcome("slicer", *ROWS["slicer"][:2],
-                   "identical joints metrics and tick count" if same else "reports differ",
+    return _result("slicer", "identical joints metrics and tick count" if same else "reports differ",
                    bool(same), figures={"ticks": report["timing"]["ticks"]})
 
 
-def _byte_swap_row(name: str, stream: str, workdir: Path) -> Outcome:
-    rig = Rig(workdir, mode="lockstep", overrides={"scenario.duration_s": 30.0},
-              faults=(FaultSpec("byte_swap", stream),))
-    t0 = time.monotonic()
-    try:
-        deadline = time.monotonic() + 15
-        while time.monotonic() < deadline:
-            st = rig.status()
-            if stream == "downstream" and any("byte order" in line for line in rig.controller.err):
-                break
-            if stream == "upstream" and any("big-endian" in line for line in rig.plant.err):
-                break
-            time.sleep(0.05)
+def _byte_swap_row(name: str, stream: str, workdir: Path) -> RowResult:
+    with Rig(workdir, mode="lockstep", overrides={"scenario.duration_s": 30.0},
+             faults=(FaultSpec("byte_swap", stream),)) as rig:
+        # either way the detection drops the link (the controller closes it, or the plant
+        # does): wait for the reconnect that follows (the proxy sees a second connection; a
+        # controller that never got a valid frame never ticks, so its admin port cannot say),
+        # then read the codes in the reports
+        rig.wait_until(lambda: rig.proxy_connections() >= 2, 15.0)
         time.sleep(0.3)
-        st = rig.status()
         report, stats = rig.stop()
-    except Exception:
-        rig.kill()
-        raise
-    detected_at = time.monotonic() - t0
-    ran = any(s["state"] == "RUNNING" for s in report["states"])
-    where = rig.controller.err if stream == "downstream" else rig.plant.err
-    msg = next((l.strip() for l in where if "byte order" in l or "big-endian" in l), "")
+    ran = any(s["state"] == State.RUNNING.value for s in report["states"])
     if stream == "downstream":
         # the controller never gets a valid frame: it never moves, the plant gets no command
-        ok = bool(msg) and not ran and (stats or {}).get("commands", 1) == 0
-        outcome = (f"detected on the first frame ('{msg[:80]}...'); never RUNNING; the plant "
-                   f"received {(stats or {}).get('commands')} commands")
+        caught = _losses(report, codes.BYTE_ORDER)
+        frames = frames_to_detect_downstream(caught[0]) if caught else None
+        ok = bool(caught) and not ran and (stats or {}).get("commands", 1) == 0
+        where = "on the first frame" if frames == 1 else f"on state frame {frames}"
+        outcome = (f"detected {where} ('{caught[0]['reason'][:80] if caught else ''}...'); "
+                   f"never RUNNING; the plant received {(stats or {}).get('commands')} commands")
     else:
         # zero duties read the same either way; the first non-zero command is refused and the
         # connection closed, every time the controller reconnects: nothing swapped is applied
-        closes = [d for d in (stats or {}).get("disconnects", []) if "big-endian" in d["reason"]]
-        ok = bool(msg) and bool(closes) and bool(report["link_losses"])
+        closes = _disconnects(stats, codes.BYTE_ORDER)
+        frames = frames_to_detect_upstream(closes[0], rig.cfg.controller.period_s) if closes else None
+        ok = bool(closes) and bool(report["link_losses"])
         outcome = (f"plant refused the first non-zero command and closed ({len(closes)}x): "
-                   f"'{msg[:80]}...'; no swapped command applied")
+                   f"'{closes[0]['reason'][:80] if closes else ''}...'; no swapped command applied")
     if not ok:
         outcome = f"not detected as expected: states {[s['state'] for s in report['states']]}"
-    frames = 1
-    return Outcome(name, *ROWS[name][:2], outcome, ok, None, None,
+    return _result(name, outcome, ok, None, None,
                    {"plant_commands": (stats or {}).get("commands"), "frames_to_detect": frames})
+
+
+def frames_to_detect_downstream(loss: dict) -> int:
+    """State frames the controller decoded from the fault's injection (the session's
+    start: the fault is on from the first byte) up to and including the one whose decoding
+    raised the error of link loss ``loss``. In lockstep each tick consumes one state frame,
+    and the executive counts the ticks it completed (``tick`` of the loss); the frame that
+    was rejected completed none."""
+    return loss["tick"] + 1
+
+
+def frames_to_detect_upstream(disconnect: dict, period_s: float) -> int:
+    """Command frames the plant decoded from the fault's injection (the session's start)
+    up to and including the one whose decoding raised the error of ``disconnect``. In
+    lockstep the plant steps one period per command it accepts, so its time at the close
+    (``t_s``) counts them; the rejected command stepped nothing."""
+    return round(disconnect["t_s"] / period_s) + 1
 
 
 @row("byte_swap_downstream", "byte_swap plant -> controller (a big-endian plant)",
      "the controller detects it within a few frames, says 'peer byte order', never commands "
      "motion from the garbage")
-def row_swap_down(workdir: Path, cache: dict) -> Outcome:
+def row_swap_down(workdir: Path, cache: dict) -> RowResult:
     return _byte_swap_row("byte_swap_downstream", "downstream", workdir)
 
 
 @row("byte_swap_upstream", "byte_swap controller -> plant (a big-endian controller)",
      "the plant closes the connection saying the peer sends big-endian; no motion")
-def row_swap_up(workdir: Path, cache: dict) -> Outcome:
+def row_swap_up(workdir: Path, cache: dict) -> RowResult:
     return _byte_swap_row("byte_swap_upstream", "upstream", workdir)
 
 
@@ -503,54 +390,44 @@ def corruption_detection(wire: str, frames: int = 10_000, probability: float = 0
      "plus a live framed session",
      "framed: the CRC catches every corrupted frame (100 %), the controller e-stops and "
      "reconnects; raw: the plausibility checks catch only values that become absurd")
-def row_corrupt(workdir: Path, cache: dict) -> Outcome:
+def row_corrupt(workdir: Path, cache: dict) -> RowResult:
     raw = corruption_detection("raw")
     framed = corruption_detection("framed")
-    rig = Rig(workdir, mode="lockstep", wire="framed", overrides={"scenario.duration_s": 30.0},
-              faults=(FaultSpec("corrupt", "downstream", {"probability": 0.002}, start_s=1.0,
-                                duration_s=1.0),))
-    try:
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline:
-            if any("CRC mismatch" in l for l in rig.controller.err):
-                break
-            time.sleep(0.05)
+    with Rig(workdir, mode="lockstep", wire="framed", overrides={"scenario.duration_s": 30.0},
+             faults=(FaultSpec("corrupt", "downstream", {"probability": 0.002}, start_s=1.0,
+                               duration_s=1.0),)) as rig:
+        rig.wait_until(rig.reconnected, 20.0)  # a rejected frame drops the link: reconnect
         time.sleep(1.5)
-        st = rig.status()
         report, _ = rig.stop()
-    except Exception:
-        rig.kill()
-        raise
-    crc = [x for x in report["link_losses"] if x["code"] == "crc"]
+    crc = _losses(report, codes.CRC)
     ok = framed["caught_fraction"] == 1.0 and bool(crc) and report["timing"]["reconnects"] >= 1
     outcome = (f"framed: CRC caught {framed['caught']}/{framed['corrupted_frames']} (100 %); raw: "
                f"plausibility caught {raw['caught']}/{raw['corrupted_frames']} "
                f"({100 * raw['caught_fraction']:.1f} %); live framed session: {len(crc)} CRC link "
                f"loss(es), reconnected {report['timing']['reconnects']}x")
-    return Outcome("corrupt", *ROWS["corrupt"][:2], outcome, ok, None, None,
+    return _result("corrupt", outcome, ok, None, None,
                    {"raw": raw, "framed": framed})
 
 
 @row("bandwidth", "bandwidth plant -> controller limited to 10 kB/s (the stream needs 48 kB/s)",
      "detected as growing staleness: stale-data ESTOP, safe stop")
-def row_bandwidth(workdir: Path, cache: dict) -> Outcome:
+def row_bandwidth(workdir: Path, cache: dict) -> RowResult:
     out = _stale_row("bandwidth", FaultSpec("bandwidth", "downstream", {"bytes_per_s": 10_000},
-                                            name="bw"), workdir, "stale_data", 6.0)
+                                            name="bw"), workdir, STALE, 6.0)
     return out
 
 
 def _framed_lockstep_counted(name: str, spec: FaultSpec, workdir: Path, cache: dict,
-                             counter: str) -> Outcome:
-    base = _lockstep_baseline(workdir, cache, "framed")
-    rig = Rig(workdir / "faulted", mode="lockstep", wire="framed",
-              overrides={"scenario.duration_s": 1.5}, faults=(spec,))
-    report, stats = rig.finish()
+                             counter: str) -> RowResult:
+    base = lockstep_baseline(workdir, cache, "framed")
+    with Rig(workdir / "faulted", mode="lockstep", wire="framed",
+             overrides={"scenario.duration_s": 1.5}, faults=(spec,)) as rig:
+        report, stats = rig.finish()
     counted = (report["timing"].get(counter) if counter.startswith("states") else
                (stats or {}).get(counter)) or 0
     same = report["joints"] == base["joints"]
     ok = counted > 0 and same
-    return Outcome(name, *ROWS[name][:2],
-                   f"{counter} = {counted}; the session is identical to the fault-free run"
+    return _result(name, f"{counter} = {counted}; the session is identical to the fault-free run"
                    if ok else f"{counter} = {counted}, identical = {same}", ok,
                    figures={counter: counted})
 
@@ -558,7 +435,7 @@ def _framed_lockstep_counted(name: str, spec: FaultSpec, workdir: Path, cache: d
 @row("duplicate_downstream", "duplicate every 10th state frame (framed wire)",
      "counted by sequence number and ignored: the lockstep session is identical to the "
      "fault-free one")
-def row_dup_down(workdir: Path, cache: dict) -> Outcome:
+def row_dup_down(workdir: Path, cache: dict) -> RowResult:
     return _framed_lockstep_counted("duplicate_downstream",
                                     FaultSpec("duplicate", "downstream", {"every": 10}), workdir,
                                     cache, "states_duplicated")
@@ -566,7 +443,7 @@ def row_dup_down(workdir: Path, cache: dict) -> Outcome:
 
 @row("duplicate_upstream", "duplicate every 10th command frame (framed wire)",
      "the plant counts and ignores them: no double step; session identical")
-def row_dup_up(workdir: Path, cache: dict) -> Outcome:
+def row_dup_up(workdir: Path, cache: dict) -> RowResult:
     return _framed_lockstep_counted("duplicate_upstream",
                                     FaultSpec("duplicate", "upstream", {"every": 10}), workdir,
                                     cache, "commands_duplicated")
@@ -575,66 +452,49 @@ def row_dup_up(workdir: Path, cache: dict) -> Outcome:
 @row("drop_downstream", "drop every 200th state frame (framed wire, realtime)",
      "counted by sequence number; one missing frame is within the stale budget, so the "
      "session goes on (lockstep: a dropped frame ends in the diagnosed step timeout instead)")
-def row_drop(workdir: Path, cache: dict) -> Outcome:
-    rig = Rig(workdir, mode="realtime", wire="framed",
-              overrides={"scenario.duration_s": 30.0,
-                         "controller.safety.stale_ticks": TOLERANT_STALE_TICKS})
-    try:
+def row_drop(workdir: Path, cache: dict) -> RowResult:
+    with Rig(workdir, mode="realtime", wire="framed",
+             overrides={"scenario.duration_s": 30.0,
+                        "controller.safety.stale_ticks": TOLERANT_STALE_TICKS}) as rig:
         rig.wait_state("RUNNING", min_t_s=0.3)
         rig.inject(FaultSpec("drop", "downstream", {"every": 200}, name="drop"))
         time.sleep(1.5)
         st = rig.status()
         report, stats = rig.stop()
-    except Exception:
-        rig.kill()
-        raise
     missing = report["timing"].get("states_missing", 0)
     ok = missing >= 3 and st["state"] in ("RUNNING", "HOLD") and not report["link_losses"]
-    return Outcome("drop_downstream", *ROWS["drop_downstream"][:2],
-                   f"{missing} missing state frames counted by seq, session went on ({st['state']})"
+    return _result("drop_downstream", f"{missing} missing state frames counted by seq, session went on ({st['state']})"
                    if ok else f"failed: missing={missing}, state={st['state']}, losses="
                    f"{report['link_losses'][:1]}", ok, figures={"states_missing": missing})
 
 
-def _close_row(name: str, faults: tuple, workdir: Path) -> Outcome:
-    rig = Rig(workdir, mode="lockstep", overrides={"scenario.duration_s": 60.0}, faults=faults)
-    t0 = time.monotonic()
-    try:
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline and rig.controller.returncode is None:
-            if rig.status().get("timing", {}).get("reconnects", 0) >= 1:
-                break
-            time.sleep(0.05)
+def _close_row(name: str, faults: tuple, workdir: Path) -> RowResult:
+    with Rig(workdir, mode="lockstep", overrides={"scenario.duration_s": 60.0},
+             faults=faults) as rig:
+        rig.wait_until(rig.reconnected, 20.0)
         for spec in faults:
             rig.proxy.remove_fault(spec.name or f"{spec.type}_{spec.stream}")
         time.sleep(1.0)
         alive = rig.controller.returncode is None
-        elapsed = time.monotonic() - t0
         st = rig.status() if alive else {}
         report, stats = rig.stop()
-    except Exception:
-        rig.kill()
-        raise
     losses = report["link_losses"]
-    ready = _transition(report, "READY", after_t=(report["states"][0]["t_s"] if report["states"] else 0)
-                        + 1e-9) if losses else None
     ok = bool(losses) and report["timing"]["reconnects"] >= 1 and alive and st.get("state") == "READY"
-    return Outcome(name, *ROWS[name][:2],
-                   f"closed ({losses[0]['code']}: {losses[0]['reason'][:60]}), reconnected "
+    return _result(name, f"closed ({losses[0]['code']}: {losses[0]['reason'][:60]}), reconnected "
                    f"{report['timing']['reconnects']}x, READY again, no hang" if ok else
                    f"failed: alive={alive} state={st.get('state')} losses={losses[:2]}", ok)
 
 
 @row("limit_data", "limit_data: the proxy closes plant -> controller after 24 kB",
      "detected (link lost), no hang, clean reconnect to READY")
-def row_limit(workdir: Path, cache: dict) -> Outcome:
+def row_limit(workdir: Path, cache: dict) -> RowResult:
     return _close_row("limit_data", (FaultSpec("limit_data", "downstream", {"bytes": 24_000}),),
                       workdir)
 
 
 @row("slow_close", "slow_close 300 ms on a close after 24 kB (limit_data)",
      "the delayed close is detected, no hang, clean reconnect")
-def row_slow_close(workdir: Path, cache: dict) -> Outcome:
+def row_slow_close(workdir: Path, cache: dict) -> RowResult:
     return _close_row("slow_close", (FaultSpec("slow_close", "downstream", {"delay_ms": 300}),
                                      FaultSpec("limit_data", "downstream", {"bytes": 24_000})),
                       workdir)
@@ -644,12 +504,11 @@ def row_slow_close(workdir: Path, cache: dict) -> Outcome:
      "client sending garbage",
      "each refused or closed with a reason; the real session undisturbed (lockstep report "
      "identical to the fault-free run)")
-def row_intruders(workdir: Path, cache: dict) -> Outcome:
+def row_intruders(workdir: Path, cache: dict) -> RowResult:
     import socket
-    base = _lockstep_baseline(workdir, cache, duration=8.0)
-    rig = Rig(workdir / "session", mode="lockstep", overrides={"scenario.duration_s": 8.0})
+    base = lockstep_baseline(workdir, cache, duration=8.0)
     replies = []
-    try:
+    with Rig(workdir / "session", mode="lockstep", overrides={"scenario.duration_s": 8.0}) as rig:
         rig.wait_state("RUNNING")
         host, port = rig.plant_address
         def closed_by_plant(sock) -> bool:
@@ -670,114 +529,10 @@ def row_intruders(workdir: Path, cache: dict) -> Outcome:
             replies.append(json.loads(a.makefile().readline()))
             a.close()
         report, stats = rig.finish()
-    except Exception:
-        rig.kill()
-        raise
     refused = (stats or {}).get("refused", 0)
     same = report["joints"] == base["joints"]
     ok = s2_closed and s3_closed and refused >= 2 and all(not r["ok"] for r in replies) and same \
         and report["timing"]["reconnects"] == 0
-    return Outcome("intruders", *ROWS["intruders"][:2],
-                   f"second controller and garbage client refused ({refused}), {len(replies)} "
+    return _result("intruders", f"second controller and garbage client refused ({refused}), {len(replies)} "
                    f"admin garbage requests answered with errors; session identical: {same}", ok,
                    figures={"refused": refused, "admin_errors": [r.get("error", "")[:50] for r in replies]})
-
-
-# ====================================================================== running
-def run_rows(names: list[str] | None = None, workdir: Path | None = None,
-             on_result: Callable[[Outcome], None] | None = None,
-             controller_cmd: str | None = None) -> list[Outcome]:
-    names = list(ROWS) if not names else names
-    unknown = [n for n in names if n not in ROWS]
-    if unknown:
-        raise UserError(f"unknown matrix row(s) {', '.join(unknown)}; rows: {', '.join(ROWS)}")
-    tmp = None
-    if workdir is None:
-        tmp = tempfile.TemporaryDirectory(prefix="hil-faults-")
-        workdir = Path(tmp.name)
-    cache: dict = {}
-    out = []
-    if controller_cmd:
-        from hil.faults.foreign import run_foreign
-        try:
-            return run_foreign(controller_cmd, names, Path(workdir), Outcome, ROWS, on_result)
-        finally:
-            if tmp is not None:
-                tmp.cleanup()
-    try:
-        for name in names:
-            fault, expected, fn = ROWS[name]
-            t0 = time.monotonic()
-            try:
-                result = fn(Path(workdir) / name, cache)
-            except Exception as exc:  # a row that breaks is a failed row, not a crash
-                result = Outcome(name, fault, expected, f"error: {type(exc).__name__}: {exc}", False)
-            result.figures["wall_s"] = round(time.monotonic() - t0, 2)
-            out.append(result)
-            if on_result is not None:
-                on_result(result)
-    finally:
-        if tmp is not None:
-            tmp.cleanup()
-    return out
-
-
-def render(results: list[Outcome]) -> str:
-    lines = ["| row | fault | expected | outcome | detection | recovery | pass |",
-             "|---|---|---|---|---|---|---|"]
-    for r in results:
-        det = "-" if r.detection_ms is None else f"{r.detection_ms:.1f} ms"
-        rec = "-" if r.recovery_ms is None else f"{r.recovery_ms:.0f} ms"
-        lines.append(f"| {r.row} | {r.fault} | {r.expected} | {r.outcome} | {det} | {rec} | "
-                     f"{r.verdict} |")
-    return "\n".join(lines)
-
-
-def summary(results: list[Outcome]) -> str:
-    """The closing line: ``17/17 passed`` or ``15/17 passed; FAIL: latency, stall`` (rows not
-    judged, with a foreign controller, are counted apart)."""
-    judged = [r for r in results if not r.skipped]
-    failed = [r.row for r in judged if not r.passed]
-    line = f"{len(judged) - len(failed)}/{len(judged)} passed"
-    if failed:
-        line += "; FAIL: " + ", ".join(failed)
-    if len(judged) < len(results):
-        line += f"; {len(results) - len(judged)} not judged (skip)"
-    return line
-
-
-def add_parser(sub) -> None:
-    p = sub.add_parser("faults", help="run the network-fault matrix against the real processes",
-                       description="Network-fault matrix: each row injects a fault through the "
-                                   "proxy between plant_server and the controller and checks the "
-                                   "expected outcome with its timing.")
-    sp = p.add_subparsers(dest="faults_command", metavar="SUBCOMMAND")
-    sp.required = True
-    m = sp.add_parser("matrix", help="run every row (or --only ROW ...) and print the table")
-    m.add_argument("--only", nargs="+", metavar="ROW", help=f"rows to run: {', '.join(ROWS)}")
-    m.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
-    m.add_argument("--workdir", metavar="DIR", help="keep the rows' session files in DIR")
-    m.add_argument("--controller-cmd", metavar="CMD",
-                   help="test another controller: a command line with {host} {port} (the proxy "
-                        "to connect to; the TOML's link.port is 0) and {config} (the session "
-                        "TOML: n, period, wire, mode); rows are then judged from the plant's "
-                        "side, and rows that need our admin port are listed as skip")
-    m.set_defaults(func=_run_matrix)
-
-
-def _run_matrix(args) -> int:
-    import sys
-    results = run_rows(args.only, Path(args.workdir) if args.workdir else None,
-                       on_result=None if args.json else
-                       (lambda r: print(f"{r.verdict}  {r.row}: {r.outcome}", file=sys.stderr)),
-                       controller_cmd=args.controller_cmd)
-    judged = [r for r in results if not r.skipped]
-    passed = bool(judged) and all(r.passed for r in judged)
-    if args.json:
-        print(json.dumps({"rows": [r.as_dict() for r in results], "passed": passed,
-                          "judged": len(judged), "skipped": len(results) - len(judged)},
-                         indent=1))
-    else:
-        print(render(results))
-        print(summary(results))
-    return 0 if passed else 1

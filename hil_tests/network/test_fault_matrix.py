@@ -4,7 +4,8 @@ asserting the expected outcome and its timing figure."""
 
 import pytest
 
-from hil.faults.rows import ROWS, run_rows
+from hil.faults.rows import ROWS
+from hil.faults.run import run_rows
 
 
 @pytest.fixture(scope="module")
@@ -65,11 +66,17 @@ def test_slicer(results):
 
 
 def test_byte_swap_downstream(results):
-    assert check(results, "byte_swap_downstream").figures["plant_commands"] == 0
+    r = check(results, "byte_swap_downstream")
+    assert r.figures["plant_commands"] == 0
+    # caught before INIT_CHECK's 3 valid frames could have let it command anything
+    assert 1 <= r.figures["frames_to_detect"] <= 3
 
 
 def test_byte_swap_upstream(results):
-    check(results, "byte_swap_upstream")
+    r = check(results, "byte_swap_upstream")
+    # the zero duties of INIT_CHECK read the same in either byte order and are accepted;
+    # the first command that differs is the one caught
+    assert r.figures["frames_to_detect"] >= 1
 
 
 def test_corrupt(results):

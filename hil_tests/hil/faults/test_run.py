@@ -1,12 +1,13 @@
-"""hil/faults/matrix.py without running a row: the closing summary line of ``hil faults
+"""hil/faults/run.py without running a row: the closing summary line of ``hil faults
 matrix`` (the rows themselves are tested in hil_tests/network/)."""
 
-from hil.faults.rows import Outcome, summary
+from hil.faults.rows import RowResult
+from hil.faults.run import summary
 
 
 def outcome(row, passed=True, skipped=False):
-    return Outcome(row, "fault", "expected", "outcome", passed,
-                   figures={"skipped": True} if skipped else {})
+    return RowResult(row, "fault", "expected", "outcome", passed,
+                     figures={"skipped": True} if skipped else {})
 
 
 def test_every_row_passed():
