@@ -196,6 +196,13 @@ class _Link:
     def side_made(self, side: _Side) -> None:
         if side is self.client:
             self.peer = _peer(side.transport)
+            if self.closed is not None:
+                # Closed between the accept and now (asyncio hands the socket over one loop
+                # turn after creating the link): a reset_peer that fired when a fault change
+                # poked every link, or the proxy stopping. Close the socket the same way now;
+                # left open, the client would keep a connection that nothing serves.
+                side.close(self.closed.rst)
+                return
             side.transport.pause_reading()  # until the upstream connection is there
             side.reading = False
             self._connect_task = asyncio.get_running_loop().create_task(self._connect())

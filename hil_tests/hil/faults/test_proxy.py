@@ -85,6 +85,29 @@ async def test_reset_peer_gives_the_client_a_connection_reset(proxy, echo):
     assert proxy.stats()["closes"][-1]["rst"] is True
 
 
+async def test_a_connection_reset_before_asyncio_hands_it_over_is_reset_when_it_arrives(proxy):
+    """asyncio builds the protocol (our link) at accept and calls connection_made one loop
+    turn later. A fault change in between pokes every link: a reset_peer fires on this one
+    while it has no socket yet. The socket must then be reset when it arrives; it was left
+    open and unserved (the client saw a silent connection: the flaky reset_peer row)."""
+    loop = asyncio.get_running_loop()
+    side = proxy._accept()  # what asyncio's accept does first: the protocol for the socket
+    proxy.add_fault(FaultSpec("reset_peer", "downstream", name="rst"))  # pokes every link
+    assert proxy.stats()["connections"]["open"] == 0  # the link is closed already
+    with socket.create_server(("127.0.0.1", 0)) as listener:
+        client = connect(listener.getsockname())
+        accepted, _ = listener.accept()
+    with client:
+        await loop.connect_accepted_socket(lambda: side, accepted)  # connection_made now
+
+        def read():
+            client.settimeout(2.0)
+            with pytest.raises(ConnectionResetError):  # not socket.timeout: silence
+                client.recv(100)
+        await asyncio.to_thread(read)
+    assert proxy.stats()["connections"]["open"] == 0
+
+
 async def test_blackhole_keeps_the_socket_open_but_silent_until_removed(proxy, echo):
     proxy.add_fault(FaultSpec("blackhole"))
     api = control(proxy)
