@@ -29,6 +29,7 @@ import numpy as np
 
 from hil_config.schema import Config, ConfigError, joint_vector
 from hil_timing.stats import BoundedLog
+from hil_timing.ticks import nearest_ticks
 from robot_model import RobotModel
 
 from controller_target.control.feedforward import coulomb_feedforward, rne_nominal
@@ -44,6 +45,7 @@ from controller_target.hal.encoder import EncoderParams, EncoderReader, counter_
 from controller_target.hal.pwm import PwmParams, duty_to_torque, torque_to_duty
 from controller_target.hal.velocity import VelocityParams, velocity_init, velocity_step
 from controller_target.admin_requests import Request, RequestError, parse_request
+from controller_target.lockstep import transport_ticks
 from controller_target.metrics import TrackingAccumulator
 from controller_target.reference import CartesianTarget, ReferencePlan
 from controller_target.scheduler import RateTable
@@ -149,8 +151,7 @@ class Firmware:
         self._pending_link_up: str | None = None
         self.framed = cfg.link.wire == "framed"
         # commands take up to the loop delay to show in the frames, plus the stale budget
-        self._drives_off_limit = (self.safety_p.stale_ticks + 2
-                                  + 2 * int(round(cfg.link.delay_ms * 1e-3 / self.T)))
+        self._drives_off_limit = self.safety_p.stale_ticks + 2 + 2 * transport_ticks(cfg)
         self._tau_visible = 3.0 * float(self.pwm.torque_resolution_nm.max())
         self.reset_state()
 
@@ -190,7 +191,7 @@ class Firmware:
     def _set_smith(self, params: SmithParams) -> None:
         self.smith_p = params
         self.smith = SmithPredictor(self._dyn, params) if params.delay_ticks > 0 else None
-        self.tracking.lag_ticks = int(round(params.delay_ticks))
+        self.tracking.lag_ticks = nearest_ticks(params.delay_ticks)  # 2.5 -> 3, halves up
         if self.cfg.controller.smith.enabled and params.delay_ticks < 0.5:
             log.warning("Smith predictor: the modelled delay is %.3g tick(s) (%.3g us), under "
                         "half a control period: it is modelled as a fraction of a tick and "
@@ -488,7 +489,7 @@ class Firmware:
         if self.smith is not None:
             # after missed ticks (realtime overruns) the arm moved on for every skipped period:
             # run the model through them too, or its prediction falls behind the real delay
-            missed = min(int(round((self.t_s - self._t_control) / self.T_pos)) - 1, 50) \
+            missed = min(nearest_ticks((self.t_s - self._t_control) / self.T_pos) - 1, 50) \
                 if self._t_control is not None else 0
             for _ in range(max(0, missed)):
                 self.smith.update(self.q, self.qd, self.tau_sent)

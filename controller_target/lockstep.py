@@ -21,6 +21,7 @@ import numpy as np
 
 from protocol import CommandFrame, StateFrame
 from hil_config.schema import Config
+from hil_timing.ticks import to_ticks
 from protocol.frames import FLAG_DRIVES_ENABLED
 
 
@@ -82,8 +83,9 @@ def transport_delay_s(cfg: Config) -> float:
 
 
 def transport_ticks(cfg: Config) -> int:
-    """``link.delay_ms`` as the nearest whole number of ticks (watchdog budgets)."""
-    return int(round(transport_delay_s(cfg) / cfg.controller.period_s))
+    """``link.delay_ms`` as the nearest whole number of ticks, halves up (watchdog budgets;
+    ``hil_timing.ticks``)."""
+    return to_ticks(transport_delay_s(cfg), cfg.controller.period_s)
 
 
 class LockstepController:

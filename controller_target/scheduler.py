@@ -32,6 +32,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from hil_timing.stats import LatencyStats
+from hil_timing.ticks import nearest_ticks
 
 from controller_target.hal import ParameterError
 
@@ -43,7 +44,7 @@ def divisor(rate_hz: float, timer_period_s: float, name: str) -> int:
     fraction of the timer rate (an MCU cannot release them on its tick)."""
     timer_hz = 1.0 / timer_period_s
     ratio = timer_hz / rate_hz if rate_hz > 0 else 0.0
-    ticks = int(round(ratio))
+    ticks = nearest_ticks(ratio)
     if ticks < 1 or abs(ratio - ticks) > 1e-9 * ratio:
         raise ParameterError(f"controller.rates.{name}_hz = {rate_hz:g}: expected the timer "
                              f"rate {timer_hz:g} Hz (1 / controller.period_s) divided by a whole "

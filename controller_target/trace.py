@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from hil_timing.ticks import to_ticks
+
 from controller_target.safety import State
 
 STATES = [s.value for s in State]
@@ -17,7 +19,7 @@ STATES = [s.value for s in State]
 class TraceRing:
     def __init__(self, n: int, period_s: float, rate_hz: float = 100.0, rows: int = 4096) -> None:
         self.n = n
-        self.decimation = max(1, int(round(1.0 / (rate_hz * period_s))))
+        self.decimation = max(1, to_ticks(1.0 / rate_hz, period_s))
         self.rate_hz = 1.0 / (self.decimation * period_s)
         self.rows = rows
         self._a = np.zeros((rows, 2 + 3 * n))

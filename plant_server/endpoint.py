@@ -31,6 +31,8 @@ from protocol import CommandFrame, StateFrame, Wire
 from hil_config.schema import Config
 from protocol.frames import FLAG_DRIVES_ENABLED
 
+from hil_timing.ticks import to_ticks
+
 from plant_server.core import Plant, PlantState
 
 DUTY_LIMIT = 1.0
@@ -46,7 +48,7 @@ def switch_substeps(cfg: Config, physics_rate_hz: float) -> int:
     period = cfg.controller.period_s
     latency_s = (d.sensor_us + d.compute_us + d.actuation_us) * 1e-6
     n_sub = max(1, int(math.ceil(period * physics_rate_hz - 1e-9)))
-    return min(n_sub, int(round(latency_s / (period / n_sub))))
+    return min(n_sub, to_ticks(latency_s, period / n_sub))   # halves up: hil_timing.ticks
 
 
 class PlantEndpoint:

@@ -6,9 +6,7 @@ and actuation (PWM update to torque, about 100 us); together 125 us, 12.5 % of a
 An extra transport delay (``link.delay_ms`` each way) is emulated with whole control ticks.
 
 Rounding, everywhere here: a delay becomes the NEAREST whole number of ticks (or substeps),
-halves rounding up, after a relative tolerance of 1e-9 so that 10 ms / 1 ms is 10 and not 9.
-The emulated delay is then within half a tick of the requested one; rounding down (floor)
-would hide every delay shorter than a tick, rounding up (ceil) would double a 0.51-tick one.
+halves rounding up (``hil_timing.ticks``, the one rule every conversion to ticks uses).
 """
 
 from __future__ import annotations
@@ -18,6 +16,8 @@ from collections import deque
 from typing import Any
 
 import numpy as np
+
+from hil_timing.ticks import to_ticks
 
 from controller_target.hal import ParameterError, whole_number
 
@@ -70,8 +70,7 @@ def delay_ticks(delay_s: float, period_s: float) -> int:
         raise ParameterError(f"delay_s = {delay_s!r}: expected a finite delay >= 0 s")
     if not (math.isfinite(period_s) and period_s > 0.0):
         raise ParameterError(f"period_s = {period_s!r}: expected a finite period > 0 s")
-    ratio = delay_s / period_s
-    return int(math.floor(ratio * (1.0 + 1e-9) + 0.5))
+    return to_ticks(delay_s, period_s)
 
 
 def us_to_ticks(delay_us: float, period_s: float) -> int:
