@@ -81,6 +81,36 @@ class _Series:
         return self.a[:self.len]
 
 
+class TickOutput:
+    """Everything one :meth:`Firmware.tick` decided, in one value (as Gymnasium's ``step``
+    returns its observation, reward and info): what the drives get (``duty``, ``enable``)
+    and the telemetry the recorder, the trace, the executive and the reports read (they
+    never read the firmware's attributes).
+
+    ``k``, ``t_s``, ``frame``: the tick, its time and the state frame it was given (after
+    the delay lines; None for none). ``state``, ``ticks_in_state``: the safety state after
+    the tick. ``counts``, ``q``, ``qd``: the encoder counters and the decoded position and
+    velocity; ``q_ref``, ``qd_ref``: the reference; ``tau_cmd``: the law's torque; ``q_fb``:
+    the feedback the law used (the Smith predictor's, when on). ``stale_ticks``: ticks
+    without fresh data so far; ``sampled``: the tracking metrics took a sample this tick;
+    ``done``: the scenario has finished and the arm holds. ``events``: ``(kind, text)`` of
+    what the firmware announced during the tick (transitions; usually ``()``);
+    ``refusals_total`` and ``refusals``: the safety machine's refusals so far and those made
+    since the previous tick's output (usually ``()``).
+
+    The arrays are the firmware's own (it replaces them, never writes into them): valid
+    as they are after the next tick too; copy before changing one. Iterating gives
+    ``(duty, enable)``, so ``duty, enable = fw.tick(...)`` keeps working.
+    """
+
+    __slots__ = ("k", "t_s", "frame", "duty", "enable", "state", "ticks_in_state", "counts",
+                 "q", "qd", "q_ref", "qd_ref", "tau_cmd", "q_fb", "stale_ticks", "sampled",
+                 "done", "events", "refusals_total", "refusals")
+
+    def __iter__(self):
+        return iter((self.duty, self.enable))
+
+
 class Firmware:
     """The controller as it would run on the MCU. ``model`` is the NOMINAL robot."""
 
@@ -147,6 +177,8 @@ class Firmware:
         self.events = BoundedLog()            # transitions (report); first and newest kept
         self.gain_changes = BoundedLog()
         self.on_event = None                  # optional callback(kind, text, tick, t_s)
+        self._tick_events: list | None = None  # (kind, text) announced during the tick
+        self._refusals_out = 0                # refusals total at the previous TickOutput
         self.stale_ticks = 0
         self._pending_link_up: str | None = None
         self.framed = cfg.link.wire == "framed"
@@ -243,6 +275,8 @@ class Firmware:
 
     # ------------------------------------------------------------------ events
     def _emit(self, kind: str, text: str) -> None:
+        if self._tick_events is not None:
+            self._tick_events.append((kind, text))
         if self.on_event is not None:
             self.on_event(kind, text, self.tick_k, self.t_s)
 
@@ -336,9 +370,36 @@ class Firmware:
                 self.handle(Event.LINK_LOST, cause)
 
     # ------------------------------------------------------------------ the tick
-    def tick(self, k: int, t_s: float, frame) -> tuple[np.ndarray, bool]:
-        """One control period. Returns (duty (n,), drives-enable flag)."""
+    def tick(self, k: int, t_s: float, frame) -> TickOutput:
+        """One control period at time ``t_s`` with the newest state frame (or None): what
+        it decided, as a :class:`TickOutput` (``duty, enable = fw.tick(...)`` unpacks)."""
         self.tick_k, self.t_s = k, t_s
+        self._tick_events = events = []
+        samples = self.tracking.samples
+        try:
+            duty, enable = self._tick(k, t_s, frame)
+        finally:
+            self._tick_events = None
+        sm = self.sm
+        out = TickOutput()
+        out.k, out.t_s, out.frame, out.duty, out.enable = k, t_s, frame, duty, enable
+        out.state = sm.state
+        out.ticks_in_state = sm.ticks_in_state(k)
+        out.counts, out.q, out.qd, out.q_ref, out.qd_ref = (self.counts, self.q, self.qd,
+                                                            self.q_ref, self.qd_ref)
+        out.tau_cmd, out.q_fb, out.stale_ticks = self.tau_cmd, self.q_fb, self.stale_ticks
+        out.sampled = self.tracking.samples != samples
+        out.done = self.plan_done and out.state is State.HOLD
+        out.events = tuple(events) if events else ()
+        total = sm.refusals.total
+        new = total - self._refusals_out
+        out.refusals_total = total
+        out.refusals = () if not new else tuple(sm.refusals[-new:] if new <= len(sm.refusals)
+                                                 else sm.refusals[:])
+        self._refusals_out = total
+        return out
+
+    def _tick(self, k: int, t_s: float, frame) -> tuple[np.ndarray, bool]:
         sm = self.sm
         if frame is not None:
             self._sense(frame.q_rad, t_s)

@@ -22,7 +22,7 @@ import numpy as np
 from protocol import (CLOSED, NEED_DATA, CommandFrame, Decoder, FrameKind, HelloFrame, Mode,
                       RefuseFrame, RemoteProtocolError, Role, StateFrame, Wire, check_hello,
                       encode)
-from hil_timing.clock import yield_cpu
+from hil_timing.clock import RealClock, yield_cpu
 
 from controller_target.lockstep import command_frame
 
@@ -52,8 +52,11 @@ class LinkLost(ConnectionError):
 
 class PlantLink:
     def __init__(self, host: str, port: int, n: int, *, wire: str = "raw", mode: str = "lockstep",
-                 period_s: float = 0.001) -> None:
+                 period_s: float = 0.001, clock=None) -> None:
         self.host, self.port, self.n = host, port, n
+        # connect deadlines, backoff and receive timeouts read this clock (tests pass a
+        # SimClock); the lockstep busy-poll spins on the wall clock (it paces the CPU)
+        self.clock = clock if clock is not None else RealClock()
         self.wire = Wire.parse(wire)
         self.mode = Mode.parse(mode)
         self.period_s = period_s
@@ -79,6 +82,11 @@ class PlantLink:
         return f"{self.host}:{self.port}"
 
     @property
+    def link_up_cause(self) -> str:
+        """What the firmware is told when a connection comes up."""
+        return f"connected to the plant at {self.address}"
+
+    @property
     def connected(self) -> bool:
         return self.sock is not None
 
@@ -86,13 +94,14 @@ class PlantLink:
     def connect(self, timeout_s: float, backoff_s: float = 0.05, backoff_max_s: float = 1.0,
                 should_stop=lambda: False) -> None:
         """Connect, retrying with exponential backoff for up to ``timeout_s``."""
-        deadline = time.monotonic() + timeout_s
+        clock = self.clock
+        deadline = clock.now() + timeout_s
         delay = backoff_s
         last = "no attempt"
         while True:
             try:
                 sock = socket.create_connection((self.host, self.port),
-                                                timeout=max(0.05, min(1.0, deadline - time.monotonic())))
+                                                timeout=max(0.05, min(1.0, deadline - clock.now())))
                 sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
                 sock.settimeout(None)
                 self.sock = sock
@@ -112,17 +121,17 @@ class PlantLink:
                 last = exc.strerror or str(exc)
             if should_stop():
                 raise LinkError(f"stopped while connecting to the plant at {self.address}")
-            if time.monotonic() + delay > deadline:
+            if clock.now() + delay > deadline:
                 raise LinkError(f"cannot reach the plant at {self.address}: {last} (tried for "
                                 f"{timeout_s:g} s); is plant_server running on that port?")
-            time.sleep(delay)
+            clock.sleep_until(clock.now() + delay)
             delay = min(delay * 2, backoff_max_s)
         self.connects += 1
 
     def _handshake(self, deadline: float) -> None:
         mine = HelloFrame(self.n, self.period_s, self.mode, Role.CONTROLLER)
         try:
-            frame = self._read_frame(max(0.5, deadline - time.monotonic()))
+            frame = self._read_frame(max(0.5, deadline - self.clock.now()))
         except LinkLost as exc:
             self.close()
             if exc.code == "refused":  # the plant sent a reason before closing
@@ -218,12 +227,12 @@ class PlantLink:
         return frame
 
     def _read_frame(self, timeout_s: float):
-        deadline = time.monotonic() + timeout_s
+        deadline = self.clock.now() + timeout_s
         while True:
             frame = self._next()
             if frame is not NEED_DATA:
                 return frame
-            remaining = deadline - time.monotonic()
+            remaining = deadline - self.clock.now()
             if remaining <= 0:
                 return None
             self._fill(remaining)

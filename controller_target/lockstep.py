@@ -1,21 +1,12 @@
 """One lockstep tick of the firmware with its transport delay lines, transport-free.
 
-The executive (over TCP), the in-process runner and ``hil replay --check`` all drive the
-firmware through this class: the same state frames give the same command frames.
-``link.delay_ms`` = d ticks each way (a real number: 2.5 ms at 1 kHz is 2.5 ticks) is
-emulated so that the ROUND TRIP is exactly 2 d ticks, fractions included: commands wait
-``floor(d)`` whole ticks, and the state frames the rest, ``2 d - floor(d)`` = w + f ticks,
-the fraction by linear interpolation between the frames of ticks k - w and k - w - 1
-(q and tau; header fields from the newer one). For the loop only the round trip matters
-(the plant's response to the torque is the same whichever side of the plant the delay sits
-on); linear interpolation is a first-order fractional delay, exact for signals linear over
-one tick. Whole-tick delays give the frames unchanged, bit for bit.
+``hil replay --check`` (and tests) drive the firmware through :class:`LockstepController`:
+the same state frames give the same command frames as the TCP executive and the in-process
+runner, which run the same driver (``controller_target/driver.py``: the delay lines and
+the send rule) inside the controller loop (``controller_target/loop.py``).
 """
 
 from __future__ import annotations
-
-import math
-from collections import deque
 
 import numpy as np
 
@@ -23,6 +14,9 @@ from protocol import CommandFrame, StateFrame
 from hil_config.schema import Config
 from hil_timing.ticks import to_ticks
 from protocol.frames import FLAG_DRIVES_ENABLED
+
+from controller_target.driver import LockstepDriver, transport_delay_s
+from controller_target.hal.delay import DelayLine, FractionalDelayLine
 
 
 def command_frame(seq: int, duty: np.ndarray, *, ack: int = 0, sim_time_s: float = 0.0,
@@ -32,56 +26,6 @@ def command_frame(seq: int, duty: np.ndarray, *, ack: int = 0, sim_time_s: float
                                  FLAG_DRIVES_ENABLED if enable else 0)
 
 
-class _Fifo:
-    """Whole-tick delay line (``ticks`` = 0 passes through; None while filling)."""
-
-    def __init__(self, ticks: int) -> None:
-        self.ticks = ticks
-        self.q: deque = deque()
-
-    def push(self, item):
-        if self.ticks == 0:
-            return item
-        self.q.append(item)
-        return self.q.popleft() if len(self.q) > self.ticks else None
-
-    def clear(self) -> None:
-        self.q.clear()
-
-
-class _FractionalFifo:
-    """Delay line of ``ticks`` = w + f state frames (f in [0, 1)): the frame of tick k - w,
-    or with f > 0 the interpolation (1 - f) frame[k - w] + f frame[k - w - 1] of q and tau;
-    None while filling."""
-
-    def __init__(self, ticks: float) -> None:
-        self.whole = int(math.floor(ticks + 1e-9))
-        self.frac = max(0.0, ticks - self.whole) if ticks - self.whole > 1e-9 else 0.0
-        self.fifo = _Fifo(self.whole)
-        self.older: StateFrame | None = None
-
-    def push(self, frame):
-        newer = self.fifo.push(frame)
-        if self.frac == 0.0:
-            return newer
-        older, self.older = self.older, newer
-        if newer is None or older is None:
-            return None
-        f = self.frac
-        return StateFrame._trusted((1.0 - f) * newer.q_rad + f * older.q_rad,
-                                   (1.0 - f) * newer.tau_nm + f * older.tau_nm,
-                                   newer.seq, newer.ack, newer.sim_time_s, newer.flags)
-
-    def clear(self) -> None:
-        self.fifo.clear()
-        self.older = None
-
-
-def transport_delay_s(cfg: Config) -> float:
-    """The emulated transport delay in each direction [s] (``link.delay_ms``)."""
-    return cfg.link.delay_ms * 1e-3
-
-
 def transport_ticks(cfg: Config) -> int:
     """``link.delay_ms`` as the nearest whole number of ticks, halves up (watchdog budgets;
     ``hil_timing.ticks``)."""
@@ -89,30 +33,39 @@ def transport_ticks(cfg: Config) -> int:
 
 
 class LockstepController:
-    """``step(k, frame) -> CommandFrame``: tick ``k`` at simulated time ``k T``."""
+    """``step(k, frame) -> CommandFrame``: tick ``k`` at simulated time ``k T``; ``out`` is
+    the firmware's TickOutput of the last step."""
 
     def __init__(self, cfg: Config, firmware) -> None:
         self.fw = firmware
         self.T = cfg.controller.period_s
-        d = transport_delay_s(cfg) / self.T
-        cmd_ticks = int(math.floor(d + 1e-9))
-        self.states = _FractionalFifo(2.0 * d - cmd_ticks)
-        self.commands = _Fifo(cmd_ticks)
+        self.driver = LockstepDriver(cfg)
         self.seq = 0
+        self.out = None
+
+    @property
+    def states(self) -> "FractionalDelayLine":
+        return self.driver.states
+
+    @property
+    def commands(self) -> "DelayLine":
+        return self.driver.commands
 
     def link_reset(self) -> None:
         """A new connection: what was in flight on the old one is gone."""
-        self.states.clear()
-        self.commands.clear()
+        self.driver.reset()
 
     def step(self, k: int, frame: StateFrame) -> CommandFrame:
-        duty, enable = self.fw.tick(k, k * self.T, self.states.push(frame))
-        delayed = self.commands.push((duty, enable))
-        if delayed is None:
-            duty, enable = np.zeros(self.fw.n), False
-        else:
-            duty, enable = delayed
-        cmd = command_frame(self.seq, duty, ack=frame.seq, sim_time_s=frame.sim_time_s,
-                            enable=enable)
+        d = self.driver
+        t_s = k * self.T
+        given = d.receive(t_s, frame)
+        self.out = out = self.fw.tick(k, t_s, given)
+        duty, enable = out
+        d.command(t_s, t_s, duty, enable, given)
+        c = d.pop_due(t_s)
+        cmd = command_frame(self.seq, c.duty, ack=c.ack, sim_time_s=c.sim_time_s, enable=c.enable)
         self.seq += 1
         return cmd
+
+
+__all__ = ["LockstepController", "command_frame", "transport_delay_s", "transport_ticks"]

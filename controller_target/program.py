@@ -8,6 +8,7 @@ import sys
 from protocol import describe_sizes
 from hil_config.schema import Config, dumps
 from hil_recording import ControllerRecorder, destination, open_recorder
+from hil_timing.clock import set_switch_interval
 from robot_model import RobotModel
 
 from controller_target import token as session_token
@@ -81,6 +82,7 @@ class Program:
 
     def run(self) -> tuple[int, dict]:
         cfg = self.cfg
+        set_switch_interval()   # once, at the start (hil_timing.clock.SWITCH_INTERVAL_S)
         print(self.ready_line(), flush=True)
         ex = self.executive
         reason = None

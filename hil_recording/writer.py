@@ -560,28 +560,28 @@ class ControllerRecorder(RecordWriter):
 
     # hooks (control thread) ------------------------------------------------------------
     def attach(self, fw: Any) -> None:
-        """Listen to the firmware's events (transitions, gain changes)."""
+        """Listen to the firmware's events between ticks (transitions on link events and
+        admin requests, gain changes); what a tick decided comes in its TickOutput."""
         self.fw = fw
         fw.on_event = self.fw_event
 
-    def tick(self, k: int, t_s: float, frame: Any, out: tuple, fw: Any, lateness_s: float,
-             compute_s: float, rtt_s: float) -> None:
-        """After ``Firmware.tick(k, t_s, frame) -> out = (duty, enable)``: queue one row."""
-        n_rec = fw.tracking.samples
-        sampled = n_rec != self._rec_len
-        self._rec_len = n_rec
+    def tick(self, out: Any, lateness_s: float = math.nan, compute_s: float = math.nan,
+             rtt_s: float = math.nan) -> None:
+        """After ``Firmware.tick(k, t_s, frame) -> out`` (a ``TickOutput``): queue one row,
+        read from ``out`` only."""
+        frame = out.frame
         frame_row = -1 if frame is None else self._rx_ids.get(id(frame), (None, -2))[1]
         q = self._q
         if len(q) < MAX_QUEUE_ROWS:
-            vec = np.concatenate((out[0], fw.counts, fw.q, fw.qd, fw.q_ref, fw.qd_ref,
-                                  fw.tau_cmd, fw.q_fb))
+            vec = np.concatenate((out.duty, out.counts, out.q, out.qd, out.q_ref, out.qd_ref,
+                                  out.tau_cmd, out.q_fb))
         else:
-            vec = np.array(out[0], dtype=np.float64)  # duty only: the telemetry is dropped
+            vec = np.array(out.duty, dtype=np.float64)  # duty only: the telemetry is dropped
             self.telemetry_overflow += 1
-        q.append((K_TICK, k, t_s, time.time(), frame_row, bool(out[1]), sampled,
-                  fw.stale_ticks, lateness_s, compute_s, rtt_s, vec))
+        q.append((K_TICK, out.k, out.t_s, time.time(), frame_row, bool(out.enable),
+                  out.sampled, out.stale_ticks, lateness_s, compute_s, rtt_s, vec))
         self.ticks_recorded += 1
-        if fw.sm.refusals.total != self._refusals:
+        if out.refusals_total != self._refusals:
             self._new_refusals()
 
     def wire_frame(self, direction: str, frame: Any, data: bytes | None = None) -> None:

@@ -5,8 +5,9 @@ Code that waits asks a clock: ``now()`` and ``sleep_until(t)``. In realtime mode
 replay it is :class:`SimClock`, whose time only moves when the simulation says so, so that
 watchdogs and timeouts are tested by advancing it, never by sleeping.
 
-The clock lives in ``protocol/`` because both programs (and ``hil``) use the same one and
-must not import each other.
+The clock lives in ``hil_timing/`` because both programs (and ``hil``) use the same one and
+must not import each other; so does the GIL switch interval both programs set
+(:func:`set_switch_interval`).
 """
 
 from __future__ import annotations
@@ -31,6 +32,22 @@ def reduce_timer_slack(ns: int = 1000) -> bool:
         return ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_TIMERSLACK, ns, 0, 0, 0) == 0
     except (OSError, AttributeError):  # pragma: no cover - non-glibc systems
         return False
+
+
+SWITCH_INTERVAL_S = 100e-6
+"""The GIL switch interval both programs run with (``sys.setswitchinterval``): a thread that
+wants the GIL gets it within 0.1 ms. CPython's default, 5 ms, is the controller's whole
+stale-data budget: with it the control loop (or the plant's loop thread, which sends the
+state frames) could wait that long behind the admin thread, the physics thread or the
+recording writer. Call :func:`set_switch_interval` once at a program's start."""
+
+
+def set_switch_interval(interval_s: float = SWITCH_INTERVAL_S) -> float:
+    """Set the GIL switch interval to ``interval_s`` (default :data:`SWITCH_INTERVAL_S`)
+    unless it is already shorter; returns the interval in force."""
+    if sys.getswitchinterval() > interval_s:
+        sys.setswitchinterval(interval_s)
+    return sys.getswitchinterval()
 
 
 # give the core to anything runnable; returns at once when nothing is (the core stays awake)

@@ -3,7 +3,10 @@
 The firmware has three delays of its own (seed 002 section 6.2, ``[controller.delays]``):
 sensor (encoder sampling to availability, about 5 us), compute (the control law, about 20 us)
 and actuation (PWM update to torque, about 100 us); together 125 us, 12.5 % of a 1 ms period.
-An extra transport delay (``link.delay_ms`` each way) is emulated with whole control ticks.
+An extra transport delay (``link.delay_ms`` each way) is emulated by the driver
+(``controller_target/driver.py``) with these lines: :class:`DelayLine` (whole ticks) and
+:class:`FractionalDelayLine` (whole ticks plus a fraction, by linear interpolation of the
+state frames; the fraction is kept on purpose, not rounded).
 
 Rounding, everywhere here: a delay becomes the NEAREST whole number of ticks (or substeps),
 halves rounding up (``hil_timing.ticks``, the one rule every conversion to ticks uses).
@@ -59,6 +62,40 @@ class DelayLine:
     def __len__(self) -> int:
         return self._ticks
 
+    def clear(self) -> None:
+        """Empty the line (a new connection: what was in flight is gone)."""
+        self.reset()
+
+
+class FractionalDelayLine:
+    """Delay line of ``ticks`` = w + f state frames (f in [0, 1)), one frame (or None) per
+    tick: the frame of tick k - w, or with f > 0 the interpolation (1 - f) frame[k - w] +
+    f frame[k - w - 1] of q and tau (header fields from the newer one); None while filling.
+    Linear interpolation is a first-order fractional delay, exact for signals linear over
+    one tick; a whole number of ticks passes the frames unchanged, bit for bit."""
+
+    def __init__(self, ticks: float) -> None:
+        self.whole = int(math.floor(ticks + 1e-9))
+        self.frac = max(0.0, ticks - self.whole) if ticks - self.whole > 1e-9 else 0.0
+        self.line = DelayLine(self.whole, fill=None)
+        self.older = None
+
+    def push(self, frame):
+        newer = self.line.push(frame)
+        if self.frac == 0.0:
+            return newer
+        older, self.older = self.older, newer
+        if newer is None or older is None:
+            return None
+        f = self.frac
+        return newer.__class__._trusted((1.0 - f) * newer.q_rad + f * older.q_rad,
+                                        (1.0 - f) * newer.tau_nm + f * older.tau_nm,
+                                        newer.seq, newer.ack, newer.sim_time_s, newer.flags)
+
+    def clear(self) -> None:
+        self.line.clear()
+        self.older = None
+
 
 def _copy(v: Any) -> Any:
     return v.copy() if isinstance(v, np.ndarray) else v
@@ -100,5 +137,5 @@ def substep_offset(delay_us: float, substep_s: float) -> int:
     return delay_ticks(delay_us * 1e-6, substep_s)
 
 
-__all__ = ["DelayLine", "delay_ticks", "firmware_delay_us", "ms_to_ticks", "substep_offset",
+__all__ = ["DelayLine", "FractionalDelayLine", "delay_ticks", "firmware_delay_us", "ms_to_ticks", "substep_offset",
            "us_to_ticks"]

@@ -45,7 +45,7 @@ def hook_cost_us(number: int = 20000) -> dict:
     fw = s.firmware
     frame = s.endpoint.state_frame(s.plant.state)
     data = b"\0" * 48
-    out = (fw.duty, True)
+    out = fw.tick(fw.tick_k + 1, fw.t_s + fw.T, frame)   # one TickOutput, recorded over and over
     with tempfile.TemporaryDirectory() as d:
         kw = dict(recording_id="bench", n=fw.n, config_text="", flush_interval_s=3600.0)
         crec = ControllerRecorder(path=Path(d) / "c.rrd", **kw)
@@ -54,7 +54,7 @@ def hook_cost_us(number: int = 20000) -> dict:
 
         def controller() -> None:
             crec.wire_frame("downstream", frame)
-            crec.tick(1, 0.001, frame, out, fw, 0.0, 1e-4, 2e-4)
+            crec.tick(out, 0.0, 1e-4, 2e-4)
             crec.wire_frame("upstream", frame, data)
 
         def plant() -> None:

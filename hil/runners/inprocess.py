@@ -1,22 +1,24 @@
 """Plant core + firmware core in one process, lockstep, no sockets (sweeps, bench, replay).
 
-Frames still go through the wire codec (encode, then decode), so every value is rounded to
-float32 exactly as on TCP: a run here gives the same command frames as ``hil up --mode
-lockstep`` with the same config.
+The controller runs the same loop body as the controller program
+(``controller_target/loop.py``, ``Executive.run_lockstep``: lockstep pacing, the lockstep
+driver's delay lines) over an in-memory transport (:class:`MemoryLockstepLink`) whose peer
+is the plant endpoint, stepped when a command is sent. Frames still go through the wire
+codec (encode, then decode), so every value is rounded to float32 exactly as on TCP: a run
+here gives the same command frames as ``hil up --mode lockstep`` with the same config.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
-from controller_target.executive import FirmwareTap
+from controller_target.executive import Executive
 from controller_target.firmware import Firmware
-from controller_target.lockstep import LockstepController
+from controller_target.lockstep import LockstepController, command_frame
 from controller_target.program import nominal_model
 from plant_server.core import Plant, PlantParams
 from plant_server.endpoint import PlantEndpoint
-from protocol import Decoder, FrameKind, encode
+from protocol import Decoder, FrameKind, Wire, encode
 from hil_config.schema import Config
 from robot_model import RobotModel
 
@@ -43,6 +45,82 @@ def make_session(cfg: Config) -> Session:
     return Session(cfg, plant, PlantEndpoint(cfg, plant), fw, LockstepController(cfg, fw))
 
 
+class MemoryLockstepLink:
+    """The controller's transport in process, lockstep: ``send_command`` encodes the
+    command; the plant endpoint steps with it when the controller asks for the next state
+    (``recv_state``, or :meth:`flush` after the last tick), i.e. after the controller has
+    recorded its tick, as over TCP; both directions go through the codec. The plant
+    recorder (``prec``) and ``on_step(k, frame, command)`` see each step as ``hil up``
+    would record it; ``on_wire`` is the controller recorder's hook, as on
+    :class:`~controller_target.link.PlantLink`."""
+
+    address = "in-process"
+    link_up_cause = "in-process link"
+    states_duplicated = states_missing = send_stalls = 0
+
+    def __init__(self, cfg: Config, s: Session, *, prec=None, on_step=None) -> None:
+        self.s = s
+        self.wire = Wire.parse(cfg.link.wire)
+        n = s.plant.n
+        self.dec_state = Decoder(FrameKind.STATE, n, cfg.link.wire)
+        self.dec_cmd = Decoder(FrameKind.COMMAND, n, cfg.link.wire)
+        self.prec = prec
+        self.on_step = on_step
+        self.on_wire = None
+        self.connected = False
+        self.connects = 0
+        self._seq = 0
+        self._state = s.endpoint.state_frame(s.plant.state)   # the plant's frame to send next
+        self._given = None                                    # the one the controller got
+        self._sent: tuple | None = None                       # (k, bytes) not stepped yet
+
+    def connect(self, timeout_s: float, backoff_s: float = 0.0, backoff_max_s: float = 0.0,
+                should_stop=None) -> None:
+        self.connected = True
+        self.connects += 1
+
+    def close(self, graceful: bool = False) -> None:
+        self.connected = False
+
+    def recv_state(self, timeout_s: float):
+        self.flush()
+        state = self._state
+        data = encode(state, self.wire)
+        prec = self.prec
+        if prec is not None:
+            prec.wire_frame("downstream", state, state.sim_time_s, data, state.seq)
+            prec.plant_state(state.seq, self.s.plant.state)
+        self.dec_state.feed(data)
+        self._given = frame = self.dec_state.next_frame()
+        if self.on_wire is not None:
+            self.on_wire("downstream", frame)
+        return frame
+
+    def send_command(self, duty, *, ack: int = 0, sim_time_s: float = 0.0, enable: bool = True):
+        cmd = command_frame(self._seq, duty, ack=ack, sim_time_s=sim_time_s, enable=enable)
+        data = encode(cmd, self.wire)
+        if self.on_wire is not None:
+            self.on_wire("upstream", cmd, data)
+        self._sent = (self._seq, data)
+        self._seq += 1
+        return cmd
+
+    def flush(self) -> None:
+        """The plant takes the command sent last (if any) and steps one period."""
+        if self._sent is None:
+            return
+        k, data = self._sent
+        self._sent = None
+        self.dec_cmd.feed(data)
+        received = self.dec_cmd.next_frame()
+        s = self.s
+        if self.prec is not None:
+            self.prec.wire_frame("upstream", received, s.plant.t_s, tick=s.endpoint.seq - 1)
+        if self.on_step is not None:
+            self.on_step(k, self._given, received)
+        self._state, _ = s.endpoint.lockstep(received)
+
+
 def run_lockstep(cfg: Config, duration_s: float | None = None, *, on_step=None,
                  max_steps: int | None = None, recorders: tuple = (None, None)) -> Session:
     """Run a whole session; ``duration_s`` None = cfg (0 = until the scenario is done).
@@ -51,50 +129,14 @@ def run_lockstep(cfg: Config, duration_s: float | None = None, *, on_step=None,
     through the same hooks as the two programs (the caller closes them).
     """
     s = make_session(cfg)
-    wire = cfg.link.wire
-    n = s.plant.n
-    dec_state = Decoder(FrameKind.STATE, n, wire)
-    dec_cmd = Decoder(FrameKind.COMMAND, n, wire)
     duration = cfg.scenario.duration_s if duration_s is None else duration_s
-    T = cfg.controller.period_s
-    state_frame = s.endpoint.state_frame(s.plant.state)
     prec, crec = recorders
+    link = MemoryLockstepLink(cfg, s, prec=prec, on_step=on_step)
     if crec is not None:
         crec.attach(s.firmware)
-        tap = FirmwareTap(s.firmware)
-        s.controller = LockstepController(cfg, tap)
-        crec.link_event("link_up", "in-process link")
-    s.firmware.link_event("link_up", "in-process link")
-    k = 0
-    nan = math.nan
-    while True:
-        data = encode(state_frame, wire)
-        if prec is not None:
-            prec.wire_frame("downstream", state_frame, state_frame.sim_time_s, data,
-                            state_frame.seq)
-            prec.plant_state(state_frame.seq, s.plant.state)
-        dec_state.feed(data)
-        frame = dec_state.next_frame()
-        if crec is not None:
-            crec.wire_frame("downstream", frame)
-        cmd = s.controller.step(k, frame)
-        data = encode(cmd, wire)
-        if crec is not None:
-            crec.wire_frame("upstream", cmd, data)
-            crec.tick(k, tap.t_s, tap.frame, tap.out, s.firmware, nan, nan, nan)
-        dec_cmd.feed(data)
-        received = dec_cmd.next_frame()
-        if prec is not None:
-            prec.wire_frame("upstream", received, s.plant.t_s, tick=s.endpoint.seq - 1)
-        if on_step is not None:
-            on_step(k, frame, received)
-        state_frame, _ = s.endpoint.lockstep(received)
-        k += 1
-        t = k * T
-        if duration > 0 and t >= duration - 1e-12:
-            break
-        if duration <= 0 and s.firmware.scenario_done():
-            break
-        if max_steps is not None and k >= max_steps:
-            break
+        link.on_wire = crec.wire_frame
+    loop = Executive(cfg, s.firmware, link, recorder=crec, timing=False, max_ticks=max_steps)
+    loop.run_lockstep(duration)
+    link.flush()   # the plant applies the last command
+    s.loop = loop  # type: ignore[attr-defined]
     return s

@@ -62,12 +62,13 @@ def recorded_session(tmp_path: Path, ticks: int = TICKS):
             data if data is not None else encode(frame))
         p_wire(direction, frame, t_s, data, tick)
 
-    def ctrl_tick(k, t_s, frame, out, fw, lat, comp, rtt):
-        cap.ticks.append(dict(k=k, t_s=t_s, frame=frame, duty=out[0].copy(), enable=out[1],
-                              counts=fw.counts.copy(), q=fw.q.copy(), qd=fw.qd.copy(),
-                              q_ref=fw.q_ref.copy(), qd_ref=fw.qd_ref.copy(),
+    def ctrl_tick(out, lat, comp, rtt):
+        fw = crec.fw   # the firmware itself: the row must hold what it had after the tick
+        cap.ticks.append(dict(k=out.k, t_s=out.t_s, frame=out.frame, duty=out.duty.copy(),
+                              enable=out.enable, counts=fw.counts.copy(), q=fw.q.copy(),
+                              qd=fw.qd.copy(), q_ref=fw.q_ref.copy(), qd_ref=fw.qd_ref.copy(),
                               tau_cmd=fw.tau_cmd.copy(), q_fb=fw.q_fb.copy()))
-        c_tick(k, t_s, frame, out, fw, lat, comp, rtt)
+        c_tick(out, lat, comp, rtt)
 
     def ctrl_wire(direction, frame, data=None):
         (cap.rx if direction == "downstream" else cap.tx).append(
@@ -190,8 +191,10 @@ def test_a_writer_that_falls_behind_decimates_telemetry_only(tmp_path, monkeypat
     crec = R.ControllerRecorder(path=tmp_path / "c.rrd", recording_id="d", n=6,
                                 flush_interval_s=3600.0)   # nothing written until close
     crec.attach(fw)
+    out = fw.tick(3, 3e-3, None)        # one tick's output, recorded as 1000 rows
     for k in range(1000):
-        crec.tick(k, k * 1e-3, None, (fw.duty, True), fw, 0.0, 0.0, 0.0)
+        out.k, out.t_s = k, k * 1e-3
+        crec.tick(out, 0.0, 0.0, 0.0)
     crec.close()
     rec = read_session([tmp_path / "c.rrd"])
     assert len(rec.ticks) == 1000                       # kept: every tick
