@@ -38,6 +38,8 @@ from hil_config.schema import Config
 from controller_target.hal.delay import DelayLine, FractionalDelayLine
 
 SEND_EARLY_S = 1e-6   # a command due within this of now is sent now (clock granularity)
+SAME_INSTANT_S = 1e-9  # release times closer than this are the same instant (k T + d and
+#                        (k + d/T) T, computed in another order, differ by an ulp)
 
 
 class Command(NamedTuple):
@@ -86,7 +88,7 @@ class RealtimeDriver:
         if got is not None:
             inbox.append((now + self.delay_s, got))
         frame = None
-        while inbox and inbox[0][0] <= now:
+        while inbox and inbox[0][0] <= now + SAME_INSTANT_S:
             frame = inbox.popleft()[1]
         return frame
 

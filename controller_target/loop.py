@@ -72,11 +72,13 @@ class ControllerLoop:
     NaN there, as before). ``max_ticks``: stop after that many ticks. ``until(out)``: an
     extra end condition, returning the exit reason or None. ``on_iteration(k, out, sent)``:
     called at the end of each iteration with the commands sent in it (a list).
+    ``quiet``: link losses and reconnects are logged at debug level (in-process runs).
     """
 
     def __init__(self, cfg: Config, firmware, link, admin=None, recorder=None, trace=None, *,
                  clock=None, timing: bool = True, max_ticks: int | None = None,
-                 until: Callable | None = None, on_iteration: Callable | None = None) -> None:
+                 until: Callable | None = None, on_iteration: Callable | None = None,
+                 quiet: bool = False) -> None:
         self.cfg = cfg
         self.fw = firmware
         self.link = link
@@ -88,6 +90,7 @@ class ControllerLoop:
         self.max_ticks = max_ticks
         self.until = until
         self.on_iteration = on_iteration
+        self._log_link = log.debug if quiet else log.error   # link losses (quiet: in-process)
         self.period_s = cfg.controller.period_s
         self.stats = TickStats()
         self.latency_s = latency_s(cfg)
@@ -142,7 +145,7 @@ class ControllerLoop:
 
     def _lost(self, exc: LinkLost) -> None:
         self.stats.link_losses.append({"tick": self.stats.ticks, "code": exc.code, "reason": str(exc)})
-        log.error("%s", exc)
+        self._log_link("%s", exc)
         if self.recorder is not None:
             self.recorder.link_event(exc.code, str(exc))
         self.fw.link_event(exc.code, str(exc))
@@ -161,7 +164,8 @@ class ControllerLoop:
         self._state_owed = False
         if self.link.connects > 1:
             self.stats.reconnects += 1
-            log.info("reconnected to the plant at %s", self.link.address)
+            log.log(logging.DEBUG if self._log_link is log.debug else logging.INFO,
+                    "reconnected to the plant at %s", self.link.address)
         cause = self.link.link_up_cause
         if self.recorder is not None:
             self.recorder.link_event("link_up", cause)
@@ -329,17 +333,7 @@ class ControllerLoop:
             self.stats.lateness.add(late)
             frame = None
             rtt = math.nan
-            if self.link.connected:
-                try:
-                    got = self.link.poll_state()
-                except LinkLost as exc:
-                    self._lost(exc)
-                    got = None
-                    driver.reset()
-                if got is not None and self.measure_rtt:
-                    rtt = self._rtt_realtime(got, now)
-                frame = driver.receive(now, got)
-            elif now >= next_connect:
+            if not self.link.connected and now >= next_connect:
                 if self.stop_requested:
                     break
                 if self._connect(min(RECONNECT_TIMEOUT_S, lc.connect_timeout_s)):
@@ -350,6 +344,16 @@ class ControllerLoop:
                         break
                     next_connect = clock.now() + backoff
                     backoff = min(2 * backoff, lc.connect_backoff_max_s)
+            if self.link.connected:   # (a reconnect polls at once: what came with it counts)
+                try:
+                    got = self.link.poll_state()
+                except LinkLost as exc:
+                    self._lost(exc)
+                    got = None
+                    driver.reset()
+                if got is not None and self.measure_rtt:
+                    rtt = self._rtt_realtime(got, now)
+                frame = driver.receive(now, got)
             self._drain_admin()
             self.last = out = self.fw.tick(k, t_s, frame)
             compute = clock.now() - now
@@ -364,7 +368,7 @@ class ControllerLoop:
                 self.on_iteration(k, out, sent)
             self.stats.ticks += 1
             k += 1
-            if self._finished(t_s, duration_s, out):
+            if self._finished(pacing.elapsed(k, t_s), duration_s, out):
                 break
             k = pacing.next(k, now)
             self.stats.overruns = pacing.overruns

@@ -62,6 +62,12 @@ class Periodic:
         now = self.clock.sleep_until(deadline)
         return Release(now, now - self.t0, now - deadline)
 
+    def elapsed(self, k_next: int, t_s: float) -> float:
+        """The time a run has covered after the iteration released at ``t_s`` (``k_next``
+        is the one after it), for a duration limit: on the wall clock the release time (a
+        run of duration D ends with the tick released at D)."""
+        return t_s
+
     def next(self, k: int, released: float) -> int:
         """After an iteration released at ``released``: the iteration to release next
         (``k`` is the one after it). An overrun skips to the next deadline in the future,
@@ -94,6 +100,11 @@ class SimulatedRealtime(Periodic):
         t = self.t0 + k * self.period_s
         self.clock.set(t)
         return Release(t, k * self.period_s, 0.0)
+
+    def elapsed(self, k_next: int, t_s: float) -> float:
+        """Simulated time counts whole periods, as lockstep: ``k_next T`` (a run of
+        duration D is D / T ticks)."""
+        return k_next * self.period_s
 
 
 class Lockstep:

@@ -9,13 +9,15 @@ deterministic (the same config and seed give the same bytes):
   command it received (``PlantEndpoint.decide``, as the realtime server); its drive
   watchdog disables the drives when no valid command arrived for ``plant.cmd_timeout_s``;
 * every ``1 / plant.state_rate_hz`` it publishes a state frame; the bytes go through the
-  downstream fault models (``hil.faults.models``, the proxy's own code) and reach the
-  controller at their release time plus ``link.delay_ms`` (whole ticks, as the executive);
-* the firmware ticks at ``k T`` with the newest frame that has arrived, or none (its
-  stale-data watchdog counts those), and sends its command ``sensor + compute +
-  actuation`` later through the upstream faults, every tick as the realtime executive
-  (all-zero duty when not driving, which the plant's standstill brake parks); the plant
-  applies a command at the first substep at or after its arrival;
+  downstream fault models (``hil.faults.models``, the proxy's own code) to the controller;
+* the controller is the program's own loop body (``controller_target/loop.py``, as
+  ``Executive.run_realtime``) on a SimClock: the firmware ticks at ``k T`` with the newest
+  frame that has arrived (held ``link.delay_ms`` by its driver, as the executive does), or
+  none (its stale-data watchdog counts those), and the driver's send rule sends a command
+  every tick at exactly ``sensor + compute + actuation + link.delay_ms`` after the tick
+  through the upstream faults (all-zero duty when not driving, which the plant's
+  standstill brake parks); the plant applies a command at the first substep at or after
+  its arrival;
 * bytes that do not decode end the connection as they do over TCP: the controller drops
   it on bad state data (the firmware gets the decoder's code, e.g. ``byte_order``), the
   plant closes it on bad command data (a NaN/Inf command is only rejected); the plant's
@@ -37,9 +39,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from controller_target.link import LinkLost
+from controller_target.lockstep import command_frame
 from controller_target.safety import State
-from protocol import NEED_DATA, CommandFrame, Decoder, FrameKind, StateFrame, encode
+from protocol import NEED_DATA, CommandFrame, Decoder, FrameKind, StateFrame, Wire, encode
 from hil_config.schema import Config
+from hil_timing.clock import SimClock
+from hil_timing.ticks import nearest_ticks, to_ticks
 from protocol.errors import RemoteProtocolError
 
 from hil.errors import UserError
@@ -181,140 +187,188 @@ class _Link:
         return out
 
 
-def run_realtime_sim(cfg: Config, duration_s: float | None = None, *, on_step=None,
-                     max_steps: int | None = None) -> Session:
-    """Run a whole session on simulated realtime with ``cfg.link.faults`` on the link.
+class SimRealtimeLink:
+    """The controller's transport in process on simulated realtime: the plant endpoint at
+    the other end of one faulty in-memory connection at a time (:class:`_Link`), on the
+    loop's SimClock. The controller half (``poll_state``, ``send_command``, ``connect``) is
+    what the TCP link does, at ``clock.now()``; :meth:`plant_period` is the plant: one
+    control period of physics substeps, applying the commands as they arrive."""
 
-    ``on_step(k, frame, cmd)``: after tick ``k`` (``frame`` the state the firmware got or
-    None, ``cmd`` the command it sent or None). Returns the Session with ``link_stats``
-    and ``exit_detail`` added.
-    """
-    from controller_target.lockstep import command_frame, transport_delay_s
+    address = "in-process"
+    states_missing = send_stalls = 0
 
-    faults = fault_set(cfg)
-    s = make_session(cfg)
-    plant, endpoint, fw = s.plant, s.endpoint, s.firmware
-    n, wire = plant.n, cfg.link.wire
-    T = cfg.controller.period_s
-    rate = plant.p.physics_rate_hz
-    n_sub = int(round(rate * T))
-    per_frame = rate / cfg.plant.state_rate_hz
-    if n_sub < 1 or abs(rate * T - n_sub) > 1e-6 or abs(per_frame - round(per_frame)) > 1e-6:
-        raise UserError(f"link.faults needs the control period ({T:g} s) and the state-frame "
-                        f"period (1/{cfg.plant.state_rate_hz:g} s) to be whole numbers of "
-                        f"physics substeps (1/{rate:g} s)")
-    per_frame = int(round(per_frame))
-    h = 1.0 / rate
-    d = cfg.controller.delays
-    latency_s = (d.sensor_us + d.compute_us + d.actuation_us) * 1e-6
-    delay_s = transport_delay_s(cfg)       # exact, as the executive (lockstep interpolates)
-    stats = LinkStats()
-    timeout = cfg.plant.cmd_timeout_s
-    duration = cfg.scenario.duration_s if duration_s is None else duration_s
-    idle_end_ticks = int(round(IDLE_END_S / T))
-    seed = cfg.plant.seed
-    connection = 0
+    def __init__(self, cfg: Config, s: Session, faults, clock, stats: LinkStats) -> None:
+        self.cfg, self.s, self.faults, self.clock, self.stats = cfg, s, faults, clock, stats
+        self.plant, self.endpoint = s.plant, s.endpoint
+        self.n, self.wire_name = s.plant.n, cfg.link.wire
+        self.wire = Wire.parse(cfg.link.wire)
+        T = cfg.controller.period_s
+        rate = self.plant.p.physics_rate_hz
+        self.T = T
+        self.n_sub = n_sub = to_ticks(T, 1.0 / rate)
+        per_frame = rate / cfg.plant.state_rate_hz
+        if n_sub < 1 or abs(rate * T - n_sub) > 1e-6 or abs(per_frame - round(per_frame)) > 1e-6:
+            raise UserError(f"link.faults needs the control period ({T:g} s) and the state-frame "
+                            f"period (1/{cfg.plant.state_rate_hz:g} s) to be whole numbers of "
+                            f"physics substeps (1/{rate:g} s)")
+        self.per_frame = nearest_ticks(per_frame)
+        self.h = 1.0 / rate
+        self.seed = cfg.plant.seed
+        self.connection = -1
+        self.connects = 0
+        self.link: _Link | None = None
+        self.cmd_duty = np.zeros(self.n)
+        self.cmd_time = -np.inf
+        self.pending_loss: tuple[str, str] | None = None  # the plant closed: seen next tick
+        self._seq = 0
+        self._published = -1          # the last tick whose boundary frame was published
 
-    link: _Link | None = _Link(faults, n, wire, delay_s, seed, connection, 0.0)
-    cmd_duty = np.zeros(n)
-    cmd_time = -np.inf
-    pending_loss: tuple[str, str] | None = None   # the plant closed: the firmware learns next tick
-    fw.link_event("link_up", "in-process link (simulated realtime)")
-    seq = 0
-    exit_detail = ""
-    k = 0
+    # ------------------------------------------------------------------ controller half
+    @property
+    def connected(self) -> bool:
+        return self.link is not None or self.pending_loss is not None
 
-    def plant_closes(reason: str) -> None:
-        nonlocal link, pending_loss, cmd_time
-        link = None
-        stats.link_losses += 1
-        plant.set_drives(False)
-        cmd_time = -np.inf
-        pending_loss = ("refused" if wire == "framed" else "link_lost",
-                        f"the plant closed the connection: {reason}")
+    @property
+    def states_duplicated(self) -> int:
+        return self.stats.states_duplicated
 
-    def publish(ts: float) -> None:
-        if link is not None:
-            link.down.send(ts, encode(endpoint.state_frame(plant.state), wire))
-            stats.state_frames_sent += 1
+    @property
+    def link_up_cause(self) -> str:
+        return ("in-process link (simulated realtime)" if self.connection == 0 else
+                f"in-process link: reconnected (connection {self.connection + 1})")
 
-    while True:
-        t = k * T
-        # the link: a loss the plant caused is seen now; a lost link reconnects a tick later
-        if pending_loss is not None:
-            fw.link_event(*pending_loss)
-            pending_loss = None
-        elif link is None:
-            connection += 1
-            link = _Link(faults, n, wire, delay_s, seed, connection, t)
-            endpoint.new_connection()
-            stats.reconnects += 1
-            fw.link_event("link_up", f"in-process link: reconnected (connection {connection + 1})")
-        if (k * n_sub) % per_frame == 0:
-            publish(t)
-        # the controller ticks with the newest frame that has arrived
-        frame = None
-        if link is not None:
-            try:
-                frame = link.receive_state(t, stats)
-            except RemoteProtocolError as exc:   # the controller drops the connection
-                stats.undecodable += 1
-                stats.link_losses += 1
-                link, frame = None, None
-                plant.set_drives(False)
-                cmd_time = -np.inf
-                fw.link_event(exc.code, f"bad data from the plant: {exc}")
-        duty, enable = fw.tick(k, t, frame)
-        cmd = None
-        if link is not None:   # every tick, as the executive: all-zero duty parks the arm
-            cmd = command_frame(seq, duty, ack=frame.seq if frame is not None else 0,
-                                sim_time_s=t, enable=enable)
-            seq += 1
-            link.up.send(t + latency_s, encode(cmd, wire))   # + delay_s in the queue
-            stats.commands_sent += 1
-        if on_step is not None:
-            on_step(k, frame, cmd)
-        # the plant integrates one period, applying commands as they arrive
+    def connect(self, timeout_s: float, backoff_s: float = 0.0, backoff_max_s: float = 0.0,
+                should_stop=None) -> None:
+        """A new connection at once (its own backoff and the TCP handshake take no time
+        here): what was in flight on the old one is lost."""
+        self.connection += 1
+        self.link = _Link(self.faults, self.n, self.wire_name, 0.0, self.seed, self.connection,
+                          self.clock.now())
+        if self.connection > 0:
+            self.endpoint.new_connection()
+            self.stats.reconnects += 1
+        self.connects += 1
+
+    def close(self, graceful: bool = False) -> None:
+        self.link = None
+
+    def poll_state(self) -> StateFrame | None:
+        """The newest state frame that has arrived by now (LinkLost when the connection
+        ended: the plant closed it, or its bytes do not decode: the controller drops it)."""
+        t = self.clock.now()
+        if self.pending_loss is not None:
+            code, text = self.pending_loss
+            self.pending_loss = None
+            raise LinkLost(text, code)
+        k = nearest_ticks(t / self.T)
+        if k != self._published:      # the frame of the tick boundary, before the controller
+            self._published = k
+            if (k * self.n_sub) % self.per_frame == 0:
+                self.publish(t)
+        try:
+            return self.link.receive_state(t, self.stats)
+        except RemoteProtocolError as exc:   # the controller drops the connection
+            self.stats.undecodable += 1
+            self.stats.link_losses += 1
+            self.link = None
+            self.plant.set_drives(False)
+            self.cmd_time = -np.inf
+            raise LinkLost(f"bad data from the plant: {exc}", exc.code) from None
+
+    def send_command(self, duty, *, ack: int = 0, sim_time_s: float = 0.0,
+                     enable: bool = True) -> CommandFrame:
+        """Sent now (the driver's due time: + latency + transport delay)."""
+        cmd = command_frame(self._seq, duty, ack=ack, sim_time_s=sim_time_s, enable=enable)
+        self._seq += 1
+        self.link.up.send(self.clock.now(), encode(cmd, self.wire_name))
+        self.stats.commands_sent += 1
+        return cmd
+
+    # ------------------------------------------------------------------ plant half
+    def plant_closes(self, reason: str) -> None:
+        self.link = None
+        self.stats.link_losses += 1
+        self.plant.set_drives(False)
+        self.cmd_time = -np.inf
+        self.pending_loss = ("refused" if self.wire_name == "framed" else "link_lost",
+                             f"the plant closed the connection: {reason}")
+
+    def publish(self, ts: float) -> None:
+        if self.link is not None:
+            self.link.down.send(ts, encode(self.endpoint.state_frame(self.plant.state),
+                                           self.wire_name))
+            self.stats.state_frames_sent += 1
+
+    def plant_period(self, k: int) -> None:
+        """The plant integrates period ``k``, applying commands as they arrive."""
+        plant, endpoint, stats = self.plant, self.endpoint, self.stats
+        n_sub, per_frame, h = self.n_sub, self.per_frame, self.h
+        timeout = self.cfg.plant.cmd_timeout_s
+        t = k * self.T
         for i in range(n_sub):
             ts = t + i * h
             if i and (k * n_sub + i) % per_frame == 0:
-                publish(ts)
+                self.publish(ts)
+            link = self.link
             if link is not None:
                 for got, problem in link.receive_commands(ts, stats):
                     if endpoint.duplicate(got):
                         continue
                     new_duty, en, problem = endpoint.decide(got, problem)
                     if new_duty is not None:
-                        cmd_duty, cmd_time = new_duty, ts
+                        self.cmd_duty, self.cmd_time = new_duty, ts
                         stats.commands_applied += 1
                     else:
                         stats.commands_rejected += 1
                     if en != plant.drives_enabled:
                         plant.set_drives(en)
                 if link.lost is not None:
-                    plant_closes(link.lost)
-            if plant.drives_enabled and ts - cmd_time > timeout + 1e-12:
+                    self.plant_closes(link.lost)
+            if plant.drives_enabled and ts - self.cmd_time > timeout + 1e-12:
                 plant.set_drives(False)
                 stats.watchdog_trips += 1
-            plant.step(cmd_duty, h)
-        k += 1
-        if duration > 0 and k * T >= duration - 1e-12:
-            exit_detail = "duration reached"
-            break
-        if duration <= 0 and fw.scenario_done():
-            exit_detail = "scenario done"
-            break
-        if duration <= 0 and fw.state in (State.SAFE_STOP, State.INIT_CHECK) and \
-                fw.sm.ticks_in_state(fw.tick_k) >= idle_end_ticks:
-            exit_detail = (f"stuck in {fw.state.value} for {IDLE_END_S:g} s (no operator "
-                           "in-process to reset it)")
-            break
-        if max_steps is not None and k >= max_steps:
-            break
-    stats.commands_duplicated = endpoint.commands_duplicated
-    stats.commands_missing = endpoint.commands_missing
+            plant.step(self.cmd_duty, h)
+
+
+def run_realtime_sim(cfg: Config, duration_s: float | None = None, *, on_step=None,
+                     max_steps: int | None = None) -> Session:
+    """Run a whole session on simulated realtime with ``cfg.link.faults`` on the link: the
+    controller's loop body (``Executive.run_realtime`` on a SimClock: simulated-realtime
+    pacing, the realtime driver's delays and send rule) over :class:`SimRealtimeLink`.
+
+    ``on_step(k, frame, cmd)``: after tick ``k`` (``frame`` the state the firmware got or
+    None, ``cmd`` the command it sent in that tick or None). Returns the Session with
+    ``link_stats`` and ``exit_detail`` added.
+    """
+    from controller_target.executive import Executive
+
+    faults = fault_set(cfg)
+    s = make_session(cfg)
+    stats = LinkStats()
+    clock = SimClock()
+    link = SimRealtimeLink(cfg, s, faults, clock, stats)
+    duration = cfg.scenario.duration_s if duration_s is None else duration_s
+    idle_end_ticks = to_ticks(IDLE_END_S, cfg.controller.period_s)
+
+    def until(out):
+        if duration <= 0 and out.state in (State.SAFE_STOP, State.INIT_CHECK) and \
+                out.ticks_in_state >= idle_end_ticks:
+            return (f"stuck in {out.state.value} for {IDLE_END_S:g} s (no operator "
+                    "in-process to reset it)")
+        return None
+
+    def on_iteration(k, out, sent):
+        if on_step is not None:
+            on_step(k, out.frame, sent[-1] if sent else None)
+        link.plant_period(k)
+
+    loop = Executive(cfg, s.firmware, link, clock=clock, timing=False, max_ticks=max_steps,
+                     until=until, on_iteration=on_iteration, quiet=True)
+    loop.run_realtime(duration)
+    stats.commands_duplicated = s.endpoint.commands_duplicated
+    stats.commands_missing = s.endpoint.commands_missing
     s.link_stats = stats  # type: ignore[attr-defined]
-    s.exit_detail = exit_detail  # type: ignore[attr-defined]
+    s.exit_detail = "" if loop.exit_reason == "max ticks" else loop.exit_reason  # type: ignore[attr-defined]
     return s
 
 
