@@ -43,7 +43,8 @@ import logging
 import queue
 import re
 import threading
-import time
+
+from hil_timing.clock import RealClock
 
 from controller_target.admin_requests import RequestError, parse_request
 
@@ -89,8 +90,9 @@ class AdminServer:
     """Accepts admin clients on its own thread; the executive calls :meth:`service`."""
 
     def __init__(self, host: str, port: int, *, n: int, period_s: float, token: str | None = None,
-                 trace=None) -> None:
+                 trace=None, clock=None) -> None:
         self.host, self.port = host, port
+        self.clock = clock if clock is not None else RealClock()   # snapshot ages, idle order
         self.n, self.period_s = n, period_s
         self.token = token
         self.trace = trace
@@ -108,7 +110,7 @@ class AdminServer:
         self.refused_clients = 0
         # snapshot hand-over: the admin thread asks, the control thread publishes
         self.snapshot_wanted = False
-        self._snapshot: tuple[float, dict] | None = None   # (perf_counter, snapshot)
+        self._snapshot: tuple[float, dict] | None = None   # (clock time, snapshot)
         self._waiters: list = []    # admin-loop futures waiting for the next snapshot
         self._formatted: tuple | None = None   # (snapshot, reply bytes): formatted once
         self._published_state = None
@@ -172,7 +174,7 @@ class AdminServer:
                                      "connections is the limit and this one was idle longest"}
                                     ).encode() + b"\n")
             victim.close()   # no await between the check and the insert below
-        self._open[writer] = time.monotonic()
+        self._open[writer] = self.clock.now()
         self.clients = len(self._open)
         try:
             await self._serve(reader, writer)
@@ -204,7 +206,7 @@ class AdminServer:
                 return
             if writer not in self._open:
                 return  # evicted meanwhile
-            self._open[writer] = time.monotonic()
+            self._open[writer] = self.clock.now()
             if first and _HTTP.match(line):
                 self.bad_requests += 1
                 log.warning("admin: refused an HTTP request (%r); the admin port speaks JSON lines",
@@ -280,7 +282,7 @@ class AdminServer:
         """Serve the newest snapshot, asking the control thread for a fresh one if needed."""
         from controller_target.status import status_reply
         snap = self._snapshot
-        if snap is None or self._settling or time.perf_counter() - snap[0] > STATUS_MAX_AGE_S:
+        if snap is None or self._settling or self.clock.now() - snap[0] > STATUS_MAX_AGE_S:
             # (settling: a change was applied at the last boundary; its consequences, e.g.
             # ESTOP -> SAFE_STOP, show in the next tick's snapshot)
             # the state at the next tick boundary; one snapshot serves every status waiting
@@ -302,7 +304,7 @@ class AdminServer:
         if cached is not None and cached[0] is snap:
             return cached[1]          # one formatting serves every status on this snapshot
         reply = status_reply(snap[1])
-        age = time.perf_counter() - snap[0]
+        age = self.clock.now() - snap[0]
         if age >= SNAPSHOT_WAIT_S:
             reply["snapshot_age_s"] = round(age, 3)  # the loop is not ticking (waiting for the plant)
         data = json.dumps({"ok": True, **reply}, separators=(",", ":")).encode() + b"\n"
@@ -356,6 +358,6 @@ class AdminServer:
     def _publish(self, snapshot, state=None) -> None:
         self.snapshot_wanted = False
         self._published_state = state
-        self._snapshot = (time.perf_counter(), snapshot())
+        self._snapshot = (self.clock.now(), snapshot())
         if self._waiters and self._loop is not None:
             self._loop.call_soon_threadsafe(self._wake_waiters)
