@@ -103,11 +103,7 @@ class PlantLink:
                 sock = socket.create_connection((self.host, self.port),
                                                 timeout=max(0.05, min(1.0, deadline - clock.now())))
                 sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-                sock.settimeout(None)
-                self.sock = sock
-                self._out.clear()
-                self._last_state_seq = None
-                self.decoder = Decoder(FrameKind.STATE, self.n, self.wire)
+                self.adopt(sock)
                 if self.wire is Wire.FRAMED:
                     self._handshake(deadline)
                 break
@@ -127,6 +123,16 @@ class PlantLink:
             clock.sleep_until(clock.now() + delay)
             delay = min(delay * 2, backoff_max_s)
         self.connects += 1
+
+    def adopt(self, sock: socket.socket) -> None:
+        """Use ``sock``, connected to the plant, from now on (a fresh stream: nothing
+        buffered, no state seq seen). ``connect`` calls it; tests pass one end of a
+        socketpair (the framed hello exchange is ``connect``'s, not done here)."""
+        sock.settimeout(None)
+        self.sock = sock
+        self._out.clear()
+        self._last_state_seq = None
+        self.decoder = Decoder(FrameKind.STATE, self.n, self.wire)
 
     def _handshake(self, deadline: float) -> None:
         mine = HelloFrame(self.n, self.period_s, self.mode, Role.CONTROLLER)

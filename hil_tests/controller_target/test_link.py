@@ -1,0 +1,115 @@
+"""The controller's TCP link (controller_target/link.py) over a socketpair, its timeouts and
+connect backoff on an injected clock: framed repeats dropped and counted, gaps counted,
+a closed or mis-speaking peer ends the link with its code. No sleeps."""
+
+from __future__ import annotations
+
+import socket
+
+import numpy as np
+import pytest
+
+from controller_target.link import LinkError, LinkLost, PlantLink
+from hil_timing.clock import SimClock
+from protocol import StateFrame, encode
+
+N = 2
+
+
+class SteppingClock(SimClock):
+    """Every reading moves the time on by ``step`` (a deadline passes without waiting)."""
+
+    def __init__(self, step: float) -> None:
+        super().__init__()
+        self.step = step
+
+    def now(self) -> float:
+        return self.advance(self.step)
+
+
+def state(seq: int, q: float = 0.0) -> StateFrame:
+    return StateFrame(np.full(N, q), np.zeros(N), seq=seq, ack=0, sim_time_s=seq * 1e-3)
+
+
+@pytest.fixture
+def pair():
+    a, b = socket.socketpair()
+    yield a, b
+    a.close()
+    b.close()
+
+
+def link_on(sock, wire="framed", mode="realtime", clock=None) -> PlantLink:
+    link = PlantLink("test", 0, N, wire=wire, mode=mode, clock=clock)
+    link.adopt(sock)
+    return link
+
+
+def test_poll_keeps_the_newest_state_and_counts_repeats_and_gaps(pair):
+    a, b = pair
+    link = link_on(a)
+    b.sendall(b"".join(encode(state(s, q=s), "framed") for s in (0, 1, 1, 2, 5)))
+    newest = link.poll_state()
+    assert newest.seq == 5 and newest.q_rad[0] == 5.0
+    assert link.states_duplicated == 1           # the second seq 1
+    assert link.states_missing == 2              # 3 and 4
+    assert link.poll_state() is None             # nothing more
+
+
+def test_recv_gives_each_state_once_in_order(pair):
+    a, b = pair
+    link = link_on(a, mode="lockstep")
+    seen = []
+    link.on_wire = lambda direction, frame, *data: seen.append((direction, frame.seq))
+    b.sendall(b"".join(encode(state(s), "framed") for s in (7, 7, 8)))
+    assert [link.recv_state(1.0).seq for _ in range(2)] == [7, 8]
+    assert seen == [("downstream", 7), ("downstream", 8)] and link.states_duplicated == 1
+
+
+def test_a_receive_timeout_is_read_on_the_links_clock(pair):
+    a, _ = pair
+    link = link_on(a, clock=SteppingClock(1.0))   # each reading: 1 s later
+    assert link.recv_state(0.5) is None            # the deadline passed: no wait for data
+    assert link.connected
+
+
+def test_the_raw_wire_has_no_seq_to_judge(pair):
+    a, b = pair
+    link = link_on(a, wire="raw")
+    b.sendall(encode(state(0), "raw") * 3)
+    assert link.poll_state() is not None and link.states_duplicated == 0
+
+
+def test_a_closed_peer_and_bad_bytes_end_the_link_with_their_code(pair):
+    a, b = pair
+    link = link_on(a)
+    b.close()
+    with pytest.raises(LinkLost) as lost:
+        link.poll_state()
+    assert lost.value.code == "link_lost" and not link.connected
+    c, d = socket.socketpair()
+    try:
+        link.adopt(c)
+        good = encode(state(1), "framed")
+        d.sendall(good[:-1] + bytes([good[-1] ^ 0xFF]))   # the CRC no longer matches
+        with pytest.raises(LinkLost) as bad:
+            link.poll_state()
+        assert bad.value.code == "crc" and not link.connected
+    finally:
+        c.close()
+        d.close()
+
+
+def test_connect_retries_with_doubling_backoff_until_its_deadline():
+    """Nobody listens: refused at once; the waits (50, 100, 200, 400 ms) pass on the
+    link's SimClock, and the next one would end after the 1 s deadline."""
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()                                       # a port nobody listens on
+    clock = SimClock()
+    link = PlantLink("127.0.0.1", port, N, clock=clock)
+    with pytest.raises(LinkError, match=r"cannot reach the plant at 127.0.0.1:\d+: .*tried for 1 s"):
+        link.connect(1.0, backoff_s=0.05, backoff_max_s=1.0)
+    assert clock.now() == pytest.approx(0.05 + 0.1 + 0.2 + 0.4)
+    assert link.connects == 0 and not link.connected
