@@ -40,7 +40,7 @@ from hil.runners.inprocess import run_lockstep
 from hil_tests.fixtures.make_reference_traces import (PLANT_COLUMNS, SCENARIOS, TICK_COLUMNS,
                                                       reference_path, trace, variants)
 from hil_tests.programs import REPO
-import hil_config.schema as C
+from hil_config import schema as C
 import hil_recording as R
 from hil_recording.reader import read_session
 
