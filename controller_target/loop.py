@@ -327,6 +327,7 @@ class ControllerLoop:
             return self.exit_reason
         pacing.start()
         k = 0
+        connects, last_rx = self.link.connects, clock.now()
         while not self.stop_requested:
             rel = pacing.release(k)
             now, t_s, late = rel.now, rel.t_s, rel.late
@@ -345,8 +346,19 @@ class ControllerLoop:
                     next_connect = clock.now() + backoff
                     backoff = min(2 * backoff, lc.connect_backoff_max_s)
             if self.link.connected:   # (a reconnect polls at once: what came with it counts)
+                if self.link.connects != connects:   # a new connection: its silence starts now
+                    connects, last_rx = self.link.connects, now
                 try:
                     got = self.link.poll_state()
+                    if got is not None:
+                        last_rx = now
+                    elif now - last_rx > lc.silence_timeout_s:
+                        # connected but silent (half-open, a proxy that stopped forwarding):
+                        # the stale-data check has e-stopped long ago; drop it and reconnect
+                        self.link.close()
+                        raise LinkLost(f"no state frame from the plant for "
+                                       f"{now - last_rx:.1f} s (link.silence_timeout_s = "
+                                       f"{lc.silence_timeout_s:g} s); reconnecting", "stale")
                 except LinkLost as exc:
                     self._lost(exc)
                     got = None

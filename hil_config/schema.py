@@ -337,6 +337,10 @@ class LinkConfig:
                                     gt=0.0)
     connect_backoff_max_s: float = _opt(1.0, "controller: longest reconnect delay", unit="s", gt=0.0)
     reconnect: bool = _opt(True, "controller: reconnect after the link is lost")
+    silence_timeout_s: float = _opt(1.0, "controller, realtime: a connected plant that sends no "
+                                    "state frame for this long is dropped as stale and "
+                                    "reconnected (a half-open link, a proxy that stopped "
+                                    "forwarding)", unit="s", gt=0.0)
     via_proxy: bool = _opt(False, "hil up: put the fault proxy (hil proxy) between the two "
                            "programs; inject faults with hil fault add ...")
     proxy_port: int = _opt(50011, "fault proxy data port (0 = any free port)", ge=0, le=65535)
