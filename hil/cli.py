@@ -31,8 +31,8 @@ COMMANDS = [
     ("hil.commands.fault", "fault"),
     ("hil.replay", "replay"),
     ("hil.faults.matrix", "faults"),
-    ("hil.bench", "bench"),
-    ("hil.sweep", "sweep"),
+    ("hil.commands.bench", "bench"),
+    ("hil.commands.sweep", "sweep"),
 ]
 
 
