@@ -6,7 +6,8 @@ import os
 import subprocess
 import sys
 
-from hil.bench import BENCHMARKS, chain_urdf, summary_table
+from hil.bench import BENCHMARKS, chain_urdf
+from hil.commands.bench import summary_table
 from hil_tests.programs import REPO
 
 
