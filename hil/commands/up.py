@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import signal
 import sys
 import tempfile
 import time
@@ -16,9 +15,8 @@ from hil.admin_client import request
 from hil.dash.server import DEFAULT_PORT as DASH_PORT
 from hil.status_line import StatusLine
 from hil.errors import UserError
-from hil.runners.launcher import Launcher, port_holder
-from hil.scenarios.assemble import (apply_variant, effective_config, merge_recording, parse_set, scenario_names,
-                      variant_record_path, with_recording, write_config)
+from hil.runners.launcher import ProgramsRun, run_programs, run_variants, start_viewer
+from hil.scenarios.assemble import effective_config, parse_set, scenario_names
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -61,11 +59,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         f"http://127.0.0.1:PORT/ while the session runs (default port {DASH_PORT}; "
                         "0 = any free port); hil dash does it for a running session")
     p.set_defaults(func=run)
-
-
-def _joints(cfg) -> int:
-    from hil.scenarios.assemble import robot_joint_defaults
-    return len(robot_joint_defaults(cfg)["controller.kp"])
 
 
 def _overrides(args: argparse.Namespace) -> dict:
@@ -118,133 +111,60 @@ def ready_text(admin, token_file: str | None) -> str:
             f"--kp 2=120, hil estop --admin {where}")
 
 
-def run_session(cfg, workdir: Path, *, tty: bool, label: str = "",
-                dash_port: int | None = None) -> tuple[dict, int]:
-    """One plant + controller session; returns (merged report, exit code)."""
-    if cfg.record.path:
-        from hil_recording import RecordPathError, check_record_path
-        try:
-            check_record_path(cfg.record.path)
-        except RecordPathError as exc:
-            raise UserError(str(exc)) from None
-    workdir.mkdir(parents=True, exist_ok=True)
-    cfg = with_recording(cfg)
-    cfg_path = write_config(cfg, workdir / "session.toml")
-    for port, what in ((cfg.link.port, "plant data"), (cfg.link.admin_port, "controller admin"),
-                       (dash_port, "dash page")):
-        if port and (holder := port_holder(port)):
-            raise UserError(f"port {port} ({what}) is in use by {holder}; stop it, or choose "
-                            f"another port (--port / --admin-port / --dash PORT, 0 = any free "
-                            "port)", exit_code=1)
-    proxy_args = None
-    if cfg.link.faults and not cfg.link.via_proxy:
-        raise UserError(f"link.faults = {list(cfg.link.faults)!r} needs the fault proxy between "
-                        "the two programs: add --via-proxy (or set link.via_proxy = true); "
-                        "faults can also be added live with hil fault add")
-    if cfg.link.via_proxy:
-        host = cfg.link.host
-        from hil.runners.inprocess_rt import fault_set
-        fault_set(cfg, allow_closing=True)   # a bad spec: one message now, not a proxy that fails to start
-        proxy_args = dict(listen=(host, cfg.link.proxy_port),
-                          control=(host, cfg.link.proxy_control_port), n=_joints(cfg),
-                          wire=cfg.link.wire, seed=cfg.plant.seed, faults=tuple(cfg.link.faults))
-        for port, what in ((cfg.link.proxy_port, "fault proxy"),
-                           (cfg.link.proxy_control_port, "fault proxy control")):
-            if port and (holder := port_holder(port)):
-                raise UserError(f"port {port} ({what}) is in use by {holder}; stop it, or set "
-                                "link.proxy_port / link.proxy_control_port (0 = any free port)",
-                                exit_code=1)
-    launcher = Launcher(cfg_path, workdir, proxy_args=proxy_args)
-    hits = {"n": 0, "signal": signal.SIGINT}
+class _Console:
+    """What ``hil up`` shows while the programs run: the fault proxy's and the session's
+    addresses, the tuning page (``--dash``) and the live status line."""
 
-    def on_sigint(signum, frame):
-        hits["n"] += 1
-        hits["signal"] = hits["signal"] if hits["n"] > 1 else signum
-        if hits["n"] > 1:
-            launcher.kill()
-            raise KeyboardInterrupt
-        launcher.interrupt()
+    def __init__(self, tty: bool, dash_port: int | None) -> None:
+        self.tty = tty
+        self.dash_port = dash_port
+        self.dash = None
+        self.status = None
 
-    previous = signal.signal(signal.SIGINT, on_sigint)
-    previous_term = signal.signal(signal.SIGTERM, on_sigint)
-    dash = None
-    try:
-        launcher.start()
+    def started(self, launcher) -> None:
         if launcher.proxy is not None:
             c = launcher.proxy.control
             print(f"hil up: fault proxy on {launcher.proxy.listen[0]}:{launcher.proxy.listen[1]}, "
                   f"control {c[0]}:{c[1]} (hil fault add latency --ms 20 --stream downstream "
                   f"--control {c[0]}:{c[1]})", file=sys.stderr)
         print(ready_text(launcher.admin_address, launcher.token_file), file=sys.stderr, flush=True)
-        if launcher.admin_address is not None:   # hil tune --session DIR reads this
-            (workdir / "admin.json").write_text(json.dumps(
-                {"admin": f"{launcher.admin_address[0]}:{launcher.admin_address[1]}",
-                 "token_file": launcher.token_file}))
-        if dash_port is not None and launcher.admin_address is not None:
+        if self.dash_port is not None and launcher.admin_address is not None:
             from hil.commands.dash import start_dash
-            dash = start_dash(launcher.admin_address, port=dash_port,
-                              token_file=launcher.token_file, prefix="hil up")
-        status = _Status(tty, launcher.admin_address)
-        result = launcher.wait(on_poll=status.poll)
-        status.clear()
-    finally:
-        if dash is not None:
-            dash.stop()
-        signal.signal(signal.SIGINT, previous)
-        signal.signal(signal.SIGTERM, previous_term)
-    exit_reason = result.failure
-    if result.interrupted:
-        how = "Ctrl-C" if hits["signal"] == signal.SIGINT else signal.Signals(hits["signal"]).name
-        exit_reason = f"interrupted ({how}): controller and plant stopped, drives disabled"
-    rep = R.merge(result.controller_report, result.plant_stats, mode=cfg.link.mode,
-                  scenario=label or cfg.scenario.name, exit_reason=exit_reason)
-    merged = merge_recording(cfg, scenario=label or cfg.scenario.name, exit_reason=exit_reason)
-    if merged is not None:
-        print(f"hil up: recorded to {merged} ({merged.stat().st_size / 1e6:.1f} MB); "
-              f"hil replay {merged}", file=sys.stderr)
-    if result.interrupted:
-        code = 128 + hits["signal"]   # 130 for Ctrl-C, 143 for SIGTERM, as a shell reports
-    elif result.failure or rep["exit"] != "ok":
-        code = 1
-    else:
-        code = 0
-    return rep, code
+            self.dash = start_dash(launcher.admin_address, port=self.dash_port,
+                                   token_file=launcher.token_file, prefix="hil up")
+        self.status = _Status(self.tty, launcher.admin_address)
+
+    def poll(self) -> None:
+        self.status.poll()
+
+    def done(self) -> None:
+        self.status.clear()
+
+    def close(self) -> None:
+        if self.dash is not None:
+            self.dash.stop()
+            self.dash = None
+
+
+def _recorded(run: ProgramsRun) -> None:
+    if run.recording is not None:
+        print(f"hil up: recorded to {run.recording} ({run.recording.stat().st_size / 1e6:.1f} MB); "
+              f"hil replay {run.recording}", file=sys.stderr)
 
 
 def run(args: argparse.Namespace) -> int:
     cfg, variants = effective_config(args.config, args.scenario, _overrides(args))
     cfg, viewer = start_viewer(cfg)
+    if viewer is not None and viewer.web_url:
+        print(f"hil up: web viewer: {viewer.web_url}", file=sys.stderr, flush=True)
     try:
         return _run(args, cfg, variants)
     finally:
-        if viewer is not None:
-            keep_serving(viewer)
-
-
-def start_viewer(cfg):
-    """``--viewer spawn|web``: start one viewer here; both programs stream to its URL."""
-    from hil_config.schema import with_overrides
-    from hil_recording.viewer import ViewerError, ViewerProcess
-
-    if cfg.record.viewer not in ("spawn", "web"):
-        return cfg, None
-    try:
-        viewer = ViewerProcess(cfg.record.viewer, grpc_port=cfg.record.grpc_port,
-                               web_port=cfg.record.web_port)
-    except ViewerError as exc:
-        raise UserError(str(exc), exit_code=1) from None
-    if viewer.web_url:
-        print(f"hil up: web viewer: {viewer.web_url}", file=sys.stderr, flush=True)
-    return with_overrides(cfg, {"record.viewer": viewer.url}), viewer
-
-
-def keep_serving(viewer) -> None:
-    """The web viewer lives in this process's child: keep it up until Ctrl-C."""
-    if viewer.mode != "web":
-        return
-    print(f"hil up: the web viewer keeps serving the session at {viewer.web_url}; Ctrl-C to stop",
-          file=sys.stderr, flush=True)
-    viewer.serve_until_interrupted()
+        if viewer is not None and viewer.mode == "web":
+            # the web viewer lives in this process's child: keep it up until Ctrl-C
+            print(f"hil up: the web viewer keeps serving the session at {viewer.web_url}; "
+                  "Ctrl-C to stop", file=sys.stderr, flush=True)
+            viewer.serve_until_interrupted()
 
 
 def _run(args: argparse.Namespace, cfg, variants) -> int:
@@ -254,28 +174,23 @@ def _run(args: argparse.Namespace, cfg, variants) -> int:
     else:
         tmp = workdir = Path(tempfile.mkdtemp(prefix="hil-session-"))
     tty = sys.stderr.isatty() and not args.json
+    console = _Console(tty, args.dash)
+    dash = ((args.dash, "dash page"),)
     try:
         if not variants:
-            rep, code = run_session(cfg, workdir, tty=tty, dash_port=args.dash)
-            print(json.dumps(rep, indent=1) if args.json else R.render(rep))
-            return code
-        results = []
-        code = 0
-        for i, v in enumerate(variants):
-            vcfg = apply_variant(cfg, v)
-            if cfg.record.path:
-                vcfg = with_recording(vcfg, variant_record_path(cfg.record.path, i + 1))
-            rep, vcode = run_session(vcfg, workdir / f"variant{i + 1}", tty=tty,
-                                     label=f"{cfg.scenario.name}: {v.name}", dash_port=args.dash)
-            if (fp := R.fixed_point(vcfg)) is not None:
-                rep["fixed_point"] = fp
-            results.append((v.name, rep))
-            code = max(code, vcode)
+            one = run_programs(cfg, workdir, console=console, extra_ports=dash)
+            _recorded(one)
+            print(json.dumps(one.report, indent=1) if args.json else R.render(one.report))
+            return one.exit_code
+
+        def show(name: str, one: ProgramsRun) -> None:
+            _recorded(one)
             if not args.json:
-                print(R.render(rep))
+                print(R.render(one.report))
                 print()
-            if vcode == 130:
-                break
+
+        results, code = run_variants(cfg, variants, workdir, console=console, extra_ports=dash,
+                                     on_run=show)
         if args.json:
             print(json.dumps({"scenario": cfg.scenario.name, "mode": cfg.link.mode,
                               "variants": [{"name": n, **r} for n, r in results],

@@ -1,4 +1,6 @@
-"""Start the plant and the controller as two OS processes, supervise them, stop them in order.
+"""Start the plant and the controller as two OS processes, supervise them, stop them in order;
+and ``hil up``'s whole run of one configuration on them (:func:`run_programs`: checks, the
+optional fault proxy, Ctrl-C/SIGTERM, the merged report and recording, the exit code).
 
 Children run in their own process group, so a terminal Ctrl-C reaches only ``hil``, which
 then stops the controller first (its last command disables the drives), then the plant.
@@ -16,6 +18,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable, Protocol
 
 from hil.errors import UserError
 
@@ -147,7 +150,9 @@ def port_holder(port: int) -> str | None:
 
 
 @dataclass
-class RunResult:
+class LaunchResult:
+    """What the two programs left when they stopped: their reports, exit codes and stderr."""
+
     controller_report: dict | None
     plant_stats: dict | None
     controller_code: int | None
@@ -219,7 +224,7 @@ class Launcher:
     def interrupt(self) -> None:
         self._interrupted.set()
 
-    def wait(self, poll_s: float = 0.05, on_poll=None) -> RunResult:
+    def wait(self, poll_s: float = 0.05, on_poll=None) -> LaunchResult:
         """Until the controller ends (its duration or scenario), a child dies, or interrupt()."""
         assert self.plant is not None and self.controller is not None
         failure = None
@@ -237,7 +242,7 @@ class Launcher:
             time.sleep(poll_s)
         return self.stop(failure)
 
-    def stop(self, failure: str | None = None) -> RunResult:
+    def stop(self, failure: str | None = None) -> LaunchResult:
         """Controller first (drives off), then the plant; collect what they wrote."""
         c_code = self.controller.stop() if self.controller else None
         if self.proxy is not None:
@@ -245,7 +250,7 @@ class Launcher:
         p_code = self.plant.stop() if self.plant else None
         if failure is None and c_code not in (0, None) and not self._interrupted.is_set():
             failure = f"the controller exited with code {c_code}: {self.controller.last_error()}"
-        return RunResult(_read_json(self.report_path), _read_json(self.stats_path), c_code, p_code,
+        return LaunchResult(_read_json(self.report_path), _read_json(self.stats_path), c_code, p_code,
                          self._interrupted.is_set(), failure,
                          list(self.plant.err) if self.plant else [],
                          list(self.controller.err) if self.controller else [])
@@ -261,3 +266,206 @@ def _read_json(path: Path) -> dict | None:
         return json.loads(path.read_text())
     except (OSError, ValueError):
         return None
+
+
+# ---------------------------------------------------------------- hil up: one configuration
+class Console(Protocol):
+    """What the caller shows while :func:`run_programs` runs (``hil up`` prints; a test may
+    record). ``started`` once both programs are ready, ``poll`` while they run, ``done`` when
+    they stopped of themselves or by Ctrl-C, ``close`` always, last."""
+
+    def started(self, launcher: "Launcher") -> None: ...
+    def poll(self) -> None: ...
+    def done(self) -> None: ...
+    def close(self) -> None: ...
+
+
+class _Quiet:
+    def started(self, launcher: "Launcher") -> None:
+        pass
+
+    def poll(self) -> None:
+        pass
+
+    def done(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass
+class ProgramsRun:
+    """One configuration run on the two programs: the merged report (``hil up --json``), the
+    exit code ``hil up`` ends with, the merged recording (None: not recorded or not merged)."""
+
+    report: dict
+    exit_code: int
+    recording: Path | None = None
+
+
+def _joints(cfg) -> int:
+    from hil.scenarios.assemble import robot_joint_defaults
+    return len(robot_joint_defaults(cfg)["controller.kp"])
+
+
+def _check_ports(ports, advice: str) -> None:
+    for port, what in ports:
+        if port and (holder := port_holder(port)):
+            raise UserError(f"port {port} ({what}) is in use by {holder}; stop it, or {advice}",
+                            exit_code=1)
+
+
+def proxy_args_of(cfg) -> dict | None:
+    """The fault proxy's arguments for ``link.via_proxy`` (None without it); a bad
+    ``link.faults`` or a proxy port in use is one message now, not a proxy that fails."""
+    if cfg.link.faults and not cfg.link.via_proxy:
+        raise UserError(f"link.faults = {list(cfg.link.faults)!r} needs the fault proxy between "
+                        "the two programs: add --via-proxy (or set link.via_proxy = true); "
+                        "faults can also be added live with hil fault add")
+    if not cfg.link.via_proxy:
+        return None
+    host = cfg.link.host
+    from hil.runners.inprocess_rt import fault_set
+    fault_set(cfg, allow_closing=True)   # a bad spec: one message now, not a proxy that fails to start
+    args = dict(listen=(host, cfg.link.proxy_port), control=(host, cfg.link.proxy_control_port),
+                n=_joints(cfg), wire=cfg.link.wire, seed=cfg.plant.seed,
+                faults=tuple(cfg.link.faults))
+    _check_ports(((cfg.link.proxy_port, "fault proxy"),
+                  (cfg.link.proxy_control_port, "fault proxy control")),
+                 "set link.proxy_port / link.proxy_control_port (0 = any free port)")
+    return args
+
+
+def run_programs(cfg, workdir: Path, *, label: str = "", console: Console | None = None,
+                 extra_ports: tuple = ()) -> ProgramsRun:
+    """Run ``cfg`` on the plant and controller programs until the controller ends (its
+    duration or scenario), a program dies, or Ctrl-C/SIGTERM (a second one kills both).
+
+    ``workdir`` gets the effective config, the programs' reports and logs and, once both are
+    ready, ``admin.json`` (``hil tune --session DIR`` reads it). ``extra_ports`` are
+    (port, what) pairs that must be free too (``hil up --dash``)."""
+    from hil import report as R
+    from hil.scenarios.assemble import with_recording, write_config
+
+    console = console or _Quiet()
+    if cfg.record.path:
+        from hil_recording import RecordPathError, check_record_path
+        try:
+            check_record_path(cfg.record.path)
+        except RecordPathError as exc:
+            raise UserError(str(exc)) from None
+    workdir.mkdir(parents=True, exist_ok=True)
+    cfg = with_recording(cfg)
+    cfg_path = write_config(cfg, workdir / "session.toml")
+    _check_ports(((cfg.link.port, "plant data"), (cfg.link.admin_port, "controller admin"),
+                  *extra_ports),
+                 "choose another port (--port / --admin-port / --dash PORT, 0 = any free port)")
+    launcher = Launcher(cfg_path, workdir, proxy_args=proxy_args_of(cfg))
+    hits = {"n": 0, "signal": signal.SIGINT}
+
+    def on_sigint(signum, frame):
+        hits["n"] += 1
+        hits["signal"] = hits["signal"] if hits["n"] > 1 else signum
+        if hits["n"] > 1:
+            launcher.kill()
+            raise KeyboardInterrupt
+        launcher.interrupt()
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    previous_term = signal.signal(signal.SIGTERM, on_sigint)
+    try:
+        launcher.start()
+        if launcher.admin_address is not None:   # hil tune --session DIR reads this
+            (workdir / "admin.json").write_text(json.dumps(
+                {"admin": f"{launcher.admin_address[0]}:{launcher.admin_address[1]}",
+                 "token_file": launcher.token_file}))
+        console.started(launcher)
+        result = launcher.wait(on_poll=console.poll)
+        console.done()
+    finally:
+        console.close()
+        signal.signal(signal.SIGINT, previous)
+        signal.signal(signal.SIGTERM, previous_term)
+    exit_reason = result.failure
+    if result.interrupted:
+        how = "Ctrl-C" if hits["signal"] == signal.SIGINT else signal.Signals(hits["signal"]).name
+        exit_reason = f"interrupted ({how}): controller and plant stopped, drives disabled"
+    scenario = label or cfg.scenario.name
+    rep = R.merge(result.controller_report, result.plant_stats, mode=cfg.link.mode,
+                  scenario=scenario, exit_reason=exit_reason)
+    merged = merge_recording(cfg, scenario=scenario, exit_reason=exit_reason)
+    if result.interrupted:
+        code = 128 + hits["signal"]   # 130 for Ctrl-C, 143 for SIGTERM, as a shell reports
+    elif result.failure or rep["exit"] != "ok":
+        code = 1
+    else:
+        code = 0
+    return ProgramsRun(rep, code, merged)
+
+
+def run_variants(cfg, variants, workdir: Path, *, console: Console | None = None,
+                 extra_ports: tuple = (),
+                 on_run: Callable[[str, ProgramsRun], None] | None = None
+                 ) -> tuple[list[tuple[str, dict]], int]:
+    """Each ``[[variant]]`` of a scenario in turn (its own workdir ``variantN`` and
+    recording), until one is interrupted by Ctrl-C: ([(name, report)], worst exit code)."""
+    from hil import report as R
+    from hil.scenarios.assemble import apply_variant, variant_record_path, with_recording
+
+    results = []
+    code = 0
+    for i, v in enumerate(variants):
+        vcfg = apply_variant(cfg, v)
+        if cfg.record.path:
+            vcfg = with_recording(vcfg, variant_record_path(cfg.record.path, i + 1))
+        run = run_programs(vcfg, workdir / f"variant{i + 1}", console=console,
+                           label=f"{cfg.scenario.name}: {v.name}", extra_ports=extra_ports)
+        if (fp := R.fixed_point(vcfg)) is not None:
+            run.report["fixed_point"] = fp
+        results.append((v.name, run.report))
+        code = max(code, run.exit_code)
+        if on_run is not None:
+            on_run(v.name, run)
+        if run.exit_code == 130:
+            break
+    return results, code
+
+
+def merge_recording(cfg, *, scenario: str, exit_reason: str | None) -> Path | None:
+    """Merge the session's parts into ``record.path`` (deleting the parts); on failure keep
+    the parts (``hil replay`` reads them too) and say so. Returns the merged file."""
+    from hil_recording import RecordError, merge_parts
+
+    if not cfg.record.path:
+        return None
+    path = Path(cfg.record.path)
+    from robot_model import RobotModel
+
+    n = RobotModel.from_config(type(cfg.robot)(model=cfg.robot.model)).n
+    try:
+        return merge_parts(path, n=n, recording_id=cfg.record.recording_id,
+                           extra={"scenario": scenario, "exit_reason": exit_reason})
+    except RecordError as exc:   # names the cause and the parts, which are kept
+        print(f"hil up: warning: {exc}", file=sys.stderr)
+        return None
+    except (OSError, RuntimeError) as exc:
+        print(f"hil up: warning: could not merge the recording parts into {path}: {exc}; the "
+              f"parts are kept (hil replay {path} reads them)", file=sys.stderr)
+        return None
+
+
+def start_viewer(cfg):
+    """``record.viewer`` spawn|web: start one viewer here for both programs to stream to:
+    (the config pointing at its URL, the viewer), or (cfg, None) for any other value."""
+    from hil_config.schema import with_overrides
+    from hil_recording.viewer import ViewerError, ViewerProcess
+
+    if cfg.record.viewer not in ("spawn", "web"):
+        return cfg, None
+    try:
+        viewer = ViewerProcess(cfg.record.viewer, grpc_port=cfg.record.grpc_port,
+                               web_port=cfg.record.web_port)
+    except ViewerError as exc:
+        raise UserError(str(exc), exit_code=1) from None
+    return with_overrides(cfg, {"record.viewer": viewer.url}), viewer

@@ -7,7 +7,6 @@ plant and the controller can never disagree about n, period, wire or mode.
 from __future__ import annotations
 
 import copy
-import sys
 import tomllib
 import uuid
 from dataclasses import dataclass, field
@@ -158,26 +157,3 @@ def with_recording(cfg: C.Config, path: str | None = None) -> C.Config:
     if path or rc.path:
         overrides["record.path"] = str(Path(path or rc.path).resolve())
     return C.with_overrides(cfg, overrides)
-
-
-def merge_recording(cfg: C.Config, *, scenario: str, exit_reason: str | None) -> Path | None:
-    """Merge the session's parts into ``record.path`` (deleting the parts); on failure keep
-    the parts (``hil replay`` reads them too) and say so. Returns the merged file."""
-    from hil_recording import RecordError, merge_parts
-
-    if not cfg.record.path:
-        return None
-    path = Path(cfg.record.path)
-    from robot_model import RobotModel
-
-    n = RobotModel.from_config(type(cfg.robot)(model=cfg.robot.model)).n
-    try:
-        return merge_parts(path, n=n, recording_id=cfg.record.recording_id,
-                           extra={"scenario": scenario, "exit_reason": exit_reason})
-    except RecordError as exc:   # names the cause and the parts, which are kept
-        print(f"hil up: warning: {exc}", file=sys.stderr)
-        return None
-    except (OSError, RuntimeError) as exc:
-        print(f"hil up: warning: could not merge the recording parts into {path}: {exc}; the "
-              f"parts are kept (hil replay {path} reads them)", file=sys.stderr)
-        return None
