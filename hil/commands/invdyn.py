@@ -14,16 +14,14 @@ PNG plot (``--plot``).
 from __future__ import annotations
 
 import argparse
-import csv
 import math
 from pathlib import Path
 
 import numpy as np
 
-import hil_config.schema as C
-from robot_model import RobotModel, RobotModelError
-from robot_model.trajectory import jtraj
+from robot_model import RobotModel
 
+from hil import invdyn as E
 from hil.errors import UserError
 
 
@@ -61,24 +59,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-# ---------------------------------------------------------------- inputs
-def _model(args: argparse.Namespace) -> RobotModel:
-    cfg = C.load(args.config)
-    robot = cfg.robot
-    name = args.robot or robot.model
-    payload = robot.payload_kg if args.payload_kg is None else args.payload_kg
-    if not math.isfinite(payload) or payload < 0:
-        raise UserError(f"--payload-kg must be >= 0 kg, got {payload!r}")
-    try:
-        m = (RobotModel.puma560(armature=not args.no_armature) if name.lower() == "puma560"
-             else RobotModel.from_urdf(name, armature=not args.no_armature))
-        if payload > 0:
-            m = m.with_payload(payload, robot.payload_com_m)
-    except RobotModelError as exc:
-        raise UserError(str(exc)) from None
-    return m
-
-
+# ---------------------------------------------------------------- arguments
 def _pose(m: RobotModel, text: str, flag: str) -> np.ndarray:
     text = text.strip()
     if text in m.named_poses:
@@ -105,125 +86,11 @@ def _jtraj(m: RobotModel, args: argparse.Namespace) -> tuple[np.ndarray, ...]:
     if steps < 1 or abs(steps * args.dt - args.duration) > 1e-9 * max(1.0, args.duration):
         raise UserError(f"--duration {args.duration:g} s is not a whole number of --dt "
                         f"{args.dt:g} s steps; pick values that divide")
-    t = np.linspace(0.0, args.duration, steps + 1)
-    tr = jtraj(_pose(m, args.q0, "--q0"), _pose(m, args.qf, "--qf"), t)
-    return tr.t, tr.q, tr.qd, tr.qdd
+    return E.jtraj_samples(_pose(m, args.q0, "--q0"), _pose(m, args.qf, "--qf"), args.duration,
+                           steps)
 
 
-def _read_csv(path: Path, n: int) -> dict[str, np.ndarray]:
-    with path.open(newline="", encoding="utf-8") as fh:
-        reader = csv.reader(fh)
-        header = [h.strip() for h in next(reader, [])]
-        rows = [r for r in reader if r and any(c.strip() for c in r)]
-    need = [f"{p}{j}" for p in ("q", "qd", "qdd") for j in range(1, n + 1)]
-    missing = [c for c in need if c not in header]
-    if missing:
-        raise UserError(f"{path}: missing column(s) {', '.join(missing)}; expected a header "
-                        f"with q1..q{n}, qd1..qd{n}, qdd1..qdd{n} (and optionally t), got "
-                        f"{','.join(header) or 'an empty file'}")
-    data = np.empty((len(rows), len(header)))
-    for i, r in enumerate(rows, start=2):
-        if len(r) != len(header):
-            raise UserError(f"{path} line {i}: {len(r)} fields, the header has {len(header)}")
-        for j, cell in enumerate(r):
-            try:
-                data[i - 2, j] = float(cell)
-            except ValueError:
-                raise UserError(f"{path} line {i}, column {header[j]}: {cell!r} is not a "
-                                "number") from None
-    col = {h: k for k, h in enumerate(header)}
-    out = {p: data[:, [col[f"{p}{j}"] for j in range(1, n + 1)]] for p in ("q", "qd", "qdd")}
-    if "t" in col:
-        out["t"] = data[:, col["t"]]
-    return out
-
-
-def _read_npz(path: Path, n: int) -> dict[str, np.ndarray]:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: np.asarray(z[k], dtype=float) for k in z.files}
-    except (ValueError, OSError) as exc:
-        raise UserError(f"cannot read {path} as NPZ: {exc}") from None
-    missing = [k for k in ("q", "qd", "qdd") if k not in arrays]
-    if missing:
-        raise UserError(f"{path}: missing array(s) {', '.join(missing)}; expected q, qd, qdd "
-                        f"of shape (N, {n}) (and optionally t), got {', '.join(arrays) or 'none'}")
-    for k in ("q", "qd", "qdd"):
-        if arrays[k].ndim != 2 or arrays[k].shape[1] != n:
-            raise UserError(f"{path}: array {k} must have shape (N, {n}), got {arrays[k].shape}")
-    return arrays
-
-
-def _input(m: RobotModel, args: argparse.Namespace) -> tuple[np.ndarray, ...]:
-    if args.q0 or args.qf:
-        raise UserError("give either --input FILE or --q0/--qf, not both")
-    path = Path(args.input)
-    try:
-        data = _read_npz(path, m.n) if path.suffix.lower() == ".npz" else _read_csv(path, m.n)
-    except OSError as exc:
-        raise UserError(f"cannot read input file {str(path)!r}: {exc.strerror or exc}") from None
-    q, qd, qdd = data["q"], data["qd"], data["qdd"]
-    if not q.shape == qd.shape == qdd.shape or q.shape[0] == 0:
-        raise UserError(f"{path}: q, qd and qdd must have the same number (>= 1) of samples, "
-                        f"got {q.shape[0]}, {qd.shape[0]}, {qdd.shape[0]}")
-    for k, a in (("q", q), ("qd", qd), ("qdd", qdd)):
-        if not np.isfinite(a).all():
-            r, c = np.argwhere(~np.isfinite(a))[0]
-            raise UserError(f"{path}: {k}{c + 1} of sample {r} is {a[r, c]!r}; every value "
-                            "must be a finite number")
-    t = data.get("t")
-    if t is None:
-        t = np.arange(q.shape[0]) * args.dt
-    elif t.shape != (q.shape[0],) or not np.isfinite(t).all():
-        raise UserError(f"{path}: t must be one finite number per sample")
-    return t, q, qd, qdd
-
-
-# ---------------------------------------------------------------- outputs
-def _write(path: Path, t: np.ndarray, tau: np.ndarray) -> None:
-    n = tau.shape[1]
-    try:
-        if path.suffix.lower() == ".npz":
-            np.savez(path, t=t, tau=tau)
-        else:
-            header = ",".join(["t"] + [f"tau{j}" for j in range(1, n + 1)])
-            np.savetxt(path, np.column_stack([t, tau]), delimiter=",", header=header,
-                       comments="", fmt="%.12g")
-    except OSError as exc:
-        raise UserError(f"cannot write {str(path)!r}: {exc.strerror or exc}") from None
-
-
-def _plot(path: Path, m: RobotModel, t: np.ndarray, q: np.ndarray, tau: np.ndarray,
-          title: str) -> None:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(10, 7.5), dpi=110)
-    FigureCanvasAgg(fig)
-    ax_tau, ax_q = fig.subplots(2, 1, sharex=True, height_ratios=[3, 2])
-    for j in range(m.n):
-        ax_tau.plot(t, tau[:, j], lw=1.4, label=f"joint {j + 1}")
-        ax_q.plot(t, q[:, j], lw=1.4, label=f"q{j + 1}")
-    ax_tau.set_ylabel("joint torque tau [N m]")
-    ax_tau.set_title(title, fontsize=10)
-    ax_tau.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    ax_q.set_ylabel("joint angle q [rad]")
-    ax_q.set_xlabel("time t [s]")
-    ax_q.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    for ax in (ax_tau, ax_q):
-        ax.grid(True, alpha=0.35)
-    fig.tight_layout()
-    try:
-        fig.savefig(path, format="png")
-    except OSError as exc:
-        raise UserError(f"cannot write {str(path)!r}: {exc.strerror or exc}") from None
-
-
-def _sigma_min(m: RobotModel, q: np.ndarray) -> np.ndarray:
-    J = np.stack([m.jacob0(qk) for qk in q])
-    return np.linalg.svd(J, compute_uv=False)[:, -1]
-
-
+# ---------------------------------------------------------------- printing
 def _spans(t: np.ndarray, mask: np.ndarray) -> str:
     idx = np.flatnonzero(mask)
     count = "every sample" if idx.size == mask.size else f"{idx.size} sample(s)"
@@ -231,13 +98,7 @@ def _spans(t: np.ndarray, mask: np.ndarray) -> str:
 
 
 def _lost_motion(m: RobotModel, q_rad: np.ndarray) -> str:
-    """Which joints a singularity involves at one pose ``q_rad`` (n,): the large entries of
-    the right singular vector of jacob0 for its smallest singular value (the joint motion
-    that moves the tool least), e.g. "4, 6" at a PUMA wrist singularity (q5 = 0: the axes
-    of joints 4 and 6 aligned)."""
-    _, s, vt = np.linalg.svd(m.jacob0(q_rad))
-    v = np.abs(vt[len(s) - 1])
-    joints = ", ".join(str(j + 1) for j in np.flatnonzero(v >= 0.25 * v.max()))
+    joints = ", ".join(str(j) for j in E.lost_motion(m, q_rad))
     pose = ", ".join(f"{x:.3g}" for x in q_rad)
     return f"there joint(s) {joints} can turn without moving the tool (q = [{pose}] rad)"
 
@@ -245,11 +106,14 @@ def _lost_motion(m: RobotModel, q_rad: np.ndarray) -> str:
 def run(args: argparse.Namespace) -> int:
     if not math.isfinite(args.dt) or args.dt <= 0:
         raise UserError(f"--dt must be > 0 s, got {args.dt!r}")
-    m = _model(args)
-    t, q, qd, qdd = _input(m, args) if args.input else _jtraj(m, args)
-    tau = m.rne_batch(q, qd, qdd)
-    if args.friction:
-        tau = tau - m.drive.friction(qd)  # (N, n): friction opposes motion
+    m = E.load_robot(args.config, args.robot, args.payload_kg, armature=not args.no_armature)
+    if args.input:
+        if args.q0 or args.qf:
+            raise UserError("give either --input FILE or --q0/--qf, not both")
+        t, q, qd, qdd = E.read_samples(Path(args.input), m.n, args.dt)
+    else:
+        t, q, qd, qdd = _jtraj(m, args)
+    tau = E.torques(m, q, qd, qdd, args.friction)
     peak = m.drive.peak_torque_nm
     what = (f"{m.name} (armature {'on' if m.armature else 'off'}, friction "
             f"{'on' if args.friction else 'off'}"
@@ -260,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
     for j in range(m.n):
         k = int(np.argmax(absmax[:, j]))
         print(f"{j + 1:>5}  {absmax[k, j]:>16.4g}  {t[k]:>9.4g}  {peak[j]:>11.4g}")
-    sig = _sigma_min(m, q)
+    sig = E.sigma_min(m, q)
     near = sig < args.sigma_threshold
     if near.any():
         worst = int(np.argmin(sig))
@@ -277,9 +141,9 @@ def run(args: argparse.Namespace) -> int:
     else:
         print("above the joint peak torque: none")
     if args.out:
-        _write(Path(args.out), t, tau)
+        E.write_torques(Path(args.out), t, tau)
         print(f"wrote {args.out} ({len(t)} rows: t, tau1..tau{m.n})")
     if args.plot:
-        _plot(Path(args.plot), m, t, q, tau, f"hil invdyn: {what}")
+        E.plot_torques(Path(args.plot), m, t, q, tau, f"hil invdyn: {what}")
         print(f"wrote {args.plot}")
     return 0
