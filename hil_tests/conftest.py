@@ -1,4 +1,8 @@
-"""Shared test helpers: free loopback ports, the repo root, and the interpreter to spawn."""
+"""Shared test helpers: free loopback ports, the repo root, the interpreter to spawn, and the
+in-process pieces that tests of the lower packages (controller_target, plant_server,
+hil_recording, ...) need from ``hil`` (a connected plant/controller pair, a whole lockstep
+run, an admin request): those tests import them from here, never ``hil`` itself, so that
+the layering shows and a change in ``hil`` is fixed in one place."""
 
 from __future__ import annotations
 
@@ -17,6 +21,30 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def lockstep_pair(cfg):
+    """One configuration's plant and controller connected in memory, not yet stepped:
+    ``.plant`` (core), ``.endpoint`` (the plant's command rules), ``.firmware`` and
+    ``.controller`` (the firmware's lockstep link); step it with
+    ``cmd = pair.controller.step(k, frame)``, ``frame, _ = pair.endpoint.lockstep(cmd)``."""
+    from hil.runners.inprocess import make_session
+    return make_session(cfg)
+
+
+def run_lockstep(cfg, duration_s: float | None = None, **kwargs):
+    """A whole in-process lockstep run of ``cfg`` through the wire codec (the pair of
+    :func:`lockstep_pair`, stepped; ``on_step``, ``max_steps``, ``recorders`` as
+    ``hil.runners.inprocess.run_lockstep``); returns the stepped pair."""
+    from hil.runners.inprocess import run_lockstep as run
+    return run(cfg, duration_s, **kwargs)
+
+
+def admin_request(address: tuple[str, int], req: dict, **kwargs) -> dict:
+    """One request to a running controller's admin port (with the session token where the
+    command needs it), as ``hil tune`` sends it."""
+    from hil.admin_client import request
+    return request(address, req, **kwargs)
 
 
 @pytest.fixture(scope="session")

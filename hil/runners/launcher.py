@@ -36,23 +36,31 @@ def _die_with_parent() -> None:
 
 
 class Child:
-    """``python -m MODULE ARGS`` with stdout/stderr pumped into lists by threads."""
+    """``python -m MODULE ARGS`` with stdout/stderr pumped into lists by threads.
+
+    ``wait_ready`` blocks until a stdout line contains `` ready`` (the programs print their
+    bound address in it: ``host``/``port``); the tests start the programs with it too.
+    """
 
     def __init__(self, name: str, module: str, args: list[str], echo_stderr=None,
-                 log_path: Path | None = None) -> None:
+                 log_path: Path | None = None, *, env: dict | None = None,
+                 cwd: Path | None = None) -> None:
         self.name = name
         self.cmd = [sys.executable, "-m", module, *args]
         self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True, start_new_session=True, preexec_fn=_die_with_parent,
-                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
+                                     env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})),
+                                     cwd=cwd)
         self.log = open(log_path, "w", encoding="utf-8") if log_path else None
         self.out: list[str] = []
         self.err: list[str] = []
         self.ready_line = ""
         self._ready = threading.Event()
         self._echo = echo_stderr
-        threading.Thread(target=self._pump, args=(self.proc.stdout, True), daemon=True).start()
-        threading.Thread(target=self._pump, args=(self.proc.stderr, False), daemon=True).start()
+        self._pumps = [threading.Thread(target=self._pump, args=(stream, is_stdout), daemon=True)
+                       for stream, is_stdout in ((self.proc.stdout, True), (self.proc.stderr, False))]
+        for t in self._pumps:
+            t.start()
 
     def _pump(self, stream, is_stdout: bool) -> None:
         for line in stream:
@@ -70,6 +78,11 @@ class Child:
                     self._echo(self.name, line.rstrip("\n"))
         if is_stdout:
             self._ready.set()
+
+    def _drain(self, timeout_s: float = 2.0) -> None:
+        """After the process ended: let the pumps read what was still in the pipes."""
+        for t in self._pumps:
+            t.join(timeout_s)
 
     def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> str:
         self._ready.wait(timeout_s)
@@ -94,6 +107,40 @@ class Child:
     def returncode(self) -> int | None:
         return self.proc.poll()
 
+    @property
+    def address(self) -> tuple[str, int] | None:
+        """The ``HOST:PORT`` of the ready line (None before it, or without one)."""
+        return address_of(self.ready_line) if self.ready_line else None
+
+    @property
+    def host(self) -> str | None:
+        return self.address[0] if self.address else None
+
+    @property
+    def port(self) -> int | None:
+        return self.address[1] if self.address else None
+
+    @property
+    def stdout(self) -> str:
+        return "".join(self.out)
+
+    @property
+    def stderr(self) -> str:
+        return "".join(self.err)
+
+    def wait_for_stderr(self, pattern: str, timeout_s: float = 10.0) -> str:
+        """The first stderr line matching the regex ``pattern``, waiting up to ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        rx = re.compile(pattern)
+        while True:
+            for line in list(self.err):
+                if rx.search(line):
+                    return line
+            if time.monotonic() >= deadline:
+                raise TimeoutError(f"{self.name}: no stderr line matching {pattern!r} within "
+                                   f"{timeout_s:g} s:\n" + "".join(self.err[-30:]))
+            time.sleep(0.01)
+
     def signal(self, sig: int) -> None:
         if self.proc.poll() is None:
             try:
@@ -101,19 +148,37 @@ class Child:
             except ProcessLookupError:
                 pass
 
-    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> int:
-        """SIGINT, wait, then SIGKILL: never leave the child running."""
-        self.signal(signal.SIGINT)
+    def wait(self, timeout_s: float | None = None) -> int:
+        """Until the child exits (its code); past ``timeout_s`` kill it and raise
+        :class:`subprocess.TimeoutExpired`."""
+        try:
+            code = self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise
+        self._drain()
+        return code
+
+    def stop(self, sig: int | None = None, timeout_s: float = STOP_TIMEOUT_S) -> int:
+        """``sig`` (default SIGINT), wait, then SIGKILL: never leave the child running."""
+        self.signal(signal.SIGINT if sig is None else sig)
         try:
             self.proc.wait(timeout_s)
         except subprocess.TimeoutExpired:
             self.kill()
+        self._drain()
         return self.proc.returncode
 
     def kill(self) -> None:
         if self.proc.poll() is None:
             self.proc.kill()
             self.proc.wait(5)
+
+    def __enter__(self) -> "Child":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.kill()
 
 
 def address_of(ready_line: str, after: str = "") -> tuple[str, int] | None:

@@ -6,13 +6,13 @@ import time
 
 import pytest
 
-from hil_tests.programs import Program, plant
+from hil_tests.programs import plant, program
 
 
 @pytest.mark.parametrize("mode", ["realtime", "lockstep"])
 def test_a_name_that_does_not_resolve_is_retried_for_the_whole_timeout(mode):
     t0 = time.monotonic()
-    c = Program("controller_target", "--connect", "plant.invalid:50001", "--admin-port", "0",
+    c = program("controller_target", "--connect", "plant.invalid:50001", "--admin-port", "0",
                 "--mode", mode, "--connect-timeout", "1.5")
     assert c.wait(30) == 1
     assert time.monotonic() - t0 >= 1.0   # not 0.2 s (backoff stops before the deadline)
@@ -22,7 +22,7 @@ def test_a_name_that_does_not_resolve_is_retried_for_the_whole_timeout(mode):
 
 
 def test_a_realtime_controller_started_before_its_plant_connects(free_port):
-    c = Program("controller_target", "--connect", f"127.0.0.1:{free_port}", "--admin-port", "0",
+    c = program("controller_target", "--connect", f"127.0.0.1:{free_port}", "--admin-port", "0",
                 "--mode", "realtime", "--duration", "1", "--connect-timeout", "10")
     try:
         time.sleep(1.0)

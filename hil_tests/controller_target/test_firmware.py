@@ -9,7 +9,7 @@ import pytest
 from hil_config.schema import from_dict
 from robot_model import RobotModel
 
-from hil.runners.inprocess import run_lockstep
+from hil_tests.conftest import lockstep_pair, run_lockstep
 
 Q_REF = [0.0, math.pi / 4, -math.pi / 2, 0.0, 0.0, 0.0]
 KP = np.array([100, 150, 80, 40, 30, 20], dtype=float)
@@ -74,9 +74,8 @@ def test_a_15_percent_mass_error_leaves_the_predicted_error():
 
 def test_estop_zeroes_the_duty_within_5_ms_on_the_simulated_clock():
     cfg = from_dict({"scenario": {"duration_s": 1.0}})
-    from hil.runners.inprocess import make_session
     from protocol import Decoder, FrameKind, encode
-    sess = make_session(cfg)
+    sess = lockstep_pair(cfg)
     fw, ctrl, ep = sess.firmware, sess.controller, sess.endpoint
     fw.link_event("link_up", "test")
     frame = ep.state_frame(sess.plant.state)
@@ -98,8 +97,7 @@ def test_estop_zeroes_the_duty_within_5_ms_on_the_simulated_clock():
 
 
 def test_admin_set_validates_and_applies_atomically():
-    from hil.runners.inprocess import make_session
-    fw = make_session(from_dict({})).firmware
+    fw = lockstep_pair(from_dict({})).firmware
     before = fw.kp.copy()
     bad = fw.apply_admin({"cmd": "set", "kp": {"2": 120, "9": 1}})
     assert not bad["ok"] and "joint 9 is out of range; joints are 1..6" in bad["error"]
@@ -118,7 +116,6 @@ def test_admin_set_validates_and_applies_atomically():
 
 
 def test_a_line_waypoint_moves_the_tool_in_a_straight_line():
-    from hil.runners.inprocess import run_lockstep
     from robot_model import RobotModel
     target = [0.4, 0.9, -2.6, 0.3, 0.9, 0.2]
     cfg = from_dict({"scenario": {"q0": "qn", "waypoints": [{"line": target}], "move_s": 1.0,
@@ -140,7 +137,6 @@ def test_a_line_waypoint_moves_the_tool_in_a_straight_line():
 
 
 def test_an_infeasible_line_is_refused_and_the_arm_holds():
-    from hil.runners.inprocess import run_lockstep
     cfg = from_dict({"scenario": {"q0": "qn", "waypoints": [{"line": "qr"}], "move_s": 1.0,
                                   "hold_s": 0.3, "duration_s": 0.5}})
     s = run_lockstep(cfg)
@@ -174,8 +170,7 @@ def test_init_check_that_never_passes_times_out_with_the_reason():
 def test_every_drives_off_state_commands_exact_zero_duty():
     # the plant brakes on all-zero duty (docs/protocol.md): BOOT, INIT_CHECK, SAFE_STOP
     cfg = from_dict({"scenario": {"duration_s": 1.0}})
-    from hil.runners.inprocess import make_session
-    sess = make_session(cfg)
+    sess = lockstep_pair(cfg)
     fw, ctrl, ep = sess.firmware, sess.controller, sess.endpoint
     frame = ep.state_frame(sess.plant.state)
     seen = {}

@@ -58,9 +58,9 @@ def test_whole_tick_delays_pass_the_frames_unchanged():
 
 
 def test_a_smith_predictor_under_half_a_tick_says_so_once(caplog):
-    from hil.runners.inprocess import make_session
+    from hil_tests.conftest import lockstep_pair
     with caplog.at_level(logging.WARNING, logger="controller"):
-        make_session(from_dict({"controller": {"smith": {"enabled": True}}}))
+        lockstep_pair(from_dict({"controller": {"smith": {"enabled": True}}}))
     notes = [r.getMessage() for r in caplog.records if "Smith" in r.getMessage()]
     assert len(notes) == 1 and "0.15 tick(s)" in notes[0], notes
 

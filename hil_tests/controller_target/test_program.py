@@ -6,13 +6,13 @@ import time
 
 import pytest
 
-from hil.admin_client import request
-from hil_tests.programs import Program, plant
+from hil_tests.conftest import admin_request
+from hil_tests.programs import plant, program, ready
 
 
 def controller(port, *args):
-    return Program("controller_target", "--connect", f"127.0.0.1:{port}", "--admin-port", "0",
-                   *args).wait_ready()
+    return ready(program("controller_target", "--connect", f"127.0.0.1:{port}", "--admin-port",
+                         "0", *args))
 
 
 def test_default_scenario_in_lockstep_reports_at_exit(tmp_path):
@@ -46,23 +46,23 @@ def test_estop_reset_and_gain_change_over_the_admin_port(tmp_path):
         c = controller(p.port, "--mode", "lockstep", "--duration", "600", "--report", str(report))
         admin = ("127.0.0.1", int(c.ready_line.split("admin ")[1].split()[0].rsplit(":", 1)[1]))
         deadline = time.monotonic() + 30
-        while request(admin, {"cmd": "status"})["state"] != "RUNNING":
+        while admin_request(admin, {"cmd": "status"})["state"] != "RUNNING":
             assert time.monotonic() < deadline
-        r = request(admin, {"cmd": "set", "kp": {"2": 120}})
+        r = admin_request(admin, {"cmd": "set", "kp": {"2": 120}})
         assert r["ok"] and r["applied"]["kp"]["new"][1] == 120.0
-        bad = request(admin, {"cmd": "set", "kp": {"7": 1}})
+        bad = admin_request(admin, {"cmd": "set", "kp": {"7": 1}})
         assert not bad["ok"] and "out of range" in bad["error"]
-        r = request(admin, {"cmd": "estop"})
+        r = admin_request(admin, {"cmd": "estop"})
         assert r["ok"] and r["state"] in ("ESTOP", "SAFE_STOP")
-        assert request(admin, {"cmd": "status"})["state"] == "SAFE_STOP"
-        refused = request(admin, {"cmd": "start"})
+        assert admin_request(admin, {"cmd": "status"})["state"] == "SAFE_STOP"
+        refused = admin_request(admin, {"cmd": "start"})
         assert not refused["ok"] and "send reset first" in refused["error"]
-        assert request(admin, {"cmd": "reset"})["state"] == "INIT_CHECK"
+        assert admin_request(admin, {"cmd": "reset"})["state"] == "INIT_CHECK"
         deadline = time.monotonic() + 10
-        while request(admin, {"cmd": "status"})["state"] != "READY":
+        while admin_request(admin, {"cmd": "status"})["state"] != "READY":
             assert time.monotonic() < deadline
-        assert request(admin, {"cmd": "start"})["state"] == "RUNNING"
-        garbage = request(admin, {"cmd": "launch"})
+        assert admin_request(admin, {"cmd": "start"})["state"] == "RUNNING"
+        garbage = admin_request(admin, {"cmd": "launch"})
         assert not garbage["ok"] and "unknown cmd" in garbage["error"]
         c.stop()
     rep = json.loads(report.read_text())
@@ -75,7 +75,7 @@ def test_estop_reset_and_gain_change_over_the_admin_port(tmp_path):
 
 
 def test_unreachable_plant_is_one_line_and_exit_1(free_port):
-    c = Program("controller_target", "--connect", f"127.0.0.1:{free_port}", "--admin-port", "0",
+    c = program("controller_target", "--connect", f"127.0.0.1:{free_port}", "--admin-port", "0",
                 "--mode", "lockstep", "--connect-timeout", "1")
     assert c.wait(30) == 1
     assert f"cannot reach the plant at 127.0.0.1:{free_port}: Connection refused (tried for 1 s)" in c.stderr
@@ -83,6 +83,6 @@ def test_unreachable_plant_is_one_line_and_exit_1(free_port):
 
 
 def test_bad_period_flag_says_what_is_expected():
-    c = Program("controller_target", "--period", "fast")
+    c = program("controller_target", "--period", "fast")
     assert c.wait(30) == 2
     assert "period 'fast': expected a duration like 1ms" in c.stderr

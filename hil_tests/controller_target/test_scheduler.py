@@ -33,7 +33,7 @@ def test_an_execution_longer_than_the_period_is_an_overrun():
 
 
 def run(rates, ticks=1500):
-    from hil.runners.inprocess import run_lockstep
+    from hil_tests.conftest import run_lockstep
     cfg = from_dict({"controller": {"rates": rates}, "scenario": {"duration_s": ticks * 1e-3}})
     duties = []
     s = run_lockstep(cfg, on_step=lambda k, f, c: duties.append(c.duty.copy()))

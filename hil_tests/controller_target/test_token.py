@@ -35,15 +35,3 @@ def test_a_readable_token_file_or_a_shared_dir_is_refused(tmp_path, monkeypatch)
         tk.write_token(tk.default_token_path(2), "y" * 32)
     with pytest.raises(tk.TokenError, match="no token file"):
         tk.read_token(tmp_path / "nope.token")
-
-
-def test_the_local_token_is_never_sent_to_another_host(tmp_path, monkeypatch):
-    from hil.admin_client import find_token
-    from hil.errors import UserError
-    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
-    monkeypatch.delenv(tk.ENV_TOKEN, raising=False)
-    tk.write_token(tk.default_token_path(50002), "z" * 32)
-    assert find_token(("127.0.0.1", 50002)) == "z" * 32
-    assert find_token(("localhost", 50002)) == "z" * 32
-    with pytest.raises(UserError, match="on another host: give its session's token"):
-        find_token(("192.0.2.7", 50002))

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from hil.runners.inprocess import run_lockstep
-from hil_tests.programs import REPO, Program, plant
+from hil_tests.programs import REPO, plant, program
 from protocol import encode
 import hil_recording as R
 from hil_config.schema import with_overrides
@@ -133,7 +133,7 @@ def test_check_reports_the_first_divergence_of_an_injected_admin_request(session
 def test_serve_streams_the_recorded_states_to_a_plain_socket_client(session):
     path, _ = session
     frames = read_session(path).wire[R.WIRE_STATE_SENT].frames
-    with Program("hil", "replay", str(path), "--serve", "--port", "0") as server:
+    with program("hil", "replay", str(path), "--serve", "--port", "0") as server:
         server.wait_ready()
         assert "wire=raw n=6 state 48B command 24B mode=lockstep frames=2002" in server.ready_line
         s = socket.create_connection(("127.0.0.1", server.port), timeout=5)
@@ -192,7 +192,7 @@ def test_a_killed_controller_leaves_a_readable_recording_that_says_when(tmp_path
     to within about 100 ms of the kill."""
     session = tmp_path / "k.rrd"
     with plant("--record", str(session)) as p:
-        with Program("controller_target", "--connect", f"127.0.0.1:{p.port}", "--no-admin",
+        with program("controller_target", "--connect", f"127.0.0.1:{p.port}", "--no-admin",
                      "--duration", "600", "--record", str(session)) as c:
             c.wait_ready()
             c.wait_for_stderr("READY -> RUNNING")

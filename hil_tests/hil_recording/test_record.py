@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.runners.inprocess import run_lockstep
+from hil_tests.conftest import run_lockstep
 from hil_tests.programs import REPO, plant
 from protocol import CommandFrame, StateFrame, encode
 import hil_recording as R

@@ -240,10 +240,10 @@ def test_sigterm_exits_cleanly_and_writes_stats(tmp_path):
 
 
 def test_bad_flag_value_is_one_line_without_traceback(tmp_path):
-    from hil_tests.programs import Program
+    from hil_tests.programs import program
     cfg = tmp_path / "bad.toml"
     cfg.write_text("[plant]\nfriction = 'sticky'\n")
-    p = Program("plant_server", "--config", str(cfg))
+    p = program("plant_server", "--config", str(cfg))
     assert p.wait() == 2
     assert "plant.friction = 'sticky': expected one of 'none', 'viscous_coulomb', 'lugre'" in p.stderr
     assert "Traceback" not in p.stderr

@@ -58,11 +58,11 @@ def test_bad_parameters_say_what_is_expected(kw, match):
 
 
 def test_the_firmware_applies_the_thermal_gain_of_its_estimate():
-    from hil.runners.inprocess import make_session
+    from hil_tests.conftest import lockstep_pair
     from hil_config.schema import from_dict
     cfg = from_dict({"controller": {"friction": {"temp_points_c": [25.0, 85.0],
                                                  "gain_points": [1.0, 0.5]}}})
-    fw = make_session(cfg).firmware
+    fw = lockstep_pair(cfg).firmware
     fw.temp_c = np.full(6, 55.0)
     e = np.full(6, 0.05)
     tau = friction_compensation(e, np.zeros(6), np.zeros(6), fw.temp_c, fw.friction_p)
