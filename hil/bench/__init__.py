@@ -147,7 +147,7 @@ def bench_inprocess(quick: bool) -> dict:
 
 
 # ----------------------------------------------------------------------------- two processes
-def _session(overrides: dict, workdir: Path, duration_s: float) -> dict:
+def _two_programs(overrides: dict, workdir: Path, duration_s: float) -> dict:
     """plant + controller processes (no hil up overhead in the figure): the controller report."""
     from hil.scenarios.assemble import effective_config, write_config
     o = {"link.port": 0, "link.admin_port": 0, "scenario.duration_s": duration_s, **overrides}
@@ -206,7 +206,7 @@ def bench_lockstep_tcp(quick: bool, workdir: Path) -> dict:
 
     def full(wire: str) -> Callable[[], float]:
         def one() -> float:
-            rep = _session({"link.mode": "lockstep", "link.wire": wire, **EVERYTHING_ON},
+            rep = _two_programs({"link.mode": "lockstep", "link.wire": wire, **EVERYTHING_ON},
                            workdir / f"lockstep_{wire}", duration)
             return rep["timing"]["ticks"] / rep["timing"]["wall_s"]
         return one
@@ -223,7 +223,7 @@ def bench_lockstep_tcp(quick: bool, workdir: Path) -> dict:
 
 
 def _realtime_once(duration: float, workdir: Path, extra: dict) -> dict:
-    rep = _session({"link.mode": "realtime", "link.wire": "framed", **EVERYTHING_ON,
+    rep = _two_programs({"link.mode": "realtime", "link.wire": "framed", **EVERYTHING_ON,
                     "controller.safety.stale_ticks": 1000, **extra}, workdir, duration)
     t, p = rep["timing"], rep["plant"]
     return {"overrides": extra, "ticks": t["ticks"], "overruns": t["overruns"],
@@ -295,7 +295,7 @@ def bench_scaling(quick: bool, workdir: Path) -> dict:
     for k in ((1, 2) if quick else (1, 2, 4)):
         t0 = time.perf_counter()
         with concurrent.futures.ThreadPoolExecutor(k) as pool:
-            reps = list(pool.map(lambda i: _session({"link.mode": "lockstep"}, workdir / f"s{k}_{i}",
+            reps = list(pool.map(lambda i: _two_programs({"link.mode": "lockstep"}, workdir / f"s{k}_{i}",
                                                     0.5 if quick else 3.0), range(k)))
         total = sum(r["timing"]["ticks"] for r in reps)
         per = [r["timing"]["ticks"] / r["timing"]["wall_s"] for r in reps]

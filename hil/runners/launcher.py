@@ -229,7 +229,8 @@ class LaunchResult:
 
 
 class Launcher:
-    """One session: plant first (wait ready), then the controller (wait ready), supervise."""
+    """One run of the two programs: plant first (wait ready), then the controller (wait
+    ready), supervise."""
 
     def __init__(self, config_path: Path, workdir: Path, *, plant_args: list[str] = (),
                  controller_args: list[str] = (), echo=None, proxy_args: dict | None = None) -> None:
@@ -498,7 +499,7 @@ def run_variants(cfg, variants, workdir: Path, *, console: Console | None = None
 
 
 def merge_recording(cfg, *, scenario: str, exit_reason: str | None) -> Path | None:
-    """Merge the session's parts into ``record.path`` (deleting the parts); on failure keep
+    """Merge the recording's parts into ``record.path`` (deleting the parts); on failure keep
     the parts (``hil replay`` reads them too) and say so. Returns the merged file."""
     from hil_recording import RecordError, merge_parts
 

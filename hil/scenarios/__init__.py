@@ -1,2 +1,2 @@
-"""Built-in scenarios (the ``*.toml`` files here) and assembling a session's effective
+"""Built-in scenarios (the ``*.toml`` files here) and assembling a run's effective
 configuration from a scenario, a config file and ``--set`` overrides (``assemble.py``)."""

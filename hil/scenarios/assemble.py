@@ -1,4 +1,4 @@
-"""Building the effective configuration of a session: file + scenario + command-line flags.
+"""Assembling the effective configuration of a run: file + scenario + command-line flags.
 
 ``hil up`` writes the effective config to one TOML file that both programs read, so that the
 plant and the controller can never disagree about n, period, wire or mode.
@@ -148,8 +148,8 @@ def variant_record_path(path: str, index: int) -> str:
 
 
 def with_recording(cfg: C.Config, path: str | None = None) -> C.Config:
-    """One session's record settings: a fresh recording id shared by both programs and an
-    absolute session path (each program writes its part next to it)."""
+    """One run's record settings: a fresh recording id shared by both programs and an
+    absolute recording path (each program writes its part next to it)."""
     rc = cfg.record
     if not rc.path and rc.viewer == "none":
         return cfg

@@ -73,14 +73,14 @@ def run_config(task: RunTask) -> C.Config:
     return C.with_overrides(cfg, task.overrides, len(defaults["controller.kp"]), defaults)
 
 
-def session_report(session, ticks: int) -> dict:
-    """The ``hil up --json`` report of an in-process session.
+def inprocess_report(pair, ticks: int) -> dict:
+    """The ``hil up --json`` report of an in-process run (the stepped plant/controller pair).
 
     Timing: the tick count; release lateness, round trip and compute time are not measurable
     without the executive's clock (their summaries are empty, values null).
     """
-    cfg = session.cfg
-    fw = session.firmware
+    cfg = pair.cfg
+    fw = pair.firmware
     rep = fw.report()
     empty = LatencyStats().summary_us()
     rep["timing"] = {"ticks": ticks, "overruns": 0, "lateness_us": dict(empty),
@@ -88,9 +88,9 @@ def session_report(session, ticks: int) -> dict:
                      "stale_ticks": fw.stale_ticks, "reconnects": 0}
     rep["duration_s"] = round(fw.t_s + cfg.controller.period_s, 6) if ticks else 0.0
     rep["exit"] = "ok"
-    rep["exit_detail"] = getattr(session, "exit_detail", "") or (
+    rep["exit_detail"] = getattr(pair, "exit_detail", "") or (
         "duration reached" if cfg.scenario.duration_s > 0 else "scenario done")
-    link = getattr(session, "link_stats", None)
+    link = getattr(pair, "link_stats", None)
     out = R.merge(rep, None, mode="lockstep" if link is None else "realtime-sim",
                   scenario=cfg.scenario.name)
     if link is not None:   # link.faults: a simulated-realtime run through the fault models
@@ -98,6 +98,10 @@ def session_report(session, ticks: int) -> dict:
         out["link"] = {"faults": list(cfg.link.faults), **asdict(link)}
         out["timing"]["watchdog_trips"] = link.watchdog_trips
     return out
+
+
+# the old name, for hil_tests/hil/test_inprocess_rt.py until its room moves to the new one
+session_report = inprocess_report
 
 
 def execute(task: RunTask) -> RunResult:
@@ -118,8 +122,8 @@ def execute(task: RunTask) -> RunResult:
     try:
         cfg = run_config(task)
         period = cfg.controller.period_s
-        session = run_session(cfg, on_step=on_step)
-        rep = session_report(session, ticks)
+        pair = run_session(cfg, on_step=on_step)
+        rep = inprocess_report(pair, ticks)
     except Exception as exc:  # noqa: BLE001 - a run's failure is data, not a crash
         return RunResult(task.run_id, "failed", describe(exc), time.perf_counter() - t0)
     return RunResult(task.run_id, "ok", "", time.perf_counter() - t0, rep)

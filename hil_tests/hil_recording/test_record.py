@@ -324,7 +324,7 @@ def test_viewer_web_serves_the_web_viewer_on_localhost(tmp_path):
     cfg.write_text('[record]\nviewer = "web"\ngrpc_port = 0\nweb_port = 0\n')
     p = plant("--config", str(cfg), "--record", str(tmp_path / "w.rrd"))
     try:
-        line = p.wait_for_stderr(r"web viewer http://127\.0\.0\.1:\d+", timeout=20)
+        line = p.wait_for_stderr(r"web viewer http://127\.0\.0\.1:\d+", timeout_s=20)
         import re
         import urllib.request
         url = re.search(r"(http://127\.0\.0\.1:\d+)", line).group(1)
