@@ -7,9 +7,11 @@ the layering shows and a change in ``hil`` is fixed in one place."""
 from __future__ import annotations
 
 import socket
+import struct
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -21,6 +23,35 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+class BlockClient:
+    """A client of a plant on loopback as a Simulink TCP/IP Receive/Send pair is one: socket +
+    struct only, fixed-size float32 blocks (the raw wire)."""
+
+    def __init__(self, port, n=6, timeout=5.0):
+        self.n = n
+        self.s = socket.create_connection(("127.0.0.1", port), timeout=timeout)
+        self.s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+    def read(self, nbytes):
+        buf = b""
+        while len(buf) < nbytes:
+            chunk = self.s.recv(nbytes - len(buf))
+            if not chunk:
+                raise EOFError(f"closed after {len(buf)} of {nbytes} bytes")
+            buf += chunk
+        return buf
+
+    def state(self):
+        v = struct.unpack(f"<{2 * self.n}f", self.read(8 * self.n))
+        return np.array(v[:self.n]), np.array(v[self.n:])
+
+    def send(self, duty):
+        self.s.sendall(struct.pack(f"<{self.n}f", *duty))
+
+    def close(self):
+        self.s.close()
 
 
 def lockstep_pair(cfg):

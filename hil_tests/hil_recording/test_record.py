@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil_tests.conftest import run_lockstep
+from hil_tests.conftest import BlockClient, run_lockstep
 from hil_tests.programs import REPO, plant
 from protocol import CommandFrame, StateFrame, encode
 import hil_recording as R
@@ -260,26 +260,13 @@ def test_the_blueprint_builds_for_any_joint_count(tmp_path):
 
 
 # ---------------------------------------------------------------- real sockets
-class Block:
-    def __init__(self, port):
-        self.s = socket.create_connection(("127.0.0.1", port), timeout=5)
-
-    def read(self, n):
-        buf = b""
-        while len(buf) < n:
-            chunk = self.s.recv(n - len(buf))
-            assert chunk, "closed"
-            buf += chunk
-        return buf
-
-
 def test_the_plant_records_the_exact_bytes_of_its_socket(tmp_path):
     """Byte-exact against the socket: what a plain client received and sent is what the
     plant's part holds, frame for frame (including a rejected command, |duty| > 1)."""
     session = tmp_path / "p.rrd"
     p = plant("--record", str(session))
     try:
-        c = Block(p.port)
+        c = BlockClient(p.port)
         received, sent = [], []
         rng = np.random.default_rng(7)
         for i in range(60):

@@ -15,35 +15,8 @@ from protocol import (CommandFrame, Decoder, FrameKind, HelloFrame, RefuseFrame,
                       encode)
 from robot_model import RobotModel
 
+from hil_tests.conftest import BlockClient
 from hil_tests.programs import plant
-
-
-class BlockClient:
-    """What a Simulink TCP/IP Receive/Send pair does: fixed-size float32 blocks."""
-
-    def __init__(self, port, n=6, timeout=5.0):
-        self.n = n
-        self.s = socket.create_connection(("127.0.0.1", port), timeout=timeout)
-        self.s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-
-    def read(self, nbytes):
-        buf = b""
-        while len(buf) < nbytes:
-            chunk = self.s.recv(nbytes - len(buf))
-            if not chunk:
-                raise EOFError(f"closed after {len(buf)} of {nbytes} bytes")
-            buf += chunk
-        return buf
-
-    def state(self):
-        v = struct.unpack(f"<{2 * self.n}f", self.read(8 * self.n))
-        return np.array(v[:self.n]), np.array(v[self.n:])
-
-    def send(self, duty):
-        self.s.sendall(struct.pack(f"<{self.n}f", *duty))
-
-    def close(self):
-        self.s.close()
 
 
 def lockstep_rollout(port, steps, duty=(0.0,) * 6):
