@@ -21,7 +21,7 @@ from typing import Any, Callable
 import numpy as np
 
 from hil.errors import UserError
-from hil.runners.launcher import Child, address_of
+from hil.runners.launcher import Launcher
 
 BENCHMARKS = ("dynamics", "plant", "codec", "inprocess", "lockstep_tcp", "realtime", "scaling",
               "recording", "proxy", "sweep", "admin")
@@ -148,31 +148,20 @@ def bench_inprocess(quick: bool) -> dict:
 
 # ----------------------------------------------------------------------------- two processes
 def _two_programs(overrides: dict, workdir: Path, duration_s: float) -> dict:
-    """plant + controller processes (no hil up overhead in the figure): the controller report."""
+    """plant + controller processes (no hil up overhead in the figure): the controller report,
+    with the plant's statistics under ``plant``."""
     from hil.scenarios.assemble import effective_config, write_config
     o = {"link.port": 0, "link.admin_port": 0, "scenario.duration_s": duration_s, **overrides}
     cfg, _ = effective_config(None, None, o)
     workdir.mkdir(parents=True, exist_ok=True)
     cfg_path = write_config(cfg, workdir / "bench.toml")
-    plant = Child("plant", "plant_server", ["--config", str(cfg_path), "--stats",
-                                            str(workdir / "plant.json"), "--log-level", "warning"])
-    try:
-        addr = address_of(plant.wait_ready())
-        ctrl = Child("controller", "controller_target",
-                     ["--config", str(cfg_path), "--connect", f"{addr[0]}:{addr[1]}", "--report",
-                      str(workdir / "report.json"), "--no-admin", "--log-level", "warning"])
-        ctrl.wait_ready()
-        code = ctrl.proc.wait(600)
-        if code != 0:
-            raise UserError(f"benchmark controller exited with {code}: {ctrl.last_error()}", 1)
-    finally:
-        plant.stop()
-    rep = json.loads((workdir / "report.json").read_text())
-    try:
-        rep["plant"] = json.loads((workdir / "plant.json").read_text())
-    except (OSError, ValueError):
-        rep["plant"] = {}
-    return rep
+    launcher = Launcher(cfg_path, workdir, plant_args=["--log-level", "warning"],
+                        controller_args=["--no-admin", "--log-level", "warning"])
+    launcher.start()
+    res = launcher.wait(timeout_s=600)
+    if res.failure or res.controller_report is None:
+        raise UserError(f"benchmark run failed: {res.failure or 'no controller report'}", 1)
+    return {**res.controller_report, "plant": res.plant_stats or {}}
 
 
 def _baseline_steps_per_s(steps: int, workdir: Path) -> float:

@@ -290,12 +290,18 @@ class Launcher:
     def interrupt(self) -> None:
         self._interrupted.set()
 
-    def wait(self, poll_s: float = 0.05, on_poll=None) -> LaunchResult:
-        """Until the controller ends (its duration or scenario), a child dies, or interrupt()."""
+    def wait(self, poll_s: float = 0.05, on_poll=None,
+             timeout_s: float | None = None) -> LaunchResult:
+        """Until the controller ends (its duration or scenario), a child dies, interrupt(), or
+        ``timeout_s`` wall-clock seconds passed (a failure)."""
         assert self.plant is not None and self.controller is not None
         failure = None
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
             if self._interrupted.is_set():
+                break
+            if deadline is not None and time.monotonic() > deadline:
+                failure = f"the controller was still running after {timeout_s:g} s"
                 break
             if self.controller.returncode is not None:
                 break
