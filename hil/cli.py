@@ -20,14 +20,19 @@ from hil.errors import UserError
 COMMANDS = [
     ("hil.commands.up", "up"),
     ("hil.commands.tune", "tune"),
+    ("hil.commands.estop", "estop"),
+    ("hil.commands.reset", "reset"),
+    ("hil.commands.start", "start"),
+    ("hil.commands.stop", "stop"),
     ("hil.commands.dash", "dash"),
     ("hil.commands.config", "config"),
     ("hil.commands.invdyn", "invdyn"),
-    ("hil.commands.faults", "proxy, fault"),
+    ("hil.commands.proxy", "proxy"),
+    ("hil.commands.fault", "fault"),
     ("hil.replay", "replay"),
     ("hil.commands.faults_matrix", "faults"),
-    ("hil.bench", "bench"),
-    ("hil.sweep", "sweep"),
+    ("hil.commands.bench", "bench"),
+    ("hil.commands.sweep", "sweep"),
 ]
 
 

@@ -1,11 +1,17 @@
-"""Shared test helpers: free loopback ports, the repo root, and the interpreter to spawn."""
+"""Shared test helpers: free loopback ports, the repo root, the interpreter to spawn, and the
+in-process pieces that tests of the lower packages (controller_target, plant_server,
+hil_recording, ...) need from ``hil`` (a connected plant/controller pair, a whole lockstep
+run, an admin request): those tests import them from here, never ``hil`` itself, so that
+the layering shows and a change in ``hil`` is fixed in one place."""
 
 from __future__ import annotations
 
 import socket
+import struct
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -17,6 +23,59 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+class BlockClient:
+    """A client of a plant on loopback as a Simulink TCP/IP Receive/Send pair is one: socket +
+    struct only, fixed-size float32 blocks (the raw wire)."""
+
+    def __init__(self, port, n=6, timeout=5.0):
+        self.n = n
+        self.s = socket.create_connection(("127.0.0.1", port), timeout=timeout)
+        self.s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+    def read(self, nbytes):
+        buf = b""
+        while len(buf) < nbytes:
+            chunk = self.s.recv(nbytes - len(buf))
+            if not chunk:
+                raise EOFError(f"closed after {len(buf)} of {nbytes} bytes")
+            buf += chunk
+        return buf
+
+    def state(self):
+        v = struct.unpack(f"<{2 * self.n}f", self.read(8 * self.n))
+        return np.array(v[:self.n]), np.array(v[self.n:])
+
+    def send(self, duty):
+        self.s.sendall(struct.pack(f"<{self.n}f", *duty))
+
+    def close(self):
+        self.s.close()
+
+
+def lockstep_pair(cfg):
+    """One configuration's plant and controller connected in memory, not yet stepped:
+    ``.plant`` (core), ``.endpoint`` (the plant's command rules), ``.firmware`` and
+    ``.controller`` (the firmware's lockstep link); step it with
+    ``cmd = pair.controller.step(k, frame)``, ``frame, _ = pair.endpoint.lockstep(cmd)``."""
+    from hil.runners.inprocess import make_session
+    return make_session(cfg)
+
+
+def run_lockstep(cfg, duration_s: float | None = None, **kwargs):
+    """A whole in-process lockstep run of ``cfg`` through the wire codec (the pair of
+    :func:`lockstep_pair`, stepped; ``on_step``, ``max_steps``, ``recorders`` as
+    ``hil.runners.inprocess.run_lockstep``); returns the stepped pair."""
+    from hil.runners.inprocess import run_lockstep as run
+    return run(cfg, duration_s, **kwargs)
+
+
+def admin_request(address: tuple[str, int], req: dict, **kwargs) -> dict:
+    """One request to a running controller's admin port (with the session token where the
+    command needs it), as ``hil tune`` sends it."""
+    from hil.admin_client import request
+    return request(address, req, **kwargs)
 
 
 @pytest.fixture(scope="session")
