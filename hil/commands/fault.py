@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from hil.commands._addresses import DEFAULT_CONTROL, parse_address
+from hil.faults.addresses import DEFAULT_CONTROL, parse_address
 from hil.errors import UserError
 from hil.faults.api import ControlClient
 from hil.faults.spec import (DOWNSTREAM, FAULT_TYPES, SPEC_FIELDS, STREAMS, FaultError, FaultSpec,

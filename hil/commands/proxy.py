@@ -11,7 +11,7 @@ import sys
 
 from protocol import describe_sizes
 
-from hil.commands._addresses import (DEFAULT_CONTROL, DEFAULT_LISTEN, DEFAULT_UPSTREAM,
+from hil.faults.addresses import (DEFAULT_CONTROL, DEFAULT_LISTEN, DEFAULT_UPSTREAM,
                                      exposure_warning, format_address, parse_address)
 from hil.errors import UserError
 from hil.faults.proxy import FaultProxy, ProxyConfig

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from hil.runners.launcher import Child, address_of
 from hil.faults.api import ControlClient
-from hil.commands.faults import format_address
+from hil.faults.addresses import format_address
 from hil.faults.spec import FaultSpec
 
 READY_TIMEOUT_S = 20.0

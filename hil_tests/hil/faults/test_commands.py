@@ -10,7 +10,7 @@ import pytest
 
 from hil.cli import main
 from hil.errors import UserError
-from hil.commands._addresses import exposure_warning, format_address, parse_address
+from hil.faults.addresses import exposure_warning, format_address, parse_address
 from hil.faults.process import ProxyProcess
 
 from hil_tests.hil.faults.conftest import EchoServer, connect, recv_exactly

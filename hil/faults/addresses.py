@@ -1,5 +1,5 @@
 """``HOST:PORT`` flags of the fault proxy's verbs (``hil proxy``, ``hil fault``), and the
-warning for listening off loopback. Not a verb itself."""
+warning for listening off loopback (the proxy process and its verbs share them)."""
 
 from __future__ import annotations
 
