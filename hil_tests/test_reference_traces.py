@@ -36,13 +36,13 @@ import sys
 import numpy as np
 import pytest
 
-from hil.inprocess import run_lockstep
+from hil.runners.inprocess import run_lockstep
 from hil_tests.fixtures.make_reference_traces import (PLANT_COLUMNS, SCENARIOS, TICK_COLUMNS,
                                                       reference_path, trace, variants)
 from hil_tests.programs import REPO
-from protocol import config as C
-from protocol import record as R
-from protocol.record_reader import read_session
+from hil_config import schema as C
+import hil_recording as R
+from hil_recording.reader import read_session
 
 REL_TOL = 1e-12
 RESIDUE = 1e-4    # a firmware joint below this fraction of the largest joint is residue
