@@ -20,8 +20,8 @@ import time
 import numpy as np
 
 from protocol import (CLOSED, NEED_DATA, CommandFrame, Decoder, FrameKind, HelloFrame, Mode,
-                      RefuseFrame, RemoteProtocolError, Role, StateFrame, Wire, check_hello,
-                      encode)
+                      RefuseFrame, RemoteProtocolError, Role, SequenceTracker, StateFrame, Wire,
+                      check_hello, encode)
 from hil_timing.clock import yield_cpu
 
 from controller_target.lockstep import command_frame
@@ -68,9 +68,7 @@ class PlantLink:
         self._out = bytearray()
         self.send_stalls = 0
         self.spin_s = SPIN_S if self.mode is Mode.LOCKSTEP else 0.0
-        self._last_state_seq: int | None = None
-        self.states_duplicated = 0   # framed wire: a state seq seen twice (dropped here)
-        self.states_missing = 0      # framed wire: gaps in the state seq
+        self.state_seq = SequenceTracker()   # framed wire: repeats dropped, gaps counted
 
     MAX_UNSENT = 1 << 16
 
@@ -97,7 +95,7 @@ class PlantLink:
                 sock.settimeout(None)
                 self.sock = sock
                 self._out.clear()
-                self._last_state_seq = None
+                self.state_seq.reset()
                 self.decoder = Decoder(FrameKind.STATE, self.n, self.wire)
                 if self.wire is Wire.FRAMED:
                     self._handshake(deadline)
@@ -228,20 +226,19 @@ class PlantLink:
                 return None
             self._fill(remaining)
 
+    @property
+    def states_duplicated(self) -> int:
+        """Framed wire: state frames whose seq repeated the previous one (dropped here)."""
+        return self.state_seq.duplicated
+
+    @property
+    def states_missing(self) -> int:
+        """Framed wire: state frames skipped by gaps in the seq."""
+        return self.state_seq.missing
+
     def _duplicate(self, frame: StateFrame) -> bool:
         """Framed wire: count gaps and drop repeats of a state seq (raw frames have none)."""
-        if self.wire is Wire.RAW:
-            return False
-        last, self._last_state_seq = self._last_state_seq, frame.seq
-        if last is None:
-            return False
-        gap = (frame.seq - last) & 0xFFFFFFFF
-        if gap == 0:
-            self.states_duplicated += 1
-            return True
-        if gap < 0x80000000:
-            self.states_missing += gap - 1
-        return False
+        return self.wire is Wire.FRAMED and self.state_seq.duplicate(frame.seq)
 
     def recv_state(self, timeout_s: float) -> StateFrame | None:
         """Lockstep: the next state frame, or None after ``timeout_s`` without one."""

@@ -27,7 +27,7 @@ from typing import Callable
 
 import numpy as np
 
-from protocol import CommandFrame, StateFrame, Wire
+from protocol import CommandFrame, SequenceTracker, StateFrame, Wire
 from hil_config.schema import Config
 from protocol.frames import FLAG_DRIVES_ENABLED
 
@@ -58,9 +58,7 @@ class PlantEndpoint:
         self.switch = switch_substeps(cfg, plant.p.physics_rate_hz)
         self.seq = 0
         self.ack = 0
-        self.last_cmd_seq: int | None = None
-        self.commands_duplicated = 0   # framed wire: a command seq seen twice (ignored)
-        self.commands_missing = 0      # framed wire: gaps in the command seq
+        self.cmd_seq = SequenceTracker()   # framed wire: repeats ignored, gaps counted
         self.zero_duty_brake_s = cfg.plant.zero_duty_brake_s
         self.cmd_timeout_s = cfg.plant.cmd_timeout_s
         self.reason = "no controller connected"   # why the drives are in their last state
@@ -173,26 +171,29 @@ class PlantEndpoint:
         self.seq += 1
         return frame
 
+    @property
+    def commands_duplicated(self) -> int:
+        """Framed wire: commands whose seq repeated the previous one (ignored)."""
+        return self.cmd_seq.duplicated
+
+    @property
+    def commands_missing(self) -> int:
+        """Framed wire: commands skipped by gaps in the seq."""
+        return self.cmd_seq.missing
+
+    @property
+    def last_cmd_seq(self) -> int | None:
+        return self.cmd_seq.last
+
     def new_connection(self) -> None:
-        self.last_cmd_seq = None
+        self.cmd_seq.reset()
         self._zero_since_s = None
         self.cmd_t_s = -math.inf
 
     def duplicate(self, frame: CommandFrame | None) -> bool:
         """Framed wire: is this command a repeat of the last one (a buggy sender or link)?
         Counts gaps in the sequence too. The raw wire carries no sequence numbers."""
-        if frame is None or self.wire is Wire.RAW:
-            return False
-        last, self.last_cmd_seq = self.last_cmd_seq, frame.seq
-        if last is None:
-            return False
-        gap = (frame.seq - last) & 0xFFFFFFFF
-        if gap == 0:
-            self.commands_duplicated += 1
-            return True
-        if gap < 0x80000000:
-            self.commands_missing += gap - 1
-        return False
+        return frame is not None and self.wire is Wire.FRAMED and self.cmd_seq.duplicate(frame.seq)
 
     def one_command(self, items: list) -> tuple[CommandFrame | None, str | None] | None:
         """Lockstep takes one command per state frame. ``items``: the (frame, problem) pairs

@@ -12,10 +12,11 @@ from protocol.errors import LocalProtocolError, ProtocolError, RemoteProtocolErr
 from protocol.frames import (CommandFrame, FrameKind, HelloFrame, Mode, RefuseFrame, Role,
                      StateFrame, Wire)
 from protocol.handshake import check_hello
+from protocol.sequence import SequenceTracker
 
 __all__ = [
     "CLOSED", "NEED_DATA", "CommandFrame", "Decoder", "FrameKind", "HelloFrame",
     "LocalProtocolError", "Mode", "Plausibility", "ProtocolError", "RefuseFrame",
-    "RemoteProtocolError", "Role", "StateFrame", "Wire", "check_hello", "describe_sizes",
+    "RemoteProtocolError", "Role", "SequenceTracker", "StateFrame", "Wire", "check_hello", "describe_sizes",
     "encode", "frame_size", "payload_size",
 ]
