@@ -18,6 +18,12 @@ firmware's sensor + compute + actuation latency (``[controller.delays]``, seed 0
 6.2: about 5 + 20 + 100 us), rounded to the substep. In realtime the last valid duty is held
 and :meth:`PlantEndpoint.advance` applies the drive watchdog (``plant.cmd_timeout_s``) and
 the standstill brake before every physics substep, catch-up substeps after a stall included.
+
+The rules of the connection that are about commands live here too, on the same given time:
+the realtime idle timeout (no valid command for ``plant.idle_timeout_s``: the controller slot
+is freed), one command per state frame in lockstep (a controller that runs ahead is closed),
+the lockstep step timeout's diagnosis, and drives off when the controller is gone. The
+shells (``server.py``, the in-process runners) only move bytes and say when.
 """
 
 from __future__ import annotations
@@ -61,12 +67,16 @@ class PlantEndpoint:
         self.cmd_seq = SequenceTracker()   # framed wire: repeats ignored, gaps counted
         self.zero_duty_brake_s = cfg.plant.zero_duty_brake_s
         self.cmd_timeout_s = cfg.plant.cmd_timeout_s
+        self.idle_timeout_s = cfg.plant.idle_timeout_s
+        self.commands_applied = 0    # commands whose duty was taken (drives-off requests too)
+        self.commands_rejected = 0   # |duty| > 1, or a NaN/Inf the decoder flagged
         self.reason = "no controller connected"   # why the drives are in their last state
         self.watchdog_trips = 0
         # realtime: the held command and when (simulated time) the last valid one arrived
         self.duty = np.zeros(self.n)
         self.cmd_t_s = -math.inf
         self._zero_since_s: float | None = None   # start of the current run of all-zero duty
+        self._stream_t_s = -math.inf   # realtime: when the current stream started
         # realtime: called as on_drives(enabled, reason) whenever the drives change state
         self.on_drives: Callable[[bool, str], None] | None = None
 
@@ -90,7 +100,9 @@ class PlantEndpoint:
             problem = f"{problem}; drives disabled until a valid command arrives"
         if problem is not None:
             self.reason = problem
+            self.commands_rejected += 1
             return None, False, problem
+        self.commands_applied += 1
         if self.wire is Wire.FRAMED and not frame.flags & FLAG_DRIVES_ENABLED:
             self.reason = "controller requested drives off"
             return frame.duty, False, None
@@ -126,6 +138,14 @@ class PlantEndpoint:
         self._set_drives(enable, self.reason)
         return problem
 
+    def receive(self, frame: CommandFrame | None, problem: str | None, t_s: float) -> str | None:
+        """Realtime: what the decoder gave at simulated time ``t_s`` (a command, or None and
+        the problem of a frame it skipped): a framed repeat is ignored, anything else goes
+        through :meth:`command`. Returns the problem (a rejected command) or None."""
+        if self.duplicate(frame):
+            return None
+        return self.command(frame, problem, t_s)
+
     def enforce(self, t_s: float) -> None:
         """Realtime, before a physics substep at simulated time ``t_s``: the drive watchdog
         (no valid command for more than ``cmd_timeout_s``) and the standstill brake."""
@@ -145,9 +165,29 @@ class PlantEndpoint:
         the substep where the last command grows too old, not at the end)."""
         state = self.plant.state
         for _ in range(substeps):
-            self.enforce(self.plant.t_s)
-            state = self.plant.step(self.duty, h_s)
+            state = self.substep(h_s)
         return state
+
+    def substep(self, h_s: float, t_s: float | None = None) -> PlantState:
+        """Realtime: one physics substep of ``h_s`` with the held duty, after
+        :meth:`enforce` at ``t_s`` (default: the plant's time)."""
+        self.enforce(self.plant.t_s if t_s is None else t_s)
+        return self.plant.step(self.duty, h_s)
+
+    def stream_started(self, t_s: float) -> None:
+        """Realtime: the controller's stream starts (after the hellos) at simulated ``t_s``:
+        the idle timeout counts from here until its first valid command."""
+        self._stream_t_s = t_s
+
+    def idle(self, t_s: float, peer: str) -> str | None:
+        """Realtime: the reason to close the stream of controller ``peer`` at ``t_s`` (no
+        valid command for ``plant.idle_timeout_s``; 0 = never), or None."""
+        limit = self.idle_timeout_s
+        if limit > 0 and t_s - max(self.cmd_t_s, self._stream_t_s) > limit:
+            return (f"no valid command from controller {peer} for {limit:g} s in realtime "
+                    f"(plant.idle_timeout_s = {limit:g}; a controller that is not driving sends "
+                    "zero duty); closing the connection to free the controller slot")
+        return None
 
     def disconnect(self, reason: str) -> None:
         """The controller is gone: drives off, the held command forgotten."""
@@ -189,6 +229,7 @@ class PlantEndpoint:
         self.cmd_seq.reset()
         self._zero_since_s = None
         self.cmd_t_s = -math.inf
+        self._stream_t_s = -math.inf
 
     def duplicate(self, frame: CommandFrame | None) -> bool:
         """Framed wire: is this command a repeat of the last one (a buggy sender or link)?
@@ -209,6 +250,23 @@ class PlantEndpoint:
                 "state k; for a free-running controller start both programs with --mode "
                 "realtime); none of them was applied")
         return fresh[0] if fresh else None
+
+    def early(self, items: list) -> int:
+        """Lockstep, after a step and before its state frame is sent: how many commands of
+        ``items`` are not framed duplicates. More than none: the controller ran ahead
+        (:meth:`early_reason`), the state is not sent."""
+        return sum(1 for item in items if not self.duplicate(item[0]))
+
+    def early_reason(self) -> str:
+        return (f"controller ran ahead in lockstep: a command arrived before state frame "
+                f"{self.seq - 1} was sent, expected exactly one command per state frame "
+                "(send command k only after receiving state k; for a free-running controller "
+                "start both programs with --mode realtime)")
+
+    def step_timeout_reason(self, timeout_s: float) -> str:
+        """Lockstep: no command for ``plant.step_timeout_s`` after the last state frame."""
+        return (f"no command for {timeout_s:g} s in lockstep (step timeout after state "
+                f"{self.seq - 1})")
 
     def lockstep(self, frame: CommandFrame | None, problem: str | None = None, *,
                  deduplicated: bool = False) -> tuple[StateFrame | None, str | None]:

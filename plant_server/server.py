@@ -1,5 +1,9 @@
 """The TCP shell around the plant core: one controller at a time on 127.0.0.1:50001.
 
+This file moves bytes: it accepts, refuses and closes connections on the asyncio loop and
+gives the data path (``loop.py``: one body, the pacing a policy, the clock passed in) a
+stream on its own socket; every command rule is the endpoint's (``endpoint.py``).
+
 Pacing
 * lockstep: on connect (after the hello exchange on the framed wire) the plant sends the
   current state; each command advances one control period and is answered by the next
@@ -26,7 +30,6 @@ from __future__ import annotations
 import asyncio
 import functools
 import logging
-import math
 import os
 import select
 import socket
@@ -36,31 +39,25 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from protocol import (CLOSED, NEED_DATA, CommandFrame, Decoder, FrameKind, HelloFrame, Mode,
-                      RefuseFrame, RemoteProtocolError, Role, StateFrame, Wire, check_hello,
-                      encode)
+                      RefuseFrame, RemoteProtocolError, Role, Wire, check_hello, encode)
 from hil_timing.clock import RealClock, reduce_timer_slack, yield_cpu
 from hil_config.schema import Config
 from hil_timing.stats import LatencyStats
 
-from plant_server.core import Plant, PlantDiverged
-from plant_server.endpoint import ControllerRanAhead, PlantEndpoint
+from plant_server.core import Plant
+from plant_server.endpoint import PlantEndpoint
+from plant_server.loop import LOCKSTEP_SPIN_S, Lockstep, PlantLoop, Realtime
 
 log = logging.getLogger("plant")
 
 GIL_SWITCH_INTERVAL_S = 100e-6
-IDLE_SPIN_S = 30e-6  # realtime, no controller connected: sleep to this before a substep
-LOCKSTEP_SPIN_S = 1e-3  # lockstep: busy-poll this long for the next command before blocking
 DISCONNECTS_KEPT = 50  # the last disconnects kept for the stats (older ones only counted)
 RECV_CHUNK_BYTES = 65536
-# per physics substep / lockstep wait: read no more while this much is still undecoded, and
-# decode at most this many frames (a flooding client cannot stall the data path; the rest
-# waits in the socket, whose full buffer then blocks the client)
+# per physics substep / lockstep wait: read no more while this much is still undecoded
+# (a flooding client cannot stall the data path; the rest waits in the socket, whose full
+# buffer then blocks the client); how many frames are decoded: loop.py
 MAX_PENDING_BYTES = 4 * RECV_CHUNK_BYTES
-RT_MAX_FRAMES = 64
-LOCKSTEP_MAX_FRAMES = 8
 
 
 @dataclass
@@ -215,7 +212,6 @@ class _RealtimeStream:
         self.lost: str | None = None
         self.closed = False
         self.closing = False      # a close has been handed to the loop thread
-        self.valid_t_s = 0.0      # realtime: simulated time of the last valid command
         self._buf = bytearray(RECV_CHUNK_BYTES)
 
     def receive(self, max_frames: int) -> list:
@@ -321,7 +317,7 @@ class PlantServer:
     """Serve ``plant`` to one controller at a time, paced by ``cfg.link.mode``."""
 
     def __init__(self, cfg: Config, plant: Plant, *, host: str, port: int,
-                 recorder=None) -> None:
+                 recorder=None, clock=None) -> None:
         self.cfg = cfg
         self.plant = plant
         self.n = plant.n
@@ -339,13 +335,26 @@ class PlantServer:
         self._hello = HelloFrame(self.n, self.period_s, self.mode, Role.PLANT)
         self.endpoint = PlantEndpoint(cfg, plant)
         self.endpoint.on_drives = self._drives_changed
-        # realtime shared state (physics thread <-> loop thread); single assignments only
+        # the data path (physics thread or lockstep thread <-> loop thread): loop.py
+        self.clock = clock if clock is not None else RealClock(spin_s=cfg.plant.wake_spin_s,
+                                                               yield_until_s=50e-6)
+        self._state_lock = threading.RLock()
+        self.data = PlantLoop(self.endpoint, self.stats, self, clock=self.clock,
+                              recorder=recorder, lock=self._state_lock,
+                              send_timeout_s=cfg.plant.step_timeout_s)
         self._physics: threading.Thread | None = None
         self._physics_stop = threading.Event()
-        self._state_lock = threading.RLock()
-        self._rt: _RealtimeStream | None = None
         self.failure: str | None = None
         self.bound_port = port
+
+    @property
+    def _rt(self) -> "_RealtimeStream | None":
+        """The stream the data path serves (single assignments only, on either thread)."""
+        return self.data.stream
+
+    @_rt.setter
+    def _rt(self, rt: "_RealtimeStream | None") -> None:
+        self.data.stream = rt
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
@@ -359,7 +368,8 @@ class PlantServer:
             # 5 ms GIL switch interval the loop thread (which sends the state frames) would
             # then wait up to 5 ms: the controller's stale-data limit. 100 us keeps it served.
             sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-            self._physics = threading.Thread(target=self._physics_loop, name="physics", daemon=True)
+            self._physics = threading.Thread(target=self._physics_thread, name="physics",
+                                             daemon=True)
             self._physics.start()
 
     async def wait_closed(self) -> None:
@@ -455,7 +465,8 @@ class PlantServer:
         # in realtime, a lockstep thread per connection in lockstep.
         conn.transport.pause_reading()
         conn.realtime = _RealtimeStream(conn)
-        conn.realtime.valid_t_s = self.plant.t_s  # the idle timeout counts from here
+        with self._state_lock:
+            self.endpoint.stream_started(self.plant.t_s)  # the idle timeout counts from here
         self._rt = conn.realtime
         if self.mode is Mode.LOCKSTEP:
             threading.Thread(target=self._lockstep_thread, args=(conn.realtime,), name="lockstep",
@@ -463,61 +474,30 @@ class PlantServer:
 
     def _lockstep_thread(self, rt: "_RealtimeStream") -> None:
         try:
-            self._lockstep_loop(rt)
+            Lockstep(self.clock, self.cfg.plant.step_timeout_s, LOCKSTEP_SPIN_S).run(self.data, rt)
         except Exception as exc:  # noqa: BLE001 - a data-path bug must not wedge the slot
             if rt.closed:
                 return  # the loop thread closed the stream under us (shutdown, takeover)
             log.exception("lockstep data path failed")
-            self._stream_close_from_thread(rt, f"plant error in the lockstep data path: {exc!r}")
+            self.data.close(rt, f"plant error in the lockstep data path: {exc!r}")
 
-    def _lockstep_loop(self, rt: "_RealtimeStream") -> None:
-        """Lockstep data path: state k out, wait for command k, step, state k + 1 out."""
-        timeout = self.cfg.plant.step_timeout_s
-        with self._state_lock:
-            if self._rt is not rt or rt.closed:
-                return
-            self._send(rt, self.endpoint.state_frame(self.plant.state), self.plant.state)
-        # the step timeout runs from the last state frame sent, whatever trickles in meanwhile
-        # (a byte every 0.3 s, or framed duplicates, must not hold the slot)
-        deadline = time.perf_counter() + timeout
-        while self._rt is rt and rt.lost is None:
-            if not rt.wait(max(0.0, deadline - time.perf_counter()), LOCKSTEP_SPIN_S) or \
-                    time.perf_counter() >= deadline:
-                if self._rt is rt:
-                    self._stream_close_from_thread(rt, (
-                        f"no command for {timeout:g} s in lockstep (step timeout after state "
-                        f"{self.endpoint.seq - 1}); closing the connection, the plant keeps its "
-                        "state"))
-                return
-            with self._state_lock:
-                if self._rt is not rt or rt.closed:
-                    return
-                items = rt.receive(LOCKSTEP_MAX_FRAMES)
-                try:
-                    item = self.endpoint.one_command(items)
-                except ControllerRanAhead as exc:
-                    self.stats.commands += len(items)
-                    self._stream_close_from_thread(rt, f"{exc}; closing the connection, the "
-                                                       "plant keeps its state")
-                    return
-                if item is not None:
-                    if not self._lockstep_command(rt, *item):
-                        return
-                    deadline = time.perf_counter() + timeout
-                if self.failure is not None:
-                    return
-        if rt.lost is not None and self._rt is rt:
-            self._rt = None
-            self.call_on_loop(self._realtime_lost, rt)
+    def _physics_thread(self) -> None:
+        reduce_timer_slack()
+        per_frame = max(1, int(round(self.plant.p.physics_rate_hz / self.cfg.plant.state_rate_hz)))
+        Realtime(self.clock, 1.0 / self.plant.p.physics_rate_hz, per_frame,
+                 spin_s=self.cfg.plant.wake_spin_s).run(self.data, self._physics_stop.is_set)
 
-    def _stream_close_from_thread(self, rt: "_RealtimeStream", reason: str) -> None:
-        """Data-path thread: log ``reason`` and have the loop thread close the connection
-        (once); the stream stops being served at once."""
-        if rt.closing:
-            return
-        rt.closing = True
-        log.warning(reason)
+    # the data path's shell (loop.py), called from its thread --------------------------
+    def close_stream(self, rt: "_RealtimeStream", reason: str) -> None:
+        """Have the loop thread close the connection; the stream is no longer served."""
         self.call_on_loop(self._stream_close, rt, reason)
+
+    def stream_lost(self, rt: "_RealtimeStream") -> None:
+        self.call_on_loop(self._realtime_lost, rt)
+
+    def diverged(self, why: str) -> None:
+        self.failure = why
+        self.call_on_loop(self.fail, why)
 
     def _stream_close(self, rt: "_RealtimeStream", reason: str) -> None:
         if rt.conn.realtime is rt and not rt.conn.closed:
@@ -548,79 +528,8 @@ class PlantServer:
                  conn.peer, reason)
         self._event("disconnect", f"controller {conn.peer} disconnected: {reason}")
 
-    # ------------------------------------------------------------------ commands
-    def _count_command(self, frame: CommandFrame | None) -> None:
-        self.stats.commands += 1
-        if frame is not None and self.recorder is not None:
-            self.recorder.wire_frame("upstream", frame, self.plant.t_s, tick=self.endpoint.seq - 1)
-
-    def _lockstep_command(self, rt: "_RealtimeStream", frame: CommandFrame | None,
-                          problem: str | None) -> bool:
-        """Lockstep thread, under the state lock: step one period, answer with the state.
-        False if the connection is to end (the controller ran ahead, or the plant failed)."""
-        self._count_command(frame)
-        try:
-            state_frame, problem = self.endpoint.lockstep(frame, problem, deduplicated=True)
-        except PlantDiverged as exc:
-            self.failure = str(exc)
-            self.call_on_loop(self.fail, str(exc))
-            return False
-        self._seq_stats()
-        self.stats.steps += 1
-        # a command already here, before the state it should answer was sent, is one ahead
-        early = [it for it in rt.receive(LOCKSTEP_MAX_FRAMES) if not self.endpoint.duplicate(it[0])]
-        if early:
-            self.stats.commands += len(early)
-            self._stream_close_from_thread(rt, (
-                f"controller ran ahead in lockstep: a command arrived before state frame "
-                f"{self.endpoint.seq - 1} was sent, expected exactly one command per state frame "
-                "(send command k only after receiving state k; for a free-running controller "
-                "start both programs with --mode realtime); closing the connection, the plant "
-                "keeps its state"))
-            return False
-        self._send(rt, state_frame, self.plant.state)
-        self._rejected(problem)
-        return True
-
-    def _realtime_command(self, rt: "_RealtimeStream", frame: CommandFrame | None,
-                          problem: str | None) -> None:
-        """Physics thread, under the state lock: hold the duty, switch the drives."""
-        self._count_command(frame)
-        duplicate = self.endpoint.duplicate(frame)
-        self._seq_stats()
-        if duplicate:
-            return
-        problem = self.endpoint.command(frame, problem, self.plant.t_s)
-        if problem is None:
-            rt.valid_t_s = self.plant.t_s
-        self._rejected(problem)
-
-    def _rejected(self, problem: str | None) -> None:
-        if problem is None:
-            return
-        self.stats.rejected_commands += 1
-        if self.stats.rejected_commands <= 3 or self.stats.rejected_commands % 1000 == 0:
-            log.warning("%s (%d rejected so far)", problem, self.stats.rejected_commands)
-        self._event("command_rejected", problem)
-
-    def _seq_stats(self) -> None:
-        self.stats.commands_duplicated = self.endpoint.commands_duplicated
-        self.stats.commands_missing = self.endpoint.commands_missing
-
-    def _send(self, rt: "_RealtimeStream", frame: StateFrame, state=None) -> None:
-        """Lockstep thread: one state frame, on the stream's own socket (every frame must
-        arrive: waits, bounded, for buffer space)."""
-        data = encode(frame, self.wire)
-        rt.send_all(data, self.cfg.plant.step_timeout_s)
-        self.stats.state_frames_sent += 1
-        if self.recorder is not None:
-            self.recorder.wire_frame("downstream", frame, frame.sim_time_s, data, frame.seq)
-            if state is not None:
-                self.recorder.plant_state(frame.seq, state)
-
     def _event(self, kind: str, text: str) -> None:
-        if self.recorder is not None:
-            self.recorder.event(kind, text, self.plant.t_s)
+        self.data.event(kind, text)
 
     # ------------------------------------------------------------------ realtime
     def _drives_changed(self, enabled: bool, reason: str) -> None:
@@ -630,83 +539,6 @@ class PlantServer:
             self._event("watchdog", reason)
         log.info("drives %s: %s", "enabled" if enabled else "disabled", reason)
         self._event("drives", f"drives {'enabled' if enabled else 'disabled'}: {reason}")
-
-    def _physics_loop(self) -> None:
-        reduce_timer_slack()
-        spin = self.cfg.plant.wake_spin_s
-        clock = RealClock(spin_s=spin, yield_until_s=50e-6)
-        h = 1.0 / self.plant.p.physics_rate_hz
-        per_frame = max(1, int(round(self.plant.p.physics_rate_hz / self.cfg.plant.state_rate_hz)))
-        t0 = clock.now()
-        k = 0
-        lat = self.stats.physics_lateness
-        while not self._physics_stop.is_set():
-            deadline = t0 + k * h
-            # busy-wait only while a controller is connected: an idle plant sleeps
-            clock.spin_s = spin if self._rt is not None else min(spin, IDLE_SPIN_S)
-            now = clock.sleep_until(deadline)
-            lat.add(now - deadline)
-            rt = self._rt
-            with self._state_lock:
-                if rt is not None and not rt.closed:
-                    rt = self._serve_realtime(rt)
-                try:
-                    state = self.endpoint.advance(h)
-                except PlantDiverged as exc:
-                    self.call_on_loop(self.fail, str(exc))
-                    return
-                if k % per_frame == 0 and rt is not None and self._rt is rt:
-                    self._send_rt(rt, state, deadline)
-            self.stats.steps += 1
-            if k % per_frame == 0 and self.recorder is not None:
-                self.recorder.plant_state(k // per_frame, state)
-            k += 1
-            behind = clock.now() - (t0 + k * h)
-            if behind > 10 * h:  # fell far behind (VM stall): skip deadlines, keep sim time honest
-                # whole frame periods, so that state frames stay on the 1/state_rate grid
-                skipped = -(-int(behind / h) // per_frame) * per_frame
-                self.stats.physics_overruns += skipped
-                # catch up in simulated time, the drive rules applied at every substep
-                for _ in range(min(skipped, 200 * per_frame)):
-                    with self._state_lock:
-                        try:
-                            self.endpoint.advance(h)
-                        except PlantDiverged as exc:
-                            self.call_on_loop(self.fail, str(exc))
-                            return
-                k += skipped
-
-    def _serve_realtime(self, rt: "_RealtimeStream") -> "_RealtimeStream | None":
-        """Physics thread, under the state lock: take the commands that arrived, and end a
-        stream that was lost or stayed idle. Returns the stream if it is still served."""
-        for frame, problem in rt.receive(RT_MAX_FRAMES):
-            self._realtime_command(rt, frame, problem)
-        if rt.lost is not None:
-            # a new controller's stream may already be installed (the loop thread sets _rt
-            # without this lock): clear only our own
-            if self._rt is rt:
-                self._rt = None
-            self.call_on_loop(self._realtime_lost, rt)
-            return None
-        idle = self.cfg.plant.idle_timeout_s
-        if idle > 0 and self.plant.t_s - rt.valid_t_s > idle and not rt.closing:
-            self._stream_close_from_thread(rt, (
-                f"no valid command from controller {rt.conn.peer} for {idle:g} s in realtime "
-                f"(plant.idle_timeout_s = {idle:g}; a controller that is not driving sends zero "
-                "duty); closing the connection to free the controller slot"))
-        return rt
-
-    def _send_rt(self, rt: "_RealtimeStream", state, deadline: float) -> None:
-        """Physics thread: one state frame, straight onto the socket (dropped if behind)."""
-        frame = self.endpoint.state_frame(state)
-        data = encode(frame, self.wire)
-        if not rt.send(data):
-            self.stats.state_frames_dropped += 1
-            return
-        self.stats.send_lateness.add(time.perf_counter() - deadline)
-        self.stats.state_frames_sent += 1
-        if self.recorder is not None:
-            self.recorder.wire_frame("downstream", frame, frame.sim_time_s, data, frame.seq)
 
     def active_frame_bytes(self) -> int:
         from protocol import frame_size

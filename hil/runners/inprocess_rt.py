@@ -6,8 +6,10 @@ runs keep the realtime semantics of the two programs, on simulated time and ther
 deterministic (the same config and seed give the same bytes):
 
 * the plant integrates substeps of ``1 / plant.physics_rate_hz`` with the last valid
-  command it received (``PlantEndpoint.decide``, as the realtime server); its drive
-  watchdog disables the drives when no valid command arrived for ``plant.cmd_timeout_s``;
+  command it received, through the realtime server's own rules (``PlantEndpoint.receive``
+  and ``PlantEndpoint.substep``): before every substep its drive watchdog disables the
+  drives when no valid command arrived for ``plant.cmd_timeout_s``, and its standstill
+  brake when every duty has been zero for ``plant.zero_duty_brake_s``;
 * every ``1 / plant.state_rate_hz`` it publishes a state frame; the bytes go through the
   downstream fault models (``hil.faults.models``, the proxy's own code) and reach the
   controller at their release time plus ``link.delay_ms`` (whole ticks, as the executive);
@@ -34,8 +36,6 @@ from __future__ import annotations
 
 import heapq
 from dataclasses import dataclass
-
-import numpy as np
 
 from controller_target.safety import State
 from protocol import NEED_DATA, CommandFrame, Decoder, FrameKind, StateFrame, encode
@@ -209,15 +209,12 @@ def run_realtime_sim(cfg: Config, duration_s: float | None = None, *, on_step=No
     latency_s = (d.sensor_us + d.compute_us + d.actuation_us) * 1e-6
     delay_s = transport_delay_s(cfg)       # exact, as the executive (lockstep interpolates)
     stats = LinkStats()
-    timeout = cfg.plant.cmd_timeout_s
     duration = cfg.scenario.duration_s if duration_s is None else duration_s
     idle_end_ticks = int(round(IDLE_END_S / T))
     seed = cfg.plant.seed
     connection = 0
 
     link: _Link | None = _Link(faults, n, wire, delay_s, seed, connection, 0.0)
-    cmd_duty = np.zeros(n)
-    cmd_time = -np.inf
     pending_loss: tuple[str, str] | None = None   # the plant closed: the firmware learns next tick
     fw.link_event("link_up", "in-process link (simulated realtime)")
     seq = 0
@@ -225,11 +222,10 @@ def run_realtime_sim(cfg: Config, duration_s: float | None = None, *, on_step=No
     k = 0
 
     def plant_closes(reason: str) -> None:
-        nonlocal link, pending_loss, cmd_time
+        nonlocal link, pending_loss
         link = None
         stats.link_losses += 1
-        plant.set_drives(False)
-        cmd_time = -np.inf
+        endpoint.disconnect(f"the plant closed the connection: {reason}")
         pending_loss = ("refused" if wire == "framed" else "link_lost",
                         f"the plant closed the connection: {reason}")
 
@@ -261,8 +257,7 @@ def run_realtime_sim(cfg: Config, duration_s: float | None = None, *, on_step=No
                 stats.undecodable += 1
                 stats.link_losses += 1
                 link, frame = None, None
-                plant.set_drives(False)
-                cmd_time = -np.inf
+                endpoint.disconnect(f"the controller dropped the connection: {exc}")
                 fw.link_event(exc.code, f"bad data from the plant: {exc}")
         duty, enable = fw.tick(k, t, frame)
         cmd = None
@@ -281,22 +276,10 @@ def run_realtime_sim(cfg: Config, duration_s: float | None = None, *, on_step=No
                 publish(ts)
             if link is not None:
                 for got, problem in link.receive_commands(ts, stats):
-                    if endpoint.duplicate(got):
-                        continue
-                    new_duty, en, problem = endpoint.decide(got, problem)
-                    if new_duty is not None:
-                        cmd_duty, cmd_time = new_duty, ts
-                        stats.commands_applied += 1
-                    else:
-                        stats.commands_rejected += 1
-                    if en != plant.drives_enabled:
-                        plant.set_drives(en)
+                    endpoint.receive(got, problem, ts)
                 if link.lost is not None:
                     plant_closes(link.lost)
-            if plant.drives_enabled and ts - cmd_time > timeout + 1e-12:
-                plant.set_drives(False)
-                stats.watchdog_trips += 1
-            plant.step(cmd_duty, h)
+            endpoint.substep(h, ts)   # the drive rules at ts, then the physics
         k += 1
         if duration > 0 and k * T >= duration - 1e-12:
             exit_detail = "duration reached"
@@ -313,6 +296,9 @@ def run_realtime_sim(cfg: Config, duration_s: float | None = None, *, on_step=No
             break
     stats.commands_duplicated = endpoint.commands_duplicated
     stats.commands_missing = endpoint.commands_missing
+    stats.commands_applied = endpoint.commands_applied
+    stats.commands_rejected = endpoint.commands_rejected
+    stats.watchdog_trips = endpoint.watchdog_trips
     s.link_stats = stats  # type: ignore[attr-defined]
     s.exit_detail = exit_detail  # type: ignore[attr-defined]
     return s

@@ -221,3 +221,62 @@ def test_raw_one_command_counts_rejected_frames_too(puma):
     _, _, e = make(puma, "raw")
     with pytest.raises(ControllerRanAhead):
         e.one_command([(cmd(np.zeros(6)), None), (None, "command rejected: duty[0] is nan")])
+
+
+def test_receive_ignores_a_framed_repeat_and_counts_what_it_applied(puma):
+    _, plant, e = make(puma, "framed")
+    duty = holding_duty(puma, plant)
+    assert e.receive(cmd(duty, seq=7), None, 0.0) is None
+    assert e.receive(cmd(duty * 2, seq=7), None, 0.0) is None    # a repeat: not taken
+    assert np.array_equal(e.duty, duty)
+    problem = e.receive(None, "command rejected: non-finite duty", 1e-3)
+    assert "drives disabled until a valid command arrives" in problem
+    assert (e.commands_applied, e.commands_rejected, e.commands_duplicated) == (1, 1, 1)
+    assert not plant.drives_enabled
+
+
+def test_substep_applies_the_rules_at_the_time_it_is_given(puma):
+    """The in-process runner gives its own clock's time (k T + i h), not the plant's."""
+    cfg, plant, e = make(puma, "raw")
+    e.receive(cmd(holding_duty(puma, plant)), None, 0.0)
+    e.substep(H_S, t_s=cfg.plant.cmd_timeout_s)           # exactly the limit: allowed
+    assert plant.drives_enabled
+    e.substep(H_S, t_s=cfg.plant.cmd_timeout_s + H_S)     # more: the watchdog
+    assert not plant.drives_enabled and e.watchdog_trips == 1
+
+
+def test_the_idle_timeout_counts_from_the_stream_start_then_from_the_last_valid_command(puma):
+    _, plant, e = make(puma, "raw", idle_timeout_s=3.0)
+    e.new_connection()
+    e.stream_started(10.0)
+    assert e.idle(13.0, "peer") is None
+    assert "for 3 s in realtime" in e.idle(13.001, "peer")
+    e.receive(cmd(np.zeros(6)), None, 12.0)                # a valid (zero) command
+    assert e.idle(15.0, "peer") is None and e.idle(15.001, "peer") is not None
+    e.receive(None, "command rejected: non-finite duty", 14.0)   # not valid: no reset
+    assert e.idle(15.001, "peer") is not None
+
+
+def test_idle_timeout_zero_never_closes(puma):
+    _, _, e = make(puma, "raw", idle_timeout_s=0.0)
+    e.stream_started(0.0)
+    assert e.idle(1e6, "peer") is None
+
+
+def test_disconnect_turns_the_drives_off_and_forgets_the_command(puma):
+    _, plant, e = make(puma, "raw")
+    e.receive(cmd(holding_duty(puma, plant)), None, 0.0)
+    assert plant.drives_enabled
+    e.disconnect("controller gone")
+    assert not plant.drives_enabled and e.reason == "controller gone"
+    assert not e.duty.any() and e.cmd_t_s == -np.inf
+
+
+def test_early_counts_the_commands_that_are_not_repeats(puma):
+    _, plant, e = make(puma, "framed")
+    e.state_frame(plant.state)                  # state 0 on connect
+    e.lockstep(cmd(np.zeros(6), seq=0))         # command 0 -> state 1 (not sent yet)
+    assert e.early([(cmd(np.zeros(6), seq=0), None)]) == 0     # a repeat of the last one
+    assert e.early([(cmd(np.zeros(6), seq=1), None)]) == 1
+    assert e.early_reason().startswith("controller ran ahead in lockstep: a command arrived "
+                                       "before state frame 1 was sent")

@@ -1,0 +1,299 @@
+"""The plant's one loop body: commands in, physics, state frames out, over one stream.
+
+:class:`PlantLoop` is the data path of the plant whatever the pacing: it takes what the
+stream decoded, hands it to the :class:`~plant_server.endpoint.PlantEndpoint` (which owns
+every command rule, on simulated time), steps the physics and writes the state frames. The
+pacing is a policy object that decides when: :class:`Lockstep` steps one control period per
+command received, :class:`Realtime` steps physics substeps at absolute deadlines of the
+clock it is given (a state frame every ``1 / plant.state_rate_hz``, deadlines skipped after
+a stall). Both take the clock as an argument: ``RealClock`` in the server,
+``SimClock`` in the tests, which then run without sleeping.
+
+What the loop needs from its stream (``server._RealtimeStream`` over TCP, a fake in tests):
+``receive(max_frames)`` -> ``[(CommandFrame | None, problem | None)]``, ``send(data)`` ->
+bool (realtime: latest value, False = dropped), ``send_all(data, timeout_s)`` and
+``wait(timeout_s, spin_s)`` (lockstep), and the attributes ``lost``, ``closed``,
+``closing`` and ``conn.peer``. What it needs from its shell (the server), called from the
+data-path thread: ``close_stream(rt, reason)`` and ``stream_lost(rt)`` (the connection is
+closed by the thread that owns it) and ``diverged(why)`` (the simulation cannot go on).
+
+The pacing classes live here until ``hil_timing/pacing.py`` (the controller's) can hold
+both programs' policies.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+from protocol import CommandFrame, StateFrame, encode
+
+from plant_server.core import PlantDiverged
+from plant_server.endpoint import ControllerRanAhead, PlantEndpoint
+
+log = logging.getLogger("plant")
+
+IDLE_SPIN_S = 30e-6  # realtime, no controller connected: sleep to this before a substep
+LOCKSTEP_SPIN_S = 1e-3  # lockstep: busy-poll this long for the next command before blocking
+STALL_SUBSTEPS = 10     # realtime: this far behind the clock (in substeps), skip deadlines
+CATCH_UP_FRAMES = 200   # realtime: at most this many frame periods of catch-up substeps
+# per physics substep / lockstep wait: decode at most this many frames (a flooding client
+# cannot stall the data path; the rest waits in the socket)
+RT_MAX_FRAMES = 64
+LOCKSTEP_MAX_FRAMES = 8
+
+
+class Realtime:
+    """Pacing: physics substeps of ``h_s`` at the clock's absolute deadlines ``t0 + k h``;
+    every ``per_frame``-th substep publishes a state frame. More than
+    ``STALL_SUBSTEPS`` behind (a VM stall), whole frame periods of deadlines are skipped
+    (counted as overruns) and caught up in simulated time, the drive rules applied at every
+    substep. The clock busy-waits ``spin_s`` only while a controller is connected."""
+
+    def __init__(self, clock, h_s: float, per_frame: int, spin_s: float = 0.0,
+                 idle_spin_s: float = IDLE_SPIN_S) -> None:
+        self.clock = clock
+        self.h_s = h_s
+        self.per_frame = per_frame
+        self.spin_s = spin_s
+        self.idle_spin_s = min(spin_s, idle_spin_s)
+
+    def run(self, body: "PlantLoop", stop) -> None:
+        """Until ``stop()`` or the simulation fails."""
+        clock, h, per_frame = self.clock, self.h_s, self.per_frame
+        t0 = clock.now()
+        k = 0
+        lat = body.stats.physics_lateness
+        while not stop():
+            deadline = t0 + k * h
+            clock.spin_s = self.spin_s if body.stream is not None else self.idle_spin_s
+            now = clock.sleep_until(deadline)
+            lat.add(now - deadline)
+            if not body.realtime_substep(h, k // per_frame if k % per_frame == 0 else None,
+                                         deadline):
+                return
+            k += 1
+            behind = clock.now() - (t0 + k * h)
+            if behind > STALL_SUBSTEPS * h:
+                # whole frame periods, so that state frames stay on the 1/state_rate grid
+                skipped = -(-int(behind / h) // per_frame) * per_frame
+                body.stats.physics_overruns += skipped
+                if not body.catch_up(h, min(skipped, CATCH_UP_FRAMES * per_frame)):
+                    return
+                k += skipped
+
+
+class Lockstep:
+    """Pacing: state k out, wait for command k, step one control period, state k + 1 out.
+    No command within ``timeout_s`` of the last state frame sent (whatever trickles in
+    meanwhile: a byte every 0.3 s, or framed duplicates, must not hold the slot) ends the
+    stream. Waiting busy-polls ``spin_s`` first (the stream's ``wait``)."""
+
+    def __init__(self, clock, timeout_s: float, spin_s: float = LOCKSTEP_SPIN_S) -> None:
+        self.clock = clock
+        self.timeout_s = timeout_s
+        self.spin_s = spin_s
+
+    def run(self, body: "PlantLoop", rt) -> None:
+        clock, timeout = self.clock, self.timeout_s
+        if not body.lockstep_start(rt):
+            return
+        deadline = clock.now() + timeout
+        while body.stream is rt and rt.lost is None:
+            if not rt.wait(max(0.0, deadline - clock.now()), self.spin_s) or \
+                    clock.now() >= deadline:
+                if body.stream is rt:
+                    body.close(rt, f"{body.endpoint.step_timeout_reason(timeout)}; closing the "
+                                   "connection, the plant keeps its state")
+                return
+            stepped = body.lockstep_poll(rt)
+            if stepped is None:
+                return
+            if stepped:
+                deadline = clock.now() + timeout
+        body.lockstep_lost(rt)
+
+
+class PlantLoop:
+    """The plant's data path over the current stream, under ``lock`` (shared with the
+    shell's thread, which installs and removes streams)."""
+
+    def __init__(self, endpoint: PlantEndpoint, stats, shell, *, clock, recorder=None,
+                 lock: threading.RLock | None = None, send_timeout_s: float = 1.0) -> None:
+        self.endpoint = endpoint
+        self.plant = endpoint.plant
+        self.wire = endpoint.wire
+        self.stats = stats
+        self.shell = shell
+        self.clock = clock
+        self.recorder = recorder
+        self.lock = lock or threading.RLock()
+        self.stream = None            # the stream served now (single assignments only)
+        self.failure: str | None = None
+        self.send_timeout_s = send_timeout_s   # lockstep: how long a state frame may wait
+
+    # ------------------------------------------------------------------ shared
+    def close(self, rt, reason: str) -> None:
+        """Data-path thread: log ``reason``, have the shell close the stream (once)."""
+        if rt.closing:
+            return
+        rt.closing = True
+        log.warning(reason)
+        self.shell.close_stream(rt, reason)
+
+    def _lost(self, rt) -> None:
+        # a new controller's stream may already be installed (the shell sets it without
+        # the lock): clear only our own
+        if self.stream is rt:
+            self.stream = None
+        self.shell.stream_lost(rt)
+
+    def _diverged(self, exc: PlantDiverged) -> None:
+        self.failure = str(exc)
+        self.shell.diverged(str(exc))
+
+    def _count_command(self, frame: CommandFrame | None) -> None:
+        self.stats.commands += 1
+        if frame is not None and self.recorder is not None:
+            self.recorder.wire_frame("upstream", frame, self.plant.t_s, tick=self.endpoint.seq - 1)
+
+    def _rejected(self, problem: str | None) -> None:
+        if problem is None:
+            return
+        self.stats.rejected_commands += 1
+        if self.stats.rejected_commands <= 3 or self.stats.rejected_commands % 1000 == 0:
+            log.warning("%s (%d rejected so far)", problem, self.stats.rejected_commands)
+        self.event("command_rejected", problem)
+
+    def _seq_stats(self) -> None:
+        self.stats.commands_duplicated = self.endpoint.commands_duplicated
+        self.stats.commands_missing = self.endpoint.commands_missing
+
+    def event(self, kind: str, text: str) -> None:
+        if self.recorder is not None:
+            self.recorder.event(kind, text, self.plant.t_s)
+
+    # ------------------------------------------------------------------ lockstep
+    def lockstep_start(self, rt) -> bool:
+        """The current state, first (False: the stream is no longer ours)."""
+        with self.lock:
+            if self.stream is not rt or rt.closed:
+                return False
+            self._send(rt, self.endpoint.state_frame(self.plant.state), self.plant.state)
+        return True
+
+    def lockstep_poll(self, rt) -> bool | None:
+        """Bytes arrived: step the one command among them. True if stepped, False if there
+        was no whole command yet, None if the stream ends (ran ahead, plant failed)."""
+        with self.lock:
+            if self.stream is not rt or rt.closed:
+                return None
+            items = rt.receive(LOCKSTEP_MAX_FRAMES)
+            try:
+                item = self.endpoint.one_command(items)
+            except ControllerRanAhead as exc:
+                self.stats.commands += len(items)
+                self.close(rt, f"{exc}; closing the connection, the plant keeps its state")
+                return None
+            if item is None:
+                return None if self.failure is not None else False
+            if not self._lockstep_command(rt, *item):
+                return None
+            return None if self.failure is not None else True
+
+    def lockstep_lost(self, rt) -> None:
+        if rt.lost is not None and self.stream is rt:
+            self._lost(rt)
+
+    def _lockstep_command(self, rt, frame: CommandFrame | None, problem: str | None) -> bool:
+        """Under the lock: step one period, answer with the state. False if the connection
+        is to end (the controller ran ahead, or the plant failed)."""
+        self._count_command(frame)
+        try:
+            state_frame, problem = self.endpoint.lockstep(frame, problem, deduplicated=True)
+        except PlantDiverged as exc:
+            self._diverged(exc)
+            return False
+        self._seq_stats()
+        self.stats.steps += 1
+        # a command already here, before the state it should answer was sent, is one ahead
+        early = self.endpoint.early(rt.receive(LOCKSTEP_MAX_FRAMES))
+        if early:
+            self.stats.commands += early
+            self.close(rt, f"{self.endpoint.early_reason()}; closing the connection, the "
+                           "plant keeps its state")
+            return False
+        self._send(rt, state_frame, self.plant.state)
+        self._rejected(problem)
+        return True
+
+    def _send(self, rt, frame: StateFrame, state=None) -> None:
+        """Lockstep: one state frame (every frame must arrive: waits, bounded, for room)."""
+        data = encode(frame, self.wire)
+        rt.send_all(data, self.send_timeout_s)
+        self.stats.state_frames_sent += 1
+        if self.recorder is not None:
+            self.recorder.wire_frame("downstream", frame, frame.sim_time_s, data, frame.seq)
+            if state is not None:
+                self.recorder.plant_state(frame.seq, state)
+
+    # ------------------------------------------------------------------ realtime
+    def realtime_substep(self, h_s: float, frame_index: int | None, deadline: float) -> bool:
+        """One physics substep at ``deadline``: the commands that arrived, the drive rules,
+        the physics; with ``frame_index`` a state frame too. False if the plant failed."""
+        rt = self.stream
+        with self.lock:
+            if rt is not None and not rt.closed:
+                rt = self._serve_realtime(rt)
+            try:
+                state = self.endpoint.substep(h_s)
+            except PlantDiverged as exc:
+                self._diverged(exc)
+                return False
+            if frame_index is not None and rt is not None and self.stream is rt:
+                self._send_rt(rt, state, deadline)
+        self.stats.steps += 1
+        if frame_index is not None and self.recorder is not None:
+            self.recorder.plant_state(frame_index, state)
+        return True
+
+    def catch_up(self, h_s: float, substeps: int) -> bool:
+        """After a stall: ``substeps`` in simulated time, the drive rules at every one."""
+        for _ in range(substeps):
+            with self.lock:
+                try:
+                    self.endpoint.substep(h_s)
+                except PlantDiverged as exc:
+                    self._diverged(exc)
+                    return False
+        return True
+
+    def _serve_realtime(self, rt):
+        """Under the lock: take the commands that arrived, end a stream that was lost or
+        stayed idle. Returns the stream if it is still served."""
+        endpoint = self.endpoint
+        for frame, problem in rt.receive(RT_MAX_FRAMES):
+            self._count_command(frame)
+            problem = endpoint.receive(frame, problem, self.plant.t_s)
+            self._seq_stats()
+            self._rejected(problem)
+        if rt.lost is not None:
+            self._lost(rt)
+            return None
+        if not rt.closing:
+            reason = endpoint.idle(self.plant.t_s, rt.conn.peer)
+            if reason is not None:
+                self.close(rt, reason)
+        return rt
+
+    def _send_rt(self, rt, state, deadline: float) -> None:
+        """One state frame, straight onto the socket (dropped if the client is behind)."""
+        frame = self.endpoint.state_frame(state)
+        data = encode(frame, self.wire)
+        if not rt.send(data):
+            self.stats.state_frames_dropped += 1
+            return
+        self.stats.send_lateness.add(self.clock.now() - deadline)
+        self.stats.state_frames_sent += 1
+        if self.recorder is not None:
+            self.recorder.wire_frame("downstream", frame, frame.sim_time_s, data, frame.seq)
