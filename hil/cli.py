@@ -24,7 +24,7 @@ COMMANDS = [
     ("hil.commands.config", "config"),
     ("hil.commands.invdyn", "invdyn"),
     ("hil.commands.faults", "proxy, fault"),
-    ("hil.replay", "replay"),
+    ("hil.commands.replay", "replay"),
     ("hil.faults.matrix", "faults"),
     ("hil.bench", "bench"),
     ("hil.sweep", "sweep"),

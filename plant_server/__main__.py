@@ -6,8 +6,6 @@ import argparse
 import asyncio
 import json
 import logging
-import os
-import signal
 import sys
 
 from protocol import ProtocolError, describe_sizes
@@ -96,18 +94,7 @@ async def _serve(cfg, args, model, plant, host, recorder, result: dict) -> int:
     except OSError as exc:
         raise ConfigError(f"cannot listen on {host}:{cfg.link.port}: {exc.strerror}; is another plant "
                           "running? choose another --port (0 = any free port)") from None
-    loop = asyncio.get_running_loop()
-    hits = {"n": 0}
-
-    def on_signal(signame: str) -> None:
-        hits["n"] += 1
-        if hits["n"] > 1:
-            log.error("second %s: forcing exit", signame)
-            os._exit(130)
-        server.request_stop(signame)
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, on_signal, sig.name)
+    server.stop_on_signals()
     rates = (f"period={cfg.controller.period_s * 1e3:g}ms" if cfg.link.mode == "lockstep"
              else f"state_rate={cfg.plant.state_rate_hz:g}Hz")
     print(f"plant_server ready: {host}:{server.bound_port} wire={cfg.link.wire} n={model.n} "

@@ -133,6 +133,11 @@ class PlantDiverged(ValueError):
     """The simulation left the physical range (a joint angle beyond 1000 rad or not finite)."""
 
 
+class PlantEnded(Exception):
+    """A plant source has nothing more to give (a recording played to its end): the server
+    stops in order, as on a shutdown request, and exits 0."""
+
+
 MAX_ABS_Q_RAD = 1e3
 
 

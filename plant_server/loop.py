@@ -15,7 +15,8 @@ bool (realtime: latest value, False = dropped), ``send_all(data, timeout_s)`` an
 ``wait(timeout_s, spin_s)`` (lockstep), and the attributes ``lost``, ``closed``,
 ``closing`` and ``conn.peer``. What it needs from its shell (the server), called from the
 data-path thread: ``close_stream(rt, reason)`` and ``stream_lost(rt)`` (the connection is
-closed by the thread that owns it) and ``diverged(why)`` (the simulation cannot go on).
+closed by the thread that owns it), ``diverged(why)`` (the simulation cannot go on) and
+``ended(why)`` (the plant source has nothing more: a recording played to its end).
 
 The pacing classes live here until ``hil_timing/pacing.py`` (the controller's) can hold
 both programs' policies.
@@ -28,7 +29,7 @@ import threading
 
 from protocol import CommandFrame, StateFrame, encode
 
-from plant_server.core import PlantDiverged
+from plant_server.core import PlantDiverged, PlantEnded
 from plant_server.endpoint import ControllerRanAhead, PlantEndpoint
 
 log = logging.getLogger("plant")
@@ -129,7 +130,7 @@ class PlantLoop:
         self.recorder = recorder
         self.lock = lock or threading.RLock()
         self.stream = None            # the stream served now (single assignments only)
-        self.failure: str | None = None
+        self.stopped: str | None = None   # why the data path stopped (plant failed or ended)
         self.send_timeout_s = send_timeout_s   # lockstep: how long a state frame may wait
 
     # ------------------------------------------------------------------ shared
@@ -148,9 +149,12 @@ class PlantLoop:
             self.stream = None
         self.shell.stream_lost(rt)
 
-    def _diverged(self, exc: PlantDiverged) -> None:
-        self.failure = str(exc)
-        self.shell.diverged(str(exc))
+    def _diverged(self, exc: PlantDiverged | PlantEnded) -> None:
+        self.stopped = str(exc)
+        if isinstance(exc, PlantEnded):
+            self.shell.ended(str(exc))
+        else:
+            self.shell.diverged(str(exc))
 
     def _count_command(self, frame: CommandFrame | None) -> None:
         self.stats.commands += 1
@@ -196,10 +200,10 @@ class PlantLoop:
                 self.close(rt, f"{exc}; closing the connection, the plant keeps its state")
                 return None
             if item is None:
-                return None if self.failure is not None else False
+                return None if self.stopped is not None else False
             if not self._lockstep_command(rt, *item):
                 return None
-            return None if self.failure is not None else True
+            return None if self.stopped is not None else True
 
     def lockstep_lost(self, rt) -> None:
         if rt.lost is not None and self.stream is rt:
@@ -211,7 +215,7 @@ class PlantLoop:
         self._count_command(frame)
         try:
             state_frame, problem = self.endpoint.lockstep(frame, problem, deduplicated=True)
-        except PlantDiverged as exc:
+        except (PlantDiverged, PlantEnded) as exc:
             self._diverged(exc)
             return False
         self._seq_stats()
@@ -247,7 +251,7 @@ class PlantLoop:
                 rt = self._serve_realtime(rt)
             try:
                 state = self.endpoint.substep(h_s)
-            except PlantDiverged as exc:
+            except (PlantDiverged, PlantEnded) as exc:
                 self._diverged(exc)
                 return False
             if frame_index is not None and rt is not None and self.stream is rt:
@@ -263,7 +267,7 @@ class PlantLoop:
             with self.lock:
                 try:
                     self.endpoint.substep(h_s)
-                except PlantDiverged as exc:
+                except (PlantDiverged, PlantEnded) as exc:
                     self._diverged(exc)
                     return False
         return True

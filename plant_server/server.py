@@ -32,12 +32,14 @@ import functools
 import logging
 import os
 import select
+import signal
 import socket
 import sys
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Callable
 
 from protocol import (CLOSED, NEED_DATA, CommandFrame, Decoder, FrameKind, HelloFrame, Mode,
                       RefuseFrame, RemoteProtocolError, Role, Wire, check_hello, encode)
@@ -346,6 +348,8 @@ class PlantServer:
         self._physics_stop = threading.Event()
         self.failure: str | None = None
         self.bound_port = port
+        # called on the loop thread when a controller's stream starts (after the hellos)
+        self.on_streaming: Callable[[], None] | None = None
 
     @property
     def _rt(self) -> "_RealtimeStream | None":
@@ -374,6 +378,21 @@ class PlantServer:
 
     async def wait_closed(self) -> None:
         await self._stopping.wait()
+
+    def stop_on_signals(self) -> None:
+        """SIGINT and SIGTERM request an orderly stop; a second one forces the exit."""
+        hits = 0
+
+        def on_signal(signame: str) -> None:
+            nonlocal hits
+            hits += 1
+            if hits > 1:
+                log.error("second %s: forcing exit", signame)
+                os._exit(130)
+            self.request_stop(signame)
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._loop.add_signal_handler(sig, on_signal, sig.name)  # type: ignore[union-attr]
 
     def on_loop_thread(self) -> bool:
         return self._loop_thread is None or threading.get_ident() == self._loop_thread
@@ -468,6 +487,8 @@ class PlantServer:
         with self._state_lock:
             self.endpoint.stream_started(self.plant.t_s)  # the idle timeout counts from here
         self._rt = conn.realtime
+        if self.on_streaming is not None:
+            self.on_streaming()
         if self.mode is Mode.LOCKSTEP:
             threading.Thread(target=self._lockstep_thread, args=(conn.realtime,), name="lockstep",
                              daemon=True).start()
@@ -498,6 +519,10 @@ class PlantServer:
     def diverged(self, why: str) -> None:
         self.failure = why
         self.call_on_loop(self.fail, why)
+
+    def ended(self, why: str) -> None:
+        log.info("%s", why)
+        self.call_on_loop(self.request_stop, why)
 
     def _stream_close(self, rt: "_RealtimeStream", reason: str) -> None:
         if rt.conn.realtime is rt and not rt.conn.closed:

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from hil.runners.inprocess import run_lockstep
-from hil_tests.programs import REPO, Program, plant
+from hil_tests.programs import REPO, Program, plant, recv_exactly
 from protocol import encode
 import hil_recording as R
 from hil_config.schema import with_overrides
@@ -139,12 +139,7 @@ def test_serve_streams_the_recorded_states_to_a_plain_socket_client(session):
         s = socket.create_connection(("127.0.0.1", server.port), timeout=5)
         got = []
         for i in range(len(frames)):
-            buf = b""
-            while len(buf) < 48:
-                chunk = s.recv(48 - len(buf))
-                assert chunk, f"closed after {i} frames"
-                buf += chunk
-            got.append(buf)
+            got.append(recv_exactly(s, 48))
             s.sendall(struct.pack("<6f", *([0.0] * 6)))
         assert s.recv(1) == b""      # the recording ended: the server closes
         s.close()
@@ -152,6 +147,36 @@ def test_serve_streams_the_recorded_states_to_a_plain_socket_client(session):
     assert got == frames
     assert struct.unpack("<12f", got[0])[:6] == pytest.approx([0, 0, -np.pi / 2, 0, 0, 0], abs=1e-6)
     assert "served 2002 of 2002 state frames" in server.stderr
+
+
+def test_serve_closes_a_silent_controller_at_the_step_timeout_and_refuses_a_second(session):
+    """``--serve`` is plant_server's own shell: a controller that connects and sends nothing
+    no longer hangs it; it is closed after plant.step_timeout_s (1 s, from the recorded
+    config), a second controller meanwhile is refused, and the next one is served from
+    where the recording stands (nothing was stepped: its first frame again)."""
+    path, _ = session
+    frames = read_session(path).wire[R.WIRE_STATE_SENT].frames
+    with Program("hil", "replay", str(path), "--serve", "--port", "0") as server:
+        server.wait_ready()
+        t0 = time.monotonic()
+        silent = socket.create_connection(("127.0.0.1", server.port), timeout=5)
+        assert recv_exactly(silent, 48) == frames[0]
+        second = socket.create_connection(("127.0.0.1", server.port), timeout=5)
+        assert second.recv(1) == b""                       # refused: one controller at a time
+        second.close()
+        assert silent.recv(1) == b""                       # closed by the step timeout
+        waited = time.monotonic() - t0
+        silent.close()
+        assert 0.9 < waited < 5.0
+        server.wait_for_stderr("no command for 1 s in lockstep")
+        again = socket.create_connection(("127.0.0.1", server.port), timeout=5)
+        assert recv_exactly(again, 48) == frames[0]
+        again.close()
+        server.stop(signal.SIGINT)
+        assert server.wait(10) == 0
+    assert "refused controller" in server.stderr
+    assert "served 1 of 2002 state frames (2 sent to 2 controller connection(s), 1 refused)" \
+        in server.stderr
 
 
 def test_export_npz_and_csv(session, tmp_path):
