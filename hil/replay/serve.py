@@ -52,8 +52,9 @@ class RecordedPlant:
         self.decoder = Decoder(FrameKind.STATE, n, wire)
         self.t_s = 0.0
         self.drives_enabled = False
-        self.playing = False     # realtime: hold the first frame until a controller streams
+        self.playing = True      # lockstep: every step is a command answered
         self.index = 0
+        self._hold = False       # the next step gives the current frame again (see play)
         self._zero = np.zeros(n)
         self._state = self._at(0)
 
@@ -66,13 +67,25 @@ class RecordedPlant:
         """Recorded frames handed out so far (the first one included)."""
         return self.index + 1
 
+    def hold(self) -> None:
+        """Realtime: hold the first frame (the physics thread steps from the start) ..."""
+        self.playing = False
+
+    def play(self) -> None:
+        """... until a controller's stream starts; its first step gives the first frame."""
+        if not self.playing:   # (the physics thread reads these: _hold first)
+            self._hold = True
+            self.playing = True
+
     def set_drives(self, enabled: bool) -> None:
         self.drives_enabled = bool(enabled)
 
     def step(self, duty: np.ndarray, dt_s: float, *, switch_substeps: int = 0) -> PlantState:
         """The next recorded state (``duty`` is the endpoint's business, not the
         recording's); PlantEnded after the last one."""
-        if self.playing:
+        if self._hold:
+            self._hold = False
+        elif self.playing:
             if self.index + 1 >= len(self.frames):
                 raise PlantEnded(f"the recording ended ({len(self.frames)} state frames played)")
             self.index += 1
@@ -137,14 +150,11 @@ def serve(rec: SessionRecording, *, host: str, port: int, speed: float, ready, d
 async def _serve(cfg: Config, plant: RecordedPlant, host: str, port: int, speed: float,
                  ready, done) -> int:
     clock = None
-    if cfg.link.mode == Mode.REALTIME.value:
+    if Mode.parse(cfg.link.mode) is Mode.REALTIME:
         clock = ScaledClock(RealClock(spin_s=cfg.plant.wake_spin_s, yield_until_s=50e-6), speed)
+        plant.hold()
     server = PlantServer(cfg, plant, host=host, port=port, clock=clock)
-
-    def start_playing() -> None:
-        plant.playing = True
-
-    server.on_streaming = start_playing
+    server.on_streaming = plant.play
     try:
         await server.start()
     except OSError as exc:
