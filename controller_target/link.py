@@ -20,11 +20,12 @@ import time
 import numpy as np
 
 from protocol import (CLOSED, NEED_DATA, CommandFrame, Decoder, FrameKind, HelloFrame, Mode,
-                      RefuseFrame, RemoteProtocolError, Role, SequenceTracker, StateFrame, Wire,
-                      check_hello, encode)
+                      RefuseFrame, RemoteProtocolError, Role, StateFrame, Wire, check_hello,
+                      encode)
 from hil_timing.clock import yield_cpu
 
 from controller_target.lockstep import command_frame
+from protocol.sequence import SequenceTracker
 
 
 SPIN_S = 1e-3  # lockstep: busy-poll this long for the plant's answer before blocking
