@@ -106,13 +106,3 @@ class Program:
 
 def plant(*args: str) -> Program:
     return Program("plant_server", "--port", "0", *args).wait_ready()
-
-
-def recv_exactly(sock, nbytes: int) -> bytes:
-    """``nbytes`` from a blocking socket (AssertionError if it closes first)."""
-    buf = b""
-    while len(buf) < nbytes:
-        chunk = sock.recv(nbytes - len(buf))
-        assert chunk, f"closed after {len(buf)} of {nbytes} bytes"
-        buf += chunk
-    return buf

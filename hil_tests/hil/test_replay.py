@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from hil.runners.inprocess import run_lockstep
-from hil_tests.programs import REPO, Program, plant, recv_exactly
+from hil_tests.programs import REPO, Program, plant
 from protocol import encode
 import hil_recording as R
 from hil_config.schema import with_overrides
@@ -139,7 +139,12 @@ def test_serve_streams_the_recorded_states_to_a_plain_socket_client(session):
         s = socket.create_connection(("127.0.0.1", server.port), timeout=5)
         got = []
         for i in range(len(frames)):
-            got.append(recv_exactly(s, 48))
+            buf = b""
+            while len(buf) < 48:
+                chunk = s.recv(48 - len(buf))
+                assert chunk, f"closed after {i} frames"
+                buf += chunk
+            got.append(buf)
             s.sendall(struct.pack("<6f", *([0.0] * 6)))
         assert s.recv(1) == b""      # the recording ended: the server closes
         s.close()
@@ -160,7 +165,7 @@ def test_serve_closes_a_silent_controller_at_the_step_timeout_and_refuses_a_seco
         server.wait_ready()
         t0 = time.monotonic()
         silent = socket.create_connection(("127.0.0.1", server.port), timeout=5)
-        assert recv_exactly(silent, 48) == frames[0]
+        assert silent.makefile("rb").read(48) == frames[0]
         second = socket.create_connection(("127.0.0.1", server.port), timeout=5)
         assert second.recv(1) == b""                       # refused: one controller at a time
         second.close()
@@ -170,7 +175,7 @@ def test_serve_closes_a_silent_controller_at_the_step_timeout_and_refuses_a_seco
         assert 0.9 < waited < 5.0
         server.wait_for_stderr("no command for 1 s in lockstep")
         again = socket.create_connection(("127.0.0.1", server.port), timeout=5)
-        assert recv_exactly(again, 48) == frames[0]
+        assert again.makefile("rb").read(48) == frames[0]
         again.close()
         server.stop(signal.SIGINT)
         assert server.wait(10) == 0

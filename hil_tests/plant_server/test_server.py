@@ -15,7 +15,7 @@ from protocol import (CommandFrame, Decoder, FrameKind, HelloFrame, RefuseFrame,
                       encode)
 from robot_model import RobotModel
 
-from hil_tests.programs import plant, recv_exactly
+from hil_tests.programs import plant
 
 
 class BlockClient:
@@ -435,10 +435,19 @@ def test_plant_stats_stay_bounded_however_long_the_run():
     json.dumps(d)  # what --stats writes
 
 
+def _recv_exact(sock, n):
+    buf = b""
+    while len(buf) < n:
+        chunk = sock.recv(n - len(buf))
+        assert chunk, f"closed after {len(buf)} of {n} bytes"
+        buf += chunk
+    return buf
+
+
 def test_a_lockstep_client_one_command_ahead_is_closed_with_the_reason():
     with plant("--mode", "lockstep") as p:
         s = socket.create_connection(("127.0.0.1", p.port), timeout=5)
-        recv_exactly(s, 48)                                   # state 0
+        _recv_exact(s, 48)                                   # state 0
         cmd = struct.pack("<6f", 0.01, 0, 0, 0, 0, 0)
         s.sendall(cmd)                                       # command 0 and, before state 1
         s.sendall(cmd)                                       # has come back, command 1
@@ -454,7 +463,7 @@ def test_a_lockstep_client_trickling_bytes_is_closed_at_the_step_timeout(tmp_pat
     cfg.write_text("[plant]\nstep_timeout_s = 0.5\n")
     with plant("--mode", "lockstep", "--config", str(cfg)) as p:
         s = socket.create_connection(("127.0.0.1", p.port), timeout=5)
-        recv_exactly(s, 48)
+        _recv_exact(s, 48)
         t0 = time.monotonic()
         s.settimeout(0.3)
         closed = False
