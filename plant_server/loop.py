@@ -164,7 +164,7 @@ class PlantLoop:
     def _rejected(self, problem: str | None) -> None:
         if problem is None:
             return
-        self.stats.rejected_commands += 1
+        self.stats.rejected_commands = self.endpoint.commands_rejected   # the endpoint counts
         if self.stats.rejected_commands <= 3 or self.stats.rejected_commands % 1000 == 0:
             log.warning("%s (%d rejected so far)", problem, self.stats.rejected_commands)
         self.event("command_rejected", problem)
