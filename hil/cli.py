@@ -29,7 +29,7 @@ COMMANDS = [
     ("hil.commands.invdyn", "invdyn"),
     ("hil.commands.proxy", "proxy"),
     ("hil.commands.fault", "fault"),
-    ("hil.replay", "replay"),
+    ("hil.commands.replay", "replay"),
     ("hil.commands.faults_matrix", "faults"),
     ("hil.commands.bench", "bench"),
     ("hil.commands.sweep", "sweep"),

@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from hil_timing.clock import set_switch_interval
+
 from hil_recording.layout import (APP_ID, ARM_JOINTS, ARM_SKELETON, CONTROLLER,
                                    CONTROLLER_ATTRS, CONTROLLER_BLOCKS, CONTROLLER_SIGNALS,
                                    CONTROLLER_STATE, CONTROLLER_TICK, PLANT, PLANT_ATTRS,
@@ -95,7 +97,6 @@ def versions() -> dict:
 K_TICK, K_PLANT, K_WIRE, K_EVENT = 0, 1, 2, 3
 MAX_QUEUE_ROWS = 500_000       # beyond this backlog the control thread drops telemetry
 MAX_BATCH_TELEMETRY = 4000     # a flush with more telemetry rows than this is decimated
-SWITCH_INTERVAL_S = 0.0005     # longest GIL hold before the writer hands over to the loop
 
 
 class RecordWriter:
@@ -147,9 +148,8 @@ class RecordWriter:
         except WRITE_ERRORS as exc:   # (rerun raises from a log call when its writer died)
             self._fail("opening the part" if not sinks else "writing the session header", exc)
         # the control thread must not wait 5 ms (CPython's default) for the GIL when it
-        # wakes up while the writer holds it: ask for a hand-over within SWITCH_INTERVAL_S
-        if sys.getswitchinterval() > SWITCH_INTERVAL_S:
-            sys.setswitchinterval(SWITCH_INTERVAL_S)
+        # wakes up while the writer holds it: the programs' switch interval (100 us) applies
+        set_switch_interval()
         self._thread = threading.Thread(target=self._run, name=f"record-{self.role}", daemon=True)
         self._thread.start()
 

@@ -37,7 +37,6 @@ from __future__ import annotations
 import heapq
 from dataclasses import dataclass
 
-import numpy as np
 
 from controller_target.link import LinkLost
 from controller_target.lockstep import command_frame
@@ -217,8 +216,6 @@ class SimRealtimeLink:
         self.connection = -1
         self.connects = 0
         self.link: _Link | None = None
-        self.cmd_duty = np.zeros(self.n)
-        self.cmd_time = -np.inf
         self.pending_loss: tuple[str, str] | None = None  # the plant closed: seen next tick
         self._seq = 0
         self._published = -1          # the last tick whose boundary frame was published
@@ -271,8 +268,7 @@ class SimRealtimeLink:
             self.stats.undecodable += 1
             self.stats.link_losses += 1
             self.link = None
-            self.plant.set_drives(False)
-            self.cmd_time = -np.inf
+            self.endpoint.disconnect(f"the controller dropped the connection: {exc}")
             raise LinkLost(f"bad data from the plant: {exc}", exc.code) from None
 
     def send_command(self, duty, *, ack: int = 0, sim_time_s: float = 0.0,
@@ -288,8 +284,7 @@ class SimRealtimeLink:
     def plant_closes(self, reason: str) -> None:
         self.link = None
         self.stats.link_losses += 1
-        self.plant.set_drives(False)
-        self.cmd_time = -np.inf
+        self.endpoint.disconnect(f"the plant closed the connection: {reason}")
         self.pending_loss = ("refused" if self.wire_name == "framed" else "link_lost",
                              f"the plant closed the connection: {reason}")
 
@@ -301,9 +296,8 @@ class SimRealtimeLink:
 
     def plant_period(self, k: int) -> None:
         """The plant integrates period ``k``, applying commands as they arrive."""
-        plant, endpoint, stats = self.plant, self.endpoint, self.stats
+        endpoint, stats = self.endpoint, self.stats
         n_sub, per_frame, h = self.n_sub, self.per_frame, self.h
-        timeout = self.cfg.plant.cmd_timeout_s
         t = k * self.T
         for i in range(n_sub):
             ts = t + i * h
@@ -312,22 +306,10 @@ class SimRealtimeLink:
             link = self.link
             if link is not None:
                 for got, problem in link.receive_commands(ts, stats):
-                    if endpoint.duplicate(got):
-                        continue
-                    new_duty, en, problem = endpoint.decide(got, problem)
-                    if new_duty is not None:
-                        self.cmd_duty, self.cmd_time = new_duty, ts
-                        stats.commands_applied += 1
-                    else:
-                        stats.commands_rejected += 1
-                    if en != plant.drives_enabled:
-                        plant.set_drives(en)
+                    endpoint.receive(got, problem, ts)
                 if link.lost is not None:
                     self.plant_closes(link.lost)
-            if plant.drives_enabled and ts - self.cmd_time > timeout + 1e-12:
-                plant.set_drives(False)
-                stats.watchdog_trips += 1
-            plant.step(self.cmd_duty, h)
+            endpoint.substep(h, ts)   # the drive rules at ts, then the physics
 
 
 def run_realtime_sim(cfg: Config, duration_s: float | None = None, *, on_step=None,
@@ -367,6 +349,9 @@ def run_realtime_sim(cfg: Config, duration_s: float | None = None, *, on_step=No
     loop.run_realtime(duration)
     stats.commands_duplicated = s.endpoint.commands_duplicated
     stats.commands_missing = s.endpoint.commands_missing
+    stats.commands_applied = s.endpoint.commands_applied
+    stats.commands_rejected = s.endpoint.commands_rejected
+    stats.watchdog_trips = s.endpoint.watchdog_trips
     s.link_stats = stats  # type: ignore[attr-defined]
     s.exit_detail = "" if loop.exit_reason == "max ticks" else loop.exit_reason  # type: ignore[attr-defined]
     return s
