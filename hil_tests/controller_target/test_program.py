@@ -34,9 +34,11 @@ def test_realtime_run_keeps_its_period(tmp_path):
         assert c.wait(60) == 0
     rep = json.loads(report.read_text())
     t = rep["timing"]
-    # every period of the run is either ticked or counted as an overrun (none silently lost)
+    # every period of the run is either ticked or counted as an overrun (none silently lost):
+    # the deadlines 0, 1 ms, ... before 2 s, and the one at 2 s if that tick is released on
+    # time (duration_s is the last release, later than 2 s if the VM woke it late)
     assert 2.0 <= rep["duration_s"] < 2.3
-    assert t["ticks"] + t["overruns"] == pytest.approx(rep["duration_s"] / 0.001, abs=1)
+    assert 2000 <= t["ticks"] + t["overruns"] <= 2001
     assert t["lateness_us"]["count"] == t["ticks"]
 
 
