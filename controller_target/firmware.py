@@ -51,7 +51,7 @@ from controller_target.scheduler import RateTable
 from controller_target.safety import (DRIVES_ON, Event, SafetyMachine, SafetyParams, State, check_soft_limits,
                      check_stale, check_temperature, check_torque, estop_duty,
                      estop_ramp_ticks)
-from controller_target.thermal import ThermalParams, derating_factor, thermal_init, thermal_step
+from controller_target.thermal import ThermalEstimateParams, derating_factor, thermal_init, thermal_step
 
 log = logging.getLogger("controller")
 
@@ -139,7 +139,7 @@ class Firmware:
         self.anti_windup = c.anti_windup
         self.pid = PidParams(self.kp, self.ki, self.kd, anti_windup=c.anti_windup) if c.law == "pid" else None
         self.safety_p = SafetyParams.from_config(c.safety, model.qlim_rad, self.pwm.peak_torque_nm, self.T)
-        self.thermal_p = ThermalParams.from_config(cfg.plant.thermal, c.safety, d)
+        self.thermal_p = ThermalEstimateParams.from_config(cfg.plant.thermal, c.safety, d)
         dl = c.delays
         self.loop_delay_s = 2 * cfg.link.delay_ms * 1e-3 + (dl.sensor_us + dl.compute_us + dl.actuation_us) * 1e-6
         self._dyn = NominalDynamics.from_model(model, cfg.plant.coulomb_smoothing_rad_s)

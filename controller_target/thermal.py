@@ -32,7 +32,7 @@ from controller_target.hal import ParameterError, joint_array, set_frozen
 
 
 @dataclass(frozen=True, eq=False)
-class ThermalParams:
+class ThermalEstimateParams:
     """Per-motor thermal parameters (n,) and the shared temperatures [degC].
 
     resistance_ohm: R (> 0); thermal_resistance_k_w: R_th (> 0); time_constant_s: tau_th
@@ -65,7 +65,7 @@ class ThermalParams:
                    _heat=r * rth, _decay={})
 
     @classmethod
-    def from_config(cls, thermal: Any, safety: Any, drive: Any) -> "ThermalParams":
+    def from_config(cls, thermal: Any, safety: Any, drive: Any) -> "ThermalEstimateParams":
         """From ``[plant.thermal]`` (the motors' data, shared with the plant),
         ``[controller.safety]`` (temp_warn_c, temp_limit_c) and the robot's drive defaults."""
         from hil_config.schema import joint_vector
@@ -90,18 +90,18 @@ class ThermalParams:
         return int(self.resistance_ohm.shape[0])
 
 
-def thermal_init(params: ThermalParams) -> np.ndarray:
+def thermal_init(params: ThermalEstimateParams) -> np.ndarray:
     """Initial estimate: every winding at ambient [degC], shape (n,)."""
     return np.full(params.n, params.ambient_c)
 
 
-def steady_temperature_c(current_a: Any, params: ThermalParams) -> np.ndarray:
+def steady_temperature_c(current_a: Any, params: ThermalEstimateParams) -> np.ndarray:
     """``T_amb + i^2 R R_th`` [degC] (n,) for a constant current ``current_a`` (n,)."""
     i = np.asarray(current_a, dtype=np.float64)
     return params.ambient_c + i * i * params.resistance_ohm * params.thermal_resistance_k_w
 
 
-def thermal_step(temp_c: np.ndarray, current_a: Any, params: ThermalParams,
+def thermal_step(temp_c: np.ndarray, current_a: Any, params: ThermalEstimateParams,
                  dt_s: float) -> np.ndarray:
     """Advance the winding temperatures (n,) [degC] by ``dt_s`` at ``current_a`` (n,) [A]."""
     if not dt_s > 0.0:
@@ -114,7 +114,7 @@ def thermal_step(temp_c: np.ndarray, current_a: Any, params: ThermalParams,
     return t_ss + (temp_c - t_ss) * decay
 
 
-def derating_factor(temp_c: Any, params: ThermalParams) -> np.ndarray:
+def derating_factor(temp_c: Any, params: ThermalEstimateParams) -> np.ndarray:
     """Torque-limit factor k(T) in [0, 1] (n,), linear from temp_warn_c to temp_limit_c."""
     t = np.asarray(temp_c, dtype=np.float64)
     if t.max() <= params.temp_warn_c:  # the common case: nothing to derate
@@ -122,5 +122,5 @@ def derating_factor(temp_c: Any, params: ThermalParams) -> np.ndarray:
     return np.clip((params.temp_limit_c - t) / (params.temp_limit_c - params.temp_warn_c), 0.0, 1.0)
 
 
-__all__ = ["ThermalParams", "derating_factor", "steady_temperature_c", "thermal_init",
+__all__ = ["ThermalEstimateParams", "derating_factor", "steady_temperature_c", "thermal_init",
            "thermal_step"]

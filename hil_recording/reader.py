@@ -61,7 +61,7 @@ class Columns:
 
 
 @dataclass
-class Event:
+class RecordedEvent:
     role: str
     kind: str
     text: str
@@ -84,7 +84,7 @@ class SessionRecording:
     urdf: dict = field(default_factory=dict)           # role -> URDF text
     series: dict = field(default_factory=dict)         # entity -> Series
     columns: dict = field(default_factory=dict)        # entity -> Columns
-    events: list = field(default_factory=list)         # Event, per role in recorded order
+    events: list = field(default_factory=list)         # RecordedEvent, per role in recorded order
     no_footer: list = field(default_factory=list)      # files without a footer (killed)
     truncated: list = field(default_factory=list)      # files cut mid-message
 
@@ -146,7 +146,7 @@ class SessionRecording:
         times += [e.wall_time_s for e in self.events if e.role == role]
         return max(times) if times else None
 
-    def role_events(self, role: str, kind: str | None = None) -> list[Event]:
+    def role_events(self, role: str, kind: str | None = None) -> list[RecordedEvent]:
         return [e for e in self.events if e.role == role and (kind is None or e.kind == kind)]
 
     @property
@@ -362,7 +362,7 @@ def _ingest(out: SessionRecording, entity: str, items: list) -> None:
         ats = _flat(table.column("at"), 1)
         rows = _flat(table.column("row"), 1)
         for i in range(table.num_rows):
-            out.events.append(Event(role, kinds[i], texts[i], levels[i], int(tick[i]), float(sim[i]),
+            out.events.append(RecordedEvent(role, kinds[i], texts[i], levels[i], int(tick[i]), float(sim[i]),
                                     float(wall[i]), int(ats[i]), int(rows[i]),
                                     json.loads(datas[i]) if datas[i] else None))
         return

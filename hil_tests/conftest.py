@@ -59,8 +59,8 @@ def lockstep_pair(cfg):
     ``.plant`` (core), ``.endpoint`` (the plant's command rules), ``.firmware`` and
     ``.controller`` (the firmware's lockstep link); step it with
     ``cmd = pair.controller.step(k, frame)``, ``frame, _ = pair.endpoint.lockstep(cmd)``."""
-    from hil.runners.inprocess import make_session
-    return make_session(cfg)
+    from hil.runners.inprocess import make_cores
+    return make_cores(cfg)
 
 
 def run_lockstep(cfg, duration_s: float | None = None, **kwargs):

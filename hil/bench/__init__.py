@@ -97,7 +97,7 @@ def bench_plant(quick: bool) -> dict:
     fresh plant, one substep per call as the realtime physics thread steps and one 1 ms
     control period (5 substeps) per call as lockstep steps; both integrators."""
     from hil_config.schema import from_dict
-    from hil.runners.inprocess import make_session, run_lockstep
+    from hil.runners.inprocess import make_cores, run_lockstep
     runs = 3 if quick else 7
     duration_s = 0.5 if quick else 2.0
     out: dict[str, Any] = {}
@@ -110,7 +110,7 @@ def bench_plant(quick: bool) -> dict:
         per = int(round(T / h))
         for label, dt, calls in (("per_substep", h, per), ("per_period", T, 1)):
             def one() -> float:
-                plant = make_session(cfg).plant
+                plant = make_cores(cfg).plant
                 plant.set_drives(True)
                 step = plant.step
                 t = time.perf_counter()

@@ -66,7 +66,7 @@ class ApiError(Exception):
 
 
 @dataclass(frozen=True)
-class Request:
+class ApiRequest:
     method: str
     path: str
     headers: dict
@@ -85,8 +85,8 @@ class Request:
         return n
 
 
-def parse_request_head(head: bytes) -> Request:
-    """Request line and headers (up to the blank line) -> :class:`Request`, or ApiError(400)."""
+def parse_request_head(head: bytes) -> ApiRequest:
+    """Request line and headers (up to the blank line) -> :class:`ApiRequest`, or ApiError(400)."""
     try:
         text = head.decode("latin-1")
     except UnicodeDecodeError:  # pragma: no cover - latin-1 decodes every byte
@@ -103,7 +103,7 @@ def parse_request_head(head: bytes) -> Request:
         if not colon or not key.strip():
             raise ApiError(400, f"bad header line {line[:80]!r}: expected 'Name: value'")
         headers[key.strip().lower()] = value.strip()
-    return Request(parts[0].upper(), urlsplit(parts[1]).path, headers)
+    return ApiRequest(parts[0].upper(), urlsplit(parts[1]).path, headers)
 
 
 def _json_body(body: bytes) -> Any:
@@ -237,7 +237,7 @@ class ControlAPI:
     def __init__(self, proxy) -> None:
         self.proxy = proxy
 
-    def handle_http(self, req: Request, body: bytes) -> tuple[int, dict]:
+    def handle_http(self, req: ApiRequest, body: bytes) -> tuple[int, dict]:
         """An HTTP request: who sent it and how (:func:`check_caller`), then :meth:`handle`."""
         try:
             check_caller(req.headers, bool(body))

@@ -101,7 +101,7 @@ def _peer(transport: asyncio.BaseTransport) -> str:
 class _Side(asyncio.Protocol):
     """One socket of a proxied connection: the client's or the upstream server's."""
 
-    def __init__(self, link: "_Link", name: str) -> None:
+    def __init__(self, link: "_ProxiedConnection", name: str) -> None:
         self.link = link
         self.name = name
         self.transport: asyncio.Transport | None = None
@@ -170,7 +170,7 @@ class _Side(asyncio.Protocol):
             self.transport.close()
 
 
-class _Link:
+class _ProxiedConnection:
     """A client connection, its upstream connection and a pipeline per direction."""
 
     def __init__(self, proxy: "FaultProxy", index: int) -> None:
@@ -368,7 +368,7 @@ class FaultProxy:
         self._stats = ProxyStats()
         self.listen_address: Address | None = None
         self.control_address: Address | None = None
-        self._links: set[_Link] = set()
+        self._links: set[_ProxiedConnection] = set()
         self._idle = asyncio.Event()
         self._idle.set()
         self._stopped = asyncio.Event()
@@ -427,19 +427,19 @@ class FaultProxy:
         await self.stop()
 
     def _accept(self) -> _Side:
-        link = _Link(self, self._next_index)
+        link = _ProxiedConnection(self, self._next_index)
         self._next_index += 1
         self._stats.connections += 1
         self._links.add(link)
         self._idle.clear()
         return link.client
 
-    def _closed(self, link: _Link) -> None:
+    def _closed(self, link: _ProxiedConnection) -> None:
         self._stats.closes.append({"connection": link.index, "peer": link.peer,
                                    "t_s": round(self.now_s(), 6), "rst": link.closed.rst,
                                    "reason": link.closed.reason})
 
-    def _gone(self, link: _Link) -> None:
+    def _gone(self, link: _ProxiedConnection) -> None:
         if link not in self._links:
             return
         self._links.discard(link)

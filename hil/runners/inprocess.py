@@ -29,7 +29,10 @@ def build_models(cfg: Config) -> tuple[RobotModel, RobotModel]:
 
 
 @dataclass
-class Session:
+class Cores:
+    """The two cores of one in-process run, wired: the plant and its endpoint, the firmware
+    and its lockstep driver (what the runners step; "session" is kept for a recording)."""
+
     cfg: Config
     plant: Plant
     endpoint: PlantEndpoint
@@ -37,12 +40,12 @@ class Session:
     controller: LockstepController
 
 
-def make_session(cfg: Config) -> Session:
+def make_cores(cfg: Config) -> Cores:
     true, nominal = build_models(cfg)
     plant = Plant(true, PlantParams.from_config(cfg, true))
     plant.reset(true.pose(cfg.scenario.q0), seed=cfg.plant.seed)
     fw = Firmware(cfg, nominal, keep_history=True)  # a bounded in-process run: keep the series
-    return Session(cfg, plant, PlantEndpoint(cfg, plant), fw, LockstepController(cfg, fw))
+    return Cores(cfg, plant, PlantEndpoint(cfg, plant), fw, LockstepController(cfg, fw))
 
 
 class MemoryLockstepLink:
@@ -58,7 +61,7 @@ class MemoryLockstepLink:
     link_up_cause = "in-process link"
     states_duplicated = states_missing = send_stalls = 0
 
-    def __init__(self, cfg: Config, s: Session, *, prec=None, on_step=None) -> None:
+    def __init__(self, cfg: Config, s: Cores, *, prec=None, on_step=None) -> None:
         self.s = s
         self.wire = Wire.parse(cfg.link.wire)
         n = s.plant.n
@@ -122,13 +125,13 @@ class MemoryLockstepLink:
 
 
 def run_lockstep(cfg: Config, duration_s: float | None = None, *, on_step=None,
-                 max_steps: int | None = None, recorders: tuple = (None, None)) -> Session:
+                 max_steps: int | None = None, recorders: tuple = (None, None)) -> Cores:
     """Run a whole session; ``duration_s`` None = cfg (0 = until the scenario is done).
 
     ``recorders`` = (PlantRecorder or None, ControllerRecorder or None) record the session
     through the same hooks as the two programs (the caller closes them).
     """
-    s = make_session(cfg)
+    s = make_cores(cfg)
     duration = cfg.scenario.duration_s if duration_s is None else duration_s
     prec, crec = recorders
     link = MemoryLockstepLink(cfg, s, prec=prec, on_step=on_step)

@@ -48,7 +48,7 @@ from hil_timing.ticks import nearest_ticks, to_ticks
 from protocol.errors import RemoteProtocolError
 
 from hil.errors import UserError
-from hil.runners.inprocess import Session, make_session
+from hil.runners.inprocess import Cores, make_cores
 
 CLOSING = ("reset_peer", "limit_data", "slow_close")
 EPS_S = 1e-9   # simulated times closer than this are the same instant
@@ -130,7 +130,7 @@ class _Direction:
         return out
 
 
-class _Link:
+class _SimConnection:
     """One TCP connection between the two programs, in process: both directions' faults
     and queues, and each end's decoder. A new one per (re)connection: what was in flight is
     lost, and the new stream starts on a frame boundary."""
@@ -188,7 +188,7 @@ class _Link:
 
 class SimRealtimeLink:
     """The controller's transport in process on simulated realtime: the plant endpoint at
-    the other end of one faulty in-memory connection at a time (:class:`_Link`), on the
+    the other end of one faulty in-memory connection at a time (:class:`_SimConnection`), on the
     loop's SimClock. The controller half (``poll_state``, ``send_command``, ``connect``) is
     what the TCP link does, at ``clock.now()``; :meth:`plant_period` is the plant: one
     control period of physics substeps, applying the commands as they arrive."""
@@ -196,7 +196,7 @@ class SimRealtimeLink:
     address = "in-process"
     states_missing = send_stalls = 0
 
-    def __init__(self, cfg: Config, s: Session, faults, clock, stats: LinkStats) -> None:
+    def __init__(self, cfg: Config, s: Cores, faults, clock, stats: LinkStats) -> None:
         self.cfg, self.s, self.faults, self.clock, self.stats = cfg, s, faults, clock, stats
         self.plant, self.endpoint = s.plant, s.endpoint
         self.n, self.wire_name = s.plant.n, cfg.link.wire
@@ -215,7 +215,7 @@ class SimRealtimeLink:
         self.seed = cfg.plant.seed
         self.connection = -1
         self.connects = 0
-        self.link: _Link | None = None
+        self.link: _SimConnection | None = None
         self.pending_loss: tuple[str, str] | None = None  # the plant closed: seen next tick
         self._seq = 0
         self._published = -1          # the last tick whose boundary frame was published
@@ -239,7 +239,7 @@ class SimRealtimeLink:
         """A new connection at once (its own backoff and the TCP handshake take no time
         here): what was in flight on the old one is lost."""
         self.connection += 1
-        self.link = _Link(self.faults, self.n, self.wire_name, 0.0, self.seed, self.connection,
+        self.link = _SimConnection(self.faults, self.n, self.wire_name, 0.0, self.seed, self.connection,
                           self.clock.now())
         if self.connection > 0:
             self.endpoint.new_connection()
@@ -313,19 +313,19 @@ class SimRealtimeLink:
 
 
 def run_realtime_sim(cfg: Config, duration_s: float | None = None, *, on_step=None,
-                     max_steps: int | None = None) -> Session:
+                     max_steps: int | None = None) -> Cores:
     """Run a whole session on simulated realtime with ``cfg.link.faults`` on the link: the
     controller's loop body (``Executive.run_realtime`` on a SimClock: simulated-realtime
     pacing, the realtime driver's delays and send rule) over :class:`SimRealtimeLink`.
 
     ``on_step(k, frame, cmd)``: after tick ``k`` (``frame`` the state the firmware got or
-    None, ``cmd`` the command it sent in that tick or None). Returns the Session with
+    None, ``cmd`` the command it sent in that tick or None). Returns the Cores with
     ``link_stats`` and ``exit_detail`` added.
     """
     from controller_target.executive import Executive
 
     faults = fault_set(cfg)
-    s = make_session(cfg)
+    s = make_cores(cfg)
     stats = LinkStats()
     clock = SimClock()
     link = SimRealtimeLink(cfg, s, faults, clock, stats)
@@ -358,7 +358,7 @@ def run_realtime_sim(cfg: Config, duration_s: float | None = None, *, on_step=No
 
 
 def run_session(cfg: Config, duration_s: float | None = None, *, on_step=None,
-                max_steps: int | None = None) -> Session:
+                max_steps: int | None = None) -> Cores:
     """Lockstep when the link has no faults, simulated realtime when it has."""
     if cfg.link.faults:
         return run_realtime_sim(cfg, duration_s, on_step=on_step, max_steps=max_steps)

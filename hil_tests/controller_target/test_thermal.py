@@ -7,11 +7,11 @@ import pytest
 from numpy.testing import assert_allclose
 
 from controller_target.hal import ParameterError
-from controller_target.thermal import (ThermalParams, derating_factor, steady_temperature_c,
+from controller_target.thermal import (ThermalEstimateParams, derating_factor, steady_temperature_c,
                                        thermal_init, thermal_step)
 
 # Motor 1: R = 1.6 ohm, R_th = 2 K/W, tau = 30 s; motor 2: 3.9 ohm, 4 K/W, 20 s.
-P = ThermalParams(resistance_ohm=np.array([1.6, 3.9]), thermal_resistance_k_w=np.array([2.0, 4.0]),
+P = ThermalEstimateParams(resistance_ohm=np.array([1.6, 3.9]), thermal_resistance_k_w=np.array([2.0, 4.0]),
                   time_constant_s=np.array([30.0, 20.0]), ambient_c=25.0, temp_warn_c=80.0,
                   temp_limit_c=110.0)
 
@@ -53,22 +53,22 @@ def test_cooling_without_current():
 
 def test_derating_curve():
     t = np.array([25.0, 80.0, 87.5, 95.0, 109.0, 110.0, 130.0])
-    p = ThermalParams(np.ones(7), np.ones(7), np.ones(7))
+    p = ThermalEstimateParams(np.ones(7), np.ones(7), np.ones(7))
     assert_allclose(derating_factor(t, p), [1.0, 1.0, 0.75, 0.5, 1 / 30, 0.0, 0.0])
 
 
 def test_bad_parameters():
     with pytest.raises(ParameterError, match="temp_warn_c < temp_limit_c"):
-        ThermalParams(np.ones(1), np.ones(1), np.ones(1), temp_warn_c=120.0, temp_limit_c=110.0)
+        ThermalEstimateParams(np.ones(1), np.ones(1), np.ones(1), temp_warn_c=120.0, temp_limit_c=110.0)
     with pytest.raises(ParameterError, match=r"time_constant_s\[0\] = 0.0: expected a value > 0"):
-        ThermalParams(np.ones(1), np.ones(1), np.zeros(1))
+        ThermalEstimateParams(np.ones(1), np.ones(1), np.zeros(1))
 
 
 def test_from_config_takes_the_drive_defaults(puma):
     from hil_config.schema import SafetyConfig, ThermalConfig
 
-    p = ThermalParams.from_config(ThermalConfig(), SafetyConfig(), puma.drive)
+    p = ThermalEstimateParams.from_config(ThermalConfig(), SafetyConfig(), puma.drive)
     assert_allclose(p.resistance_ohm, puma.drive.winding_resistance_ohm)
     assert (p.ambient_c, p.temp_warn_c, p.temp_limit_c) == (25.0, 80.0, 110.0)
-    p = ThermalParams.from_config(ThermalConfig(time_constant_s=5.0), SafetyConfig(), puma.drive)
+    p = ThermalEstimateParams.from_config(ThermalConfig(time_constant_s=5.0), SafetyConfig(), puma.drive)
     assert_allclose(p.time_constant_s, 5.0)

@@ -116,17 +116,17 @@ def test_check_reports_the_first_divergence_of_an_injected_admin_request(session
             holder["fw"].apply_admin(req)
 
     import hil.runners.inprocess as ip
-    real = ip.make_session
+    real = ip.make_cores
 
     def make(cfg):
         s = real(cfg)
         holder["fw"] = s.firmware
         return s
-    ip.make_session = make
+    ip.make_cores = make
     try:
         k, joint, _, _ = _first_difference(path, read_session(path).config, on_step)
     finally:
-        ip.make_session = real
+        ip.make_cores = real
     assert d["tick"] >= 900 and (d["tick"], d["joint"]) == (k, joint)
 
 
