@@ -7,7 +7,7 @@ warm-up, in microseconds per call (batch: milliseconds per 5001 samples).
 
     python -m hil.bench.robot_model                                  # our side (+ RTB if importable)
     python -m hil.bench.robot_model --rtb-python /tmp/rtbvenv/bin/python   # side by side
-    /tmp/rtbvenv/bin/python robot_model/bench.py --rtb-only      # RTB side alone, JSON
+    /tmp/rtbvenv/bin/python hil/bench/robot_model.py --rtb-only      # RTB side alone, JSON
 
 The RTB side needs only numpy and roboticstoolbox (this file imports ``robot_model`` lazily),
 so it runs in a venv without Pinocchio. It uses the Toolbox's Puma560 as shipped (its rne
