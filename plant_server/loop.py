@@ -18,8 +18,9 @@ data-path thread: ``close_stream(rt, reason)`` and ``stream_lost(rt)`` (the conn
 closed by the thread that owns it), ``diverged(why)`` (the simulation cannot go on) and
 ``ended(why)`` (the plant source has nothing more: a recording played to its end).
 
-The pacing classes live here until ``hil_timing/pacing.py`` (the controller's) can hold
-both programs' policies.
+The plant's pacing classes live here, not in ``hil_timing/pacing.py`` with the controller's:
+they pace a stream of physics substeps with a state frame every few of them and carry the
+lockstep step-timeout diagnosis, which the controller's policies have no use for.
 """
 
 from __future__ import annotations
