@@ -278,3 +278,64 @@ def test_a_recording_without_controller_data(tmp_path):
         assert "Traceback" not in r.stderr
     assert hil("replay", str(session), "--export", "npz", "--out",
                str(tmp_path / "p.npz")).returncode == 0
+
+
+def test_check_replays_a_link_loss_and_reconnect_through_the_loop(tmp_path, monkeypatch):
+    """A lockstep session (in process, recorded through the programs' hooks, 2.5 ms of
+    emulated transport delay) whose link is lost at tick 600 and comes back at once: the
+    check passes, and the firmware is told what it was told live, in order (the loss with
+    the recorded code and cause, one link_up each time, not the first one twice); without
+    the delay lines' reset at the reconnect it would diverge."""
+    import controller_target.firmware as fwmod
+    import hil.runners.inprocess as ip
+    from controller_target.link import LinkLost
+    from hil.replay import check
+    from hil_config.schema import Config, dumps
+
+    cfg = with_overrides(Config(), {"link.delay_ms": 2.5})
+    part = R.part_path(tmp_path / "s.rrd", "controller")
+    crec = R.ControllerRecorder(path=part, recording_id="loss", n=6, config_text=dumps(cfg),
+                                flush_interval_s=0.02)
+    real_recv = ip.MemoryLockstepLink.recv_state
+    calls = []
+
+    def recv_state(self, timeout_s):
+        calls.append(None)
+        if len(calls) == 601:   # the release of tick 600
+            self.close()
+            raise LinkLost("the plant closed the connection (test)", "link_lost")
+        return real_recv(self, timeout_s)
+
+    monkeypatch.setattr(ip.MemoryLockstepLink, "recv_state", recv_state)
+    s = run_lockstep(cfg, 0, max_steps=1500, recorders=(None, crec))
+    crec.close(end={"report": {"exit": "ok"}})
+    monkeypatch.undo()
+    assert s.loop.stats.reconnects == 1
+    rec = read_session(part)
+    recorded = [(e.at, e.data["code"], e.data["cause"]) for e in rec.role_events(R.CONTROLLER, "link")]
+    assert recorded == [(0, "link_up", "in-process link"),
+                        (600, "link_lost", "the plant closed the connection (test)"),
+                        (600, "link_up", "in-process link")]
+
+    told, inside = [], [0]   # what the loop tells the firmware (not its own deferred link_up)
+
+    def spy(real, log):
+        def method(fw, *args):
+            if log and not inside[0]:
+                told.append(args)
+            inside[0] += 1
+            try:
+                return real(fw, *args)
+            finally:
+                inside[0] -= 1
+        return method
+
+    monkeypatch.setattr(fwmod.Firmware, "link_event", spy(fwmod.Firmware.link_event, True))
+    monkeypatch.setattr(fwmod.Firmware, "tick", spy(fwmod.Firmware.tick, False))
+    result = check(rec)
+    assert result["ok"] and result["ticks"] == result["ticks_checked"] == 1500, result["message"]
+    assert told == [(code, cause) for _, code, cause in recorded], told
+
+    import controller_target.driver as drv
+    monkeypatch.setattr(drv.LockstepDriver, "reset", lambda self: None)
+    assert not check(rec)["ok"]
