@@ -34,6 +34,9 @@ from typing import NamedTuple
 import numpy as np
 
 from hil_config.schema import Config
+from hil_timing.ticks import to_ticks
+from protocol import CommandFrame
+from protocol.frames import FLAG_DRIVES_ENABLED
 
 from controller_target.hal.delay import DelayLine, FractionalDelayLine
 
@@ -153,5 +156,18 @@ class LockstepDriver:
         cmd, self._due = self._due, None
         return cmd
 
+def command_frame(seq: int, duty: np.ndarray, *, ack: int = 0, sim_time_s: float = 0.0,
+                  enable: bool = True) -> CommandFrame:
+    """The command frame the firmware sends (seq/ack/time travel on the framed wire only)."""
+    return CommandFrame._trusted(duty, seq & 0xFFFFFFFF, ack & 0xFFFFFFFF, sim_time_s,
+                                 FLAG_DRIVES_ENABLED if enable else 0)
 
-__all__ = ["Command", "LockstepDriver", "RealtimeDriver", "latency_s", "transport_delay_s"]
+
+def transport_ticks(cfg: Config) -> int:
+    """``link.delay_ms`` as the nearest whole number of ticks, halves up (watchdog budgets;
+    ``hil_timing.ticks``)."""
+    return to_ticks(transport_delay_s(cfg), cfg.controller.period_s)
+
+
+__all__ = ["Command", "LockstepDriver", "RealtimeDriver", "command_frame", "latency_s",
+           "transport_delay_s", "transport_ticks"]

@@ -44,7 +44,7 @@ from controller_target.hal.encoder import EncoderParams, EncoderReader, counter_
 from controller_target.hal.pwm import PwmParams, duty_to_torque, torque_to_duty
 from controller_target.hal.velocity import VelocityParams, velocity_init, velocity_step
 from controller_target.admin_requests import Request, RequestError, parse_request
-from controller_target.lockstep import transport_ticks
+from controller_target.driver import transport_ticks
 from controller_target.metrics import TrackingAccumulator
 from controller_target.reference import CartesianTarget, ReferencePlan
 from controller_target.scheduler import RateTable

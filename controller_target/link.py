@@ -24,7 +24,7 @@ from protocol import (CLOSED, NEED_DATA, CommandFrame, Decoder, FrameKind, Hello
                       encode)
 from hil_timing.clock import RealClock, yield_cpu
 
-from controller_target.lockstep import command_frame
+from controller_target.driver import command_frame
 from protocol.sequence import SequenceTracker
 
 

@@ -14,6 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from controller_target.driver import LockstepDriver, command_frame
+from hil_config.schema import Config
+from protocol import CommandFrame, StateFrame
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -57,10 +61,12 @@ class BlockClient:
 def lockstep_pair(cfg):
     """One configuration's plant and controller connected in memory, not yet stepped:
     ``.plant`` (core), ``.endpoint`` (the plant's command rules), ``.firmware`` and
-    ``.controller`` (the firmware's lockstep link); step it with
+    ``.controller`` (a :class:`LockstepStepper`); step it with
     ``cmd = pair.controller.step(k, frame)``, ``frame, _ = pair.endpoint.lockstep(cmd)``."""
     from hil.runners.inprocess import make_cores
-    return make_cores(cfg)
+    cores = make_cores(cfg)
+    cores.controller = LockstepStepper(cfg, cores.firmware)
+    return cores
 
 
 def run_lockstep(cfg, duration_s: float | None = None, **kwargs):
@@ -94,3 +100,41 @@ from hypothesis import settings as _hyp_settings  # noqa: E402
 _hyp_settings.register_profile("deterministic", derandomize=True, deadline=None,
                                print_blob=True)
 _hyp_settings.load_profile("deterministic")
+
+
+class LockstepStepper:
+    """For tests that step the firmware by hand: ``step(k, frame) -> CommandFrame``, tick
+    ``k`` at simulated time ``k T`` through the lockstep driver (delay lines, send rule), as
+    one iteration of ``ControllerLoop.run_lockstep_body`` without a transport; ``out`` is the
+    firmware's TickOutput of the last step."""
+
+    def __init__(self, cfg: Config, firmware) -> None:
+        self.fw = firmware
+        self.T = cfg.controller.period_s
+        self.driver = LockstepDriver(cfg)
+        self.seq = 0
+        self.out = None
+
+    @property
+    def states(self):
+        return self.driver.states
+
+    @property
+    def commands(self):
+        return self.driver.commands
+
+    def link_reset(self) -> None:
+        """A new connection: what was in flight on the old one is gone."""
+        self.driver.reset()
+
+    def step(self, k: int, frame: StateFrame) -> CommandFrame:
+        d = self.driver
+        t_s = k * self.T
+        given = d.receive(t_s, frame)
+        self.out = out = self.fw.tick(k, t_s, given)
+        duty, enable = out
+        d.command(t_s, t_s, duty, enable, given)
+        c = d.pop_due(t_s)
+        cmd = command_frame(self.seq, c.duty, ack=c.ack, sim_time_s=c.sim_time_s, enable=c.enable)
+        self.seq += 1
+        return cmd

@@ -6,7 +6,7 @@ import pytest
 
 from controller_target.firmware import Firmware
 from controller_target.hal.delay import delay_ticks, substep_offset
-from controller_target.lockstep import transport_ticks
+from controller_target.driver import transport_ticks
 from controller_target.program import nominal_model
 from controller_target.trace import TraceRing
 from hil_config.schema import from_dict

@@ -13,7 +13,7 @@ The emulated delay is then within half a period of the requested one: rounding d
 path and three on another.
 
 Users: the firmware's delay conversions (``controller_target.hal.delay.delay_ticks``), the
-transport delay's whole ticks (``controller_target.lockstep.transport_ticks``), the Smith
+transport delay's whole ticks (``controller_target.driver.transport_ticks``), the Smith
 predictor's lag for the tracking metrics (TOML and admin alike), the trace's decimation,
 the plant's lockstep command switch (``plant_server.endpoint.switch_substeps``) and the
 in-process runners' substep counts. Where a FRACTION of a tick is kept on purpose (the

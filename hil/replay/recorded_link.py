@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from typing import Callable
 
-from controller_target.lockstep import command_frame
+from controller_target.driver import command_frame
 from controller_target.link import LinkLost
 from protocol import Decoder, FrameKind, Wire, encode
 

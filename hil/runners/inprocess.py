@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 from controller_target.executive import Executive
 from controller_target.firmware import Firmware
-from controller_target.lockstep import LockstepController, command_frame
+from controller_target.driver import command_frame
 from controller_target.program import nominal_model
 from plant_server.core import Plant, PlantParams
 from plant_server.endpoint import PlantEndpoint
@@ -30,14 +30,13 @@ def build_models(cfg: Config) -> tuple[RobotModel, RobotModel]:
 
 @dataclass
 class Cores:
-    """The two cores of one in-process run, wired: the plant and its endpoint, the firmware
-    and its lockstep driver (what the runners step; "session" is kept for a recording)."""
+    """The two cores of one in-process run: the plant and its endpoint, the firmware (what
+    the runners wire to the loop body; "session" is kept for a recording)."""
 
     cfg: Config
     plant: Plant
     endpoint: PlantEndpoint
     firmware: Firmware
-    controller: LockstepController
 
 
 def make_cores(cfg: Config) -> Cores:
@@ -45,7 +44,7 @@ def make_cores(cfg: Config) -> Cores:
     plant = Plant(true, PlantParams.from_config(cfg, true))
     plant.reset(true.pose(cfg.scenario.q0), seed=cfg.plant.seed)
     fw = Firmware(cfg, nominal, keep_history=True)  # a bounded in-process run: keep the series
-    return Cores(cfg, plant, PlantEndpoint(cfg, plant), fw, LockstepController(cfg, fw))
+    return Cores(cfg, plant, PlantEndpoint(cfg, plant), fw)
 
 
 class MemoryLockstepLink:

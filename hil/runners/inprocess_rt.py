@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 
 from controller_target.link import LinkLost
-from controller_target.lockstep import command_frame
+from controller_target.driver import command_frame
 from controller_target.safety import State
 from protocol import NEED_DATA, CommandFrame, Decoder, FrameKind, StateFrame, Wire, encode
 from hil_config.schema import Config

@@ -4,7 +4,6 @@ steady-state errors against the fixed points the dynamics predict."""
 import math
 
 import numpy as np
-import pytest
 
 from hil_config.schema import from_dict
 from robot_model import RobotModel
@@ -74,7 +73,6 @@ def test_a_15_percent_mass_error_leaves_the_predicted_error():
 
 def test_estop_zeroes_the_duty_within_5_ms_on_the_simulated_clock():
     cfg = from_dict({"scenario": {"duration_s": 1.0}})
-    from protocol import Decoder, FrameKind, encode
     sess = lockstep_pair(cfg)
     fw, ctrl, ep = sess.firmware, sess.controller, sess.endpoint
     fw.link_event("link_up", "test")

@@ -5,7 +5,7 @@ import logging
 import numpy as np
 import pytest
 
-from controller_target.lockstep import LockstepController
+from hil_tests.conftest import LockstepStepper
 from protocol import StateFrame
 from hil_config.schema import from_dict
 
@@ -26,7 +26,7 @@ class Echo:
 
 def round_trip(delay_ms, ticks=20):
     fw = Echo()
-    ctl = LockstepController(from_dict({"link": {"delay_ms": delay_ms}}), fw)
+    ctl = LockstepStepper(from_dict({"link": {"delay_ms": delay_ms}}), fw)
     out = []
     for k in range(ticks):  # the plant's state at tick k is q = k
         cmd = ctl.step(k, StateFrame(np.array([float(k)]), np.zeros(1), seq=k))
@@ -47,7 +47,7 @@ def test_the_round_trip_is_twice_the_configured_delay_fractions_included(delay_m
 
 def test_whole_tick_delays_pass_the_frames_unchanged():
     fw = Echo()
-    ctl = LockstepController(from_dict({"link": {"delay_ms": 2.0}}), fw)
+    ctl = LockstepStepper(from_dict({"link": {"delay_ms": 2.0}}), fw)
     frames = [StateFrame(np.array([0.1 * k]), np.zeros(1), seq=k) for k in range(8)]
     got = []
     fw.tick = lambda k, t, f: (got.append(f), (np.zeros(1), True))[1]

@@ -4,7 +4,6 @@ lockstep and realtime, the report at exit, and e-stop / reset / gain changes on 
 import json
 import time
 
-import pytest
 
 from hil_tests.conftest import admin_request
 from hil_tests.programs import plant, program, ready

@@ -21,7 +21,7 @@ from hil.runners.inprocess import run_lockstep
 from hil.scenarios.assemble import effective_config
 from hil.sweep import plan
 from hil.sweep.backends import LocalPool, dispatch
-from hil.sweep.run import RunTask, execute
+from hil.sweep.run import execute
 from hil.sweep.spec import inline_spec, load_spec, parse_grid_item
 
 GRID = ["--grid", "controller.kp[2]=80,120", "--grid", "link.delay_ms=0,10"]

@@ -15,7 +15,7 @@ from plant_server.core import Plant, PlantParams
 from plant_server.endpoint import PlantEndpoint
 from plant_server.loop import Lockstep, PlantLoop, Realtime
 from plant_server.server import PlantStats
-from protocol import CommandFrame, Decoder, FrameKind, encode
+from protocol import CommandFrame, Decoder, FrameKind
 from robot_model import RobotModel
 
 H_S = 1.0 / 5000.0
