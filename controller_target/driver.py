@@ -123,6 +123,8 @@ class LockstepDriver:
         cmd_ticks = int(math.floor(d + 1e-9))
         self.states = FractionalDelayLine(2.0 * d - cmd_ticks)
         self.commands = DelayLine(cmd_ticks, fill=None)
+        # no transport delay (the default): both lines pass through, skipped per tick
+        self._through = cmd_ticks == 0 and self.states.whole == 0 and self.states.frac == 0.0
         self._due: Command | None = None
         self._got = None
 
@@ -136,7 +138,7 @@ class LockstepDriver:
         """The state frame the firmware sees for the plant's frame ``got`` of this tick (the
         command of the tick answers ``got``: its ack and sim time)."""
         self._got = got
-        return self.states.push(got)
+        return got if self._through else self.states.push(got)
 
     def command(self, now: float, t_s: float, duty: np.ndarray, enable: bool, frame) -> None:
         """This tick's command, due at once: the firmware's ``duty`` and ``enable`` of
@@ -144,6 +146,9 @@ class LockstepDriver:
         plant's frame of this tick (``frame``, what the firmware got, is not used: the
         delay lines hide it)."""
         got = self._got
+        if self._through:
+            self._due = Command(now, duty, enable, got.seq, got.sim_time_s)
+            return
         delayed = self.commands.push((duty, enable))
         if delayed is None:
             delayed = (np.zeros(duty.shape[0]), False)

@@ -46,9 +46,9 @@ class DelayLine:
 
     def push(self, value: Any) -> Any:
         """Put this tick's value in and take out the one from ``ticks`` ticks ago."""
-        value = _copy(value)
         if self._ticks == 0:
-            return value
+            return value          # passes through: nothing is held, nothing to copy
+        value = _copy(value)
         out = self._buf[0]
         self._buf.append(value)  # maxlen drops the oldest, which is ``out``
         return out
