@@ -1,0 +1,110 @@
+"""The machine's own floor: how often the OS / hypervisor stops a running thread.
+
+A bare loop reads ``time.perf_counter()`` as fast as it can and records every gap between
+two consecutive readings longer than ``threshold_s`` (1 ms), with the time the gap began.
+A thread that never sleeps is stalled only by the machine (a preemption, a vCPU the host
+took away, an interrupt storm), so the gaps are the floor that every realtime figure of
+the same minutes must be read against.
+
+The probe spins: it takes a whole core for as long as it runs (on a 2-vCPU machine, half
+the machine). :func:`start` runs it in its own process; ``python -m hil.bench.floor
+SECONDS`` prints its JSON result.
+
+Times are ``time.perf_counter()`` readings; on Linux that is ``CLOCK_MONOTONIC``, the same
+clock in every process, so a gap's time compares directly with another process's
+``perf_counter`` readings (the soak pairs them with the controller's trips).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+
+THRESHOLD_S = 1e-3
+LEVELS_MS = (1, 2, 5, 10)
+
+
+def spin(seconds: float, threshold_s: float = THRESHOLD_S, stop=lambda: False) -> dict:
+    """Spin for ``seconds`` (or until ``stop()``, checked every 2**16 readings); the gaps
+    longer than ``threshold_s`` as ``[start, length]`` in seconds, and the totals."""
+    pc = time.perf_counter
+    gaps: list[list[float]] = []
+    wall0, t0 = time.time(), pc()
+    t_end = t0 + seconds
+    prev = t0
+    loops = 0
+    while True:
+        now = pc()
+        if now - prev > threshold_s:
+            gaps.append([prev, now - prev])
+        prev = now
+        loops += 1
+        if not loops & 0xFFFF and (now >= t_end or stop()):
+            break
+    return {"t0": t0, "t1": prev, "wall_t0": wall0, "loops": loops,
+            "threshold_s": threshold_s, "gaps": gaps}
+
+
+def summarize(result: dict, levels_ms=LEVELS_MS) -> dict:
+    """Counts of gaps over each level, the time they took, the largest, the loop rate."""
+    gaps = [g for _, g in result["gaps"]]
+    span = result["t1"] - result["t0"]
+    out = {"covered_s": round(span, 3), "loops_per_s": round(result["loops"] / span) if span else 0,
+           "over_ms": {str(ms): sum(g > ms * 1e-3 for g in gaps) for ms in levels_ms},
+           "stalled_s": round(sum(gaps), 4),
+           "max_ms": round(max(gaps) * 1e3, 3) if gaps else 0.0}
+    per_min = 60.0 / span if span else 0.0
+    out["over_ms_per_min"] = {k: round(v * per_min, 2) for k, v in out["over_ms"].items()}
+    return out
+
+
+def stalls_near(result: dict, t: float, before_s: float, after_s: float,
+                over_s: float = 5e-3) -> list[list[float]]:
+    """The gaps longer than ``over_s`` overlapping ``[t - before_s, t + after_s]``."""
+    lo, hi = t - before_s, t + after_s
+    return [g for g in result["gaps"] if g[1] > over_s and g[0] < hi and g[0] + g[1] > lo]
+
+
+def covers(result: dict, t: float) -> bool:
+    return result["t0"] <= t <= result["t1"]
+
+
+@dataclass
+class Probe:
+    """The spin loop in its own process; :meth:`result` stops it and returns its record."""
+
+    proc: subprocess.Popen
+
+    def result(self, timeout_s: float = 30.0) -> dict:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        out, _ = self.proc.communicate(timeout=timeout_s)
+        return json.loads(out)
+
+
+def start(max_seconds: float, threshold_s: float = THRESHOLD_S) -> Probe:
+    """Start the probe (it ends after ``max_seconds`` or at :meth:`Probe.result`)."""
+    proc = subprocess.Popen([sys.executable, "-m", "hil.bench.floor", str(max_seconds),
+                             str(threshold_s)], stdout=subprocess.PIPE, text=True)
+    return Probe(proc)
+
+
+def measure(seconds: float, threshold_s: float = THRESHOLD_S) -> dict:
+    """Run the probe for ``seconds`` in its own process and wait for it."""
+    return start(seconds, threshold_s).result(timeout_s=seconds + 30.0)
+
+
+def _main(argv: list[str]) -> None:
+    stopped: list[bool] = []
+    signal.signal(signal.SIGTERM, lambda *_: stopped.append(True))
+    seconds = float(argv[0])
+    threshold = float(argv[1]) if len(argv) > 1 else THRESHOLD_S
+    print(json.dumps(spin(seconds, threshold, lambda: bool(stopped))), flush=True)
+
+
+if __name__ == "__main__":
+    _main(sys.argv[1:])

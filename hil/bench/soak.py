@@ -1,0 +1,497 @@
+"""``hil bench soak --minutes N``: a realtime session held for N minutes, read against the floor.
+
+One ``hil up --mode realtime --duration N*60 --json`` session with the default configuration
+(two processes, the plant's physics thread keeping its core) while this process acts as an
+operator would: a ``status`` poll every 0.3 s as ``hil up`` does on a terminal, a gain
+changed every ~20 s and put back 20 s later (``set``, with the session token), the scenario
+started again when it has ended (``--hold``: let it hold), and after a stale-data e-stop a
+``reset`` and a ``start``, so that the soak goes on and counts the trips.
+
+In the same minutes the machine's own floor (:mod:`hil.bench.floor`): a bare spin loop in
+its own process records every gap over 1 ms, i.e. every time the OS or the hypervisor
+stopped a running thread. Each stale-data trip is paired with the floor: was the probe
+stalled by more than 5 ms at that moment? The probe takes a whole core while it runs;
+``--floor-separately`` runs it for half the soak's length before and half after instead.
+
+    python -m hil.bench.soak --minutes 60                # text table
+    python -m hil.bench.soak --minutes 2 --json          # one JSON object
+    python -m hil.bench.soak --minutes 10 --record       # and record the session (rerun)
+
+Every figure comes with the load average (start, during, end): the machine may be shared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from hil.admin_client import request
+from hil.bench import floor
+from hil.errors import UserError
+from hil.runners.launcher import _die_with_parent
+
+POLL_S = 0.3            # hil up's status line polls as often
+GAIN_EVERY_S = 20.0
+GAIN_JOINT = 2          # joint number (from 1) whose kp is stepped
+GAIN_FACTOR = 1.1
+START_TIMEOUT_S = 120.0
+TRIP_MARGIN_S = 0.002   # a floor stall pairs with a trip if it overlaps [frame age + this, this]
+FAULT_STATES = ("ESTOP", "SAFE_STOP")
+FLOOR_NOTE = ("the floor probe is a bare spin loop in its own process: it takes a whole core "
+              "while it runs")
+
+
+@dataclass
+class Operator:
+    """What the soak does through the admin port, and what it saw."""
+
+    admin: tuple[str, int]
+    token_file: str | None
+    hold: bool = False
+    gain_every_s: float = GAIN_EVERY_S
+    polls: int = 0
+    poll_errors: int = 0
+    reply_ms: list = field(default_factory=list)
+    anchor: float | None = None        # perf_counter() at the controller's t_s = 0 (its loop start)
+    gain_sets: int = 0
+    gain_refused: int = 0
+    resets: int = 0
+    restarts: int = 0                  # start after the scenario ended (looping)
+    recover_errors: list = field(default_factory=list)
+    minutes: list = field(default_factory=list)   # one status timing row per minute
+    loads: list = field(default_factory=list)
+    _kp0: float | None = None
+    _stepped: bool = False
+    _next_gain: float = 0.0
+    _next_minute: float = 0.0
+    _t_begin: float = 0.0
+
+    def begin(self) -> None:
+        self._t_begin = time.perf_counter()
+        self._next_gain = self._t_begin + self.gain_every_s
+        self._next_minute = self._t_begin + 60.0
+
+    def _ask(self, req: dict, timeout_s: float = 2.0) -> dict | None:
+        try:
+            return request(self.admin, req, timeout_s=timeout_s, token_file=self.token_file)
+        except UserError:
+            return None
+
+    def poll(self) -> None:
+        t_send = time.perf_counter()
+        st = self._ask({"cmd": "status"}, timeout_s=1.0)
+        t_recv = time.perf_counter()
+        self.polls += 1
+        if st is None or not st.get("ok"):
+            self.poll_errors += 1
+            return
+        self.reply_ms.append((t_recv - t_send) * 1e3)
+        if "snapshot_age_s" not in st:
+            # the snapshot's t_s is a release time before the reply: its smallest distance
+            # to a reply is the loop's start on this process's perf_counter
+            a = t_recv - st["t_s"]
+            self.anchor = a if self.anchor is None else min(self.anchor, a)
+        if self._kp0 is None and st.get("gains"):
+            self._kp0 = st["gains"]["kp"][GAIN_JOINT - 1]
+        self._act(st, t_recv)
+        if t_recv >= self._next_minute:
+            self._next_minute += 60.0
+            self.loads.append(os.getloadavg()[0])
+            self.minutes.append(_timing_row(st, t_recv - self._t_begin))
+
+    def _act(self, st: dict, now: float) -> None:
+        state = st["state"]
+        last = st.get("last_transition") or {}
+        if state == "SAFE_STOP":
+            r = self._ask({"cmd": "reset"})
+            self.resets += r is not None and bool(r.get("ok"))
+            if r is None or not r.get("ok"):
+                self.recover_errors.append({"cmd": "reset", "reply": r})
+        elif state == "READY":
+            r = self._ask({"cmd": "start"})
+            if r is None or not r.get("ok"):
+                self.recover_errors.append({"cmd": "start", "reply": r})
+        elif (state == "HOLD" and not self.hold and last.get("event") == "trajectory_done"):
+            r = self._ask({"cmd": "start"})
+            self.restarts += r is not None and bool(r.get("ok"))
+        if now >= self._next_gain and self._kp0 is not None and state not in FAULT_STATES:
+            self._next_gain += self.gain_every_s
+            kp = self._kp0 if self._stepped else self._kp0 * GAIN_FACTOR
+            r = self._ask({"cmd": "set", "kp": {str(GAIN_JOINT): kp}})
+            if r is not None and r.get("ok"):
+                self.gain_sets += 1
+                self._stepped = not self._stepped
+            else:
+                self.gain_refused += 1
+
+    def restore_gain(self) -> None:
+        if self._stepped and self._kp0 is not None:
+            self._ask({"cmd": "set", "kp": {str(GAIN_JOINT): self._kp0}})
+
+
+def _timing_row(st: dict, t: float) -> dict:
+    tm = st.get("timing") or {}
+    return {"t_s": round(t, 1), "state": st["state"], "ticks": tm.get("ticks"),
+            "overruns": tm.get("overruns"), "stale_ticks": tm.get("stale_ticks"),
+            "load1": os.getloadavg()[0]}
+
+
+def _pct(values: list[float]) -> dict:
+    import numpy as np
+    if not values:
+        return {"count": 0, "p50": None, "p99": None, "max": None}
+    a = np.asarray(values)
+    return {"count": len(a), "p50": round(float(np.percentile(a, 50)), 3),
+            "p99": round(float(np.percentile(a, 99)), 3), "max": round(float(a.max()), 3)}
+
+
+def _read_admin(workdir: Path, proc: subprocess.Popen, timeout_s: float) -> dict:
+    path = workdir / "admin.json"
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.exists():
+            try:
+                return json.loads(path.read_text())
+            except ValueError:
+                pass   # being written
+        if proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    raise UserError(f"the soak session did not start (hil up exited with {proc.poll()}; see "
+                    f"{workdir / 'hil_up.err'})", exit_code=1)
+
+
+def _stop(proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)   # hil up stops the controller first (drives off)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+def run_session(seconds: float, workdir: Path, *, record: Path | None, hold: bool,
+                gain_every_s: float, on_begin=None) -> tuple[dict, Operator, dict]:
+    """``hil up --mode realtime`` for ``seconds`` with an operator on its admin port; returns
+    (hil up's JSON report, the operator, the session's perf_counter span)."""
+    session = workdir / "session"
+    session.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, "-m", "hil", "up", "--mode", "realtime", "--duration", f"{seconds:g}",
+           "--json", "--workdir", str(session), "--port", "0", "--admin-port", "0"]
+    if record is not None:
+        cmd += ["--record", str(record)]
+    err = open(workdir / "hil_up.err", "w", encoding="utf-8")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True,
+                            start_new_session=True, preexec_fn=_die_with_parent)
+    span = {"t0": time.perf_counter()}
+    try:
+        if on_begin is not None:
+            on_begin()
+        info = _read_admin(session, proc, START_TIMEOUT_S)
+        host, _, port = info["admin"].rpartition(":")
+        op = Operator((host, int(port)), info.get("token_file"), hold=hold,
+                      gain_every_s=gain_every_s)
+        op.begin()
+        next_poll = time.perf_counter()
+        try:
+            while proc.poll() is None:
+                op.poll()
+                next_poll += POLL_S
+                time.sleep(max(0.0, next_poll - time.perf_counter()))
+        except KeyboardInterrupt:
+            op.restore_gain()
+            _stop(proc)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        _stop(proc)
+        err.close()
+    span["t1"] = time.perf_counter()
+    try:
+        rep = json.loads(out)
+    except ValueError:
+        raise UserError(f"hil up printed no report (exit {proc.returncode}); see "
+                        f"{workdir / 'hil_up.err'}", exit_code=1) from None
+    rep["hil_up_exit_code"] = proc.returncode
+    try:
+        c = json.loads((session / "controller_report.json").read_text())
+        rep["states_dropped"] = c.get("states_dropped", 0)
+    except (OSError, ValueError):
+        rep["states_dropped"] = None
+    return rep, op, span
+
+
+def _trip_window(age_ms: float | None) -> tuple[float, float]:
+    """(before, after) a trip at which a floor stall counts as "at that moment": the frame
+    stopped coming ``age_ms`` before the trip; plus the anchor's error (a tick or two)."""
+    return (age_ms or 6.0) * 1e-3 + TRIP_MARGIN_S, TRIP_MARGIN_S
+
+
+def _trips(rep: dict, op: Operator, probes: list[dict]) -> list[dict]:
+    """Each stale-data e-stop, with the floor probe's stalls over 5 ms at that moment."""
+    out = []
+    for e in rep.get("states", []):
+        if e.get("event") != "stale_data":
+            continue
+        row = {"t_s": e["t_s"], "from": e["from"], "frame_age_ms": e.get("value")}
+        if op.anchor is None:
+            row["floor"] = "no time anchor (no status reply)"
+        else:
+            t = op.anchor + e["t_s"]
+            probe = next((p for p in probes if floor.covers(p, t)), None)
+            if probe is None:
+                row["floor"] = "not running"
+            else:
+                near = floor.stalls_near(probe, t, *_trip_window(row["frame_age_ms"]))
+                row["floor"] = "stalled" if near else "running"
+                row["floor_stall_ms"] = round(max(g for _, g in near) * 1e3, 2) if near else None
+                ahead = [max(0.0, t - (s + g)) for s, g in probe["gaps"] if s <= t]
+                row["last_floor_gap_end_s_before"] = round(min(ahead), 4) if ahead else None
+        out.append(row)
+    return out
+
+
+def chance_of_stall(probes: list[dict], window: tuple[float, float], samples: int = 2000) -> float | None:
+    """How often a moment picked at random (evenly over the probe's time) finds the probe
+    stalled > 5 ms within ``window``: what the trips' pairing is to be compared with."""
+    hits = n = 0
+    for p in probes:
+        span = p["t1"] - p["t0"]
+        k = max(1, int(samples * span / sum(q["t1"] - q["t0"] for q in probes)))
+        for i in range(k):
+            t = p["t0"] + (i + 0.5) * span / k
+            hits += bool(floor.stalls_near(p, t, *window))
+            n += 1
+    return round(hits / n, 3) if n else None
+
+
+def _loads() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def run_soak(minutes: float, *, record: str | None = None,
+             floor_separately: bool = False, hold: bool = False,
+             gain_every_s: float = GAIN_EVERY_S, workdir: Path | None = None,
+             log=lambda text: None) -> dict:
+    """The soak; returns the result (see :func:`render`). ``record``: a path, or "" for one
+    in the work directory."""
+    seconds = minutes * 60.0
+    tmp = None
+    if workdir is None:
+        tmp = workdir = Path(tempfile.mkdtemp(prefix="hil-soak-"))
+    workdir.mkdir(parents=True, exist_ok=True)
+    rec_path = None if record is None else Path(record or workdir / "soak.rrd")
+    load_start = _loads()
+    probes: list[dict] = []
+    try:
+        if floor_separately:
+            log(f"floor probe alone for {seconds / 2:g} s ...")
+            probes.append(floor.measure(seconds / 2))
+        probe = None if floor_separately else floor.start(seconds + START_TIMEOUT_S + 60.0)
+        log(f"realtime session for {seconds:g} s ...")
+        try:
+            rep, op, span = run_session(seconds, workdir, record=rec_path, hold=hold,
+                                        gain_every_s=gain_every_s)
+        finally:
+            if probe is not None:
+                probes.append(probe.result())
+        load_end = _loads()
+        if floor_separately:
+            log(f"floor probe alone for {seconds / 2:g} s ...")
+            probes.append(floor.measure(seconds / 2))
+            load_end = _loads()
+        result = summarize(rep, op, span, probes, minutes=minutes,
+                           floor_mode="separately" if floor_separately else "concurrent",
+                           record=rec_path, hold=hold, loads=(load_start, op.loads, load_end))
+        if rec_path is not None and tmp is not None and record == "":
+            result["recorded"]["kept"] = False   # the work directory goes
+        elif rec_path is not None:
+            result["recorded"]["kept"] = True
+        result["workdir"] = None if tmp is not None else str(workdir)
+        return result
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def summarize(rep: dict, op: Operator, span: dict, probes: list[dict], *, minutes: float,
+              floor_mode: str, record: Path | None, hold: bool, loads) -> dict:
+    t = rep["timing"]
+    states = rep.get("states", [])
+    stale = [e for e in states if e.get("event") == "stale_data"]
+    estops = [e for e in states if e.get("state") == "ESTOP"]
+    trips = _trips(rep, op, probes)
+    merged = {"t0": min(p["t0"] for p in probes), "t1": max(p["t1"] for p in probes),
+              "loops": sum(p["loops"] for p in probes),
+              "gaps": [g for p in probes for g in p["gaps"]]}
+    fl = floor.summarize(merged)
+    fl["covered_s"] = round(sum(p["t1"] - p["t0"] for p in probes), 3)
+    fl["mode"] = floor_mode
+    fl["note"] = FLOOR_NOTE + ("" if floor_mode == "concurrent" else
+                               "; run before and after the session, not during it")
+    if floor_mode == "concurrent":
+        fl["overlap_s"] = round(min(span["t1"], merged["t1"]) - max(span["t0"], merged["t0"]), 3)
+    size = record.stat().st_size if record is not None and record.exists() else None
+    load_start, load_during, load_end = loads
+    return {
+        "minutes": minutes, "mode": rep.get("mode"), "scenario": rep.get("scenario"),
+        "scenario_handling": "hold" if hold else "loop (start again when it ends)",
+        "exit": rep.get("exit"), "hil_up_exit_code": rep.get("hil_up_exit_code"),
+        "session_wall_s": round(span["t1"] - span["t0"], 2),
+        "load_average": {"start": load_start, "end": load_end,
+                         "during_1min": {"mean": round(sum(load_during) / len(load_during), 2),
+                                         "max": round(max(load_during), 2)} if load_during
+                         else None},
+        "ticks": t.get("ticks"), "overruns": t.get("overruns"),
+        "stale_estops": max(len(stale), t.get("stale_ticks") or 0), "estops": len(estops),
+        "stale_ticks": t.get("stale_ticks"), "watchdog_trips": t.get("watchdog_trips"),
+        "states_dropped": rep.get("states_dropped"),
+        "release_lateness_us": t.get("lateness_us"), "compute_us": t.get("compute_us"),
+        "plant_physics_lateness_us": t.get("physics_lateness_us"),
+        "state_frames_dropped": t.get("state_frames_dropped"),
+        "reconnects": t.get("reconnects"), "link_losses": len(rep.get("link_losses", [])),
+        "recorded": {"path": str(record), "bytes": size} if record is not None else False,
+        "operator": {"status_polls": op.polls, "status_errors": op.poll_errors,
+                     "status_reply_ms": _pct(op.reply_ms), "gain_changes": op.gain_sets,
+                     "gain_changes_refused": op.gain_refused,
+                     "gain_changes_in_report": len(rep.get("gain_changes", [])),
+                     "resets": op.resets, "scenario_restarts": op.restarts,
+                     "recover_errors": op.recover_errors[:20]},
+        "per_minute": op.minutes,
+        "floor": fl,
+        "trips": trips,
+        "trips_with_floor_stall": sum(r.get("floor") == "stalled" for r in trips),
+        "chance_of_floor_stall": chance_of_stall(probes, _trip_window(None))
+        if floor_mode == "concurrent" else None,
+    }
+
+
+def _q(d: dict | None, keys=("p50", "p99", "p999", "max")) -> str:
+    d = d or {}
+    return "/".join("-" if d.get(k) is None else f"{d[k]:g}" for k in keys)
+
+
+def render(r: dict) -> str:
+    la = r["load_average"]
+    during = la["during_1min"]
+    load = (f"load average (1/5/15 min) {' '.join(map(str, la['start']))} at the start, "
+            f"{' '.join(map(str, la['end']))} at the end"
+            + (f"; 1-min load during: mean {during['mean']}, max {during['max']}" if during else ""))
+    rec = r["recorded"]
+    fl = r["floor"]
+    om = fl["over_ms"]
+    pm = fl["over_ms_per_min"]
+    op = r["operator"]
+    rows = [
+        ("ticks", f"{r['ticks']:,} ({r['overruns']:,} overruns: cycles skipped)"),
+        ("stale-data e-stops", f"{r['stale_estops']} (all e-stops {r['estops']}; "
+                               f"recovered by {op['resets']} reset + start)"),
+        ("drive-watchdog trips (plant)", f"{r['watchdog_trips']}"),
+        ("release lateness [us] p50/p99/p99.9/max", _q(r["release_lateness_us"])),
+        ("tick compute [us] p50/p99/p99.9/max", _q(r["compute_us"])),
+        ("plant physics lateness [us] p50/p99/p99.9/max", _q(r["plant_physics_lateness_us"])),
+        ("state frames dropped (plant)", f"{r['state_frames_dropped']}"),
+        ("reconnects / link losses", f"{r['reconnects']} / {r['link_losses']}"),
+        ("recorded", "no" if not rec else f"yes, {rec['path']} ({(rec['bytes'] or 0) / 1e6:.1f} "
+                                          f"MB{'' if rec.get('kept', True) else ', removed'})"),
+        ("status polls (every 0.3 s)", f"{op['status_polls']} ({op['status_errors']} failed), "
+                                       f"reply p50/p99/max {_q(op['status_reply_ms'], ('p50', 'p99', 'max'))} ms"),
+        ("gain changes (kp, and back)", f"{op['gain_changes']} ({op['gain_changes_refused']} "
+                                        "refused)"),
+        (f"floor: bare spin loop, {fl['mode']}", f"{fl['covered_s']:g} s covered, "
+                                                  f"{fl['loops_per_s']:,} readings/s"),
+        ("floor: stalls > 1 / 2 / 5 / 10 ms", f"{om['1']} / {om['2']} / {om['5']} / {om['10']} "
+                                             f"({pm['1']:g} / {pm['2']:g} / {pm['5']:g} / "
+                                             f"{pm['10']:g} per min)"),
+        ("floor: longest stall, time stalled", f"{fl['max_ms']:g} ms, {fl['stalled_s']:g} s"),
+    ]
+    w = max(len(k) for k, _ in rows)
+    lines = [f"hil bench soak: {r['minutes']:g} min realtime, scenario {r['scenario']!r} "
+             f"({r['scenario_handling']}), exit: {r['exit']}", load]
+    lines += [f"  {k:<{w}}  {v}" for k, v in rows]
+    if r["trips"]:
+        chance = r["chance_of_floor_stall"]
+        lines.append(f"stale-data trips against the floor: {r['trips_with_floor_stall']} of "
+                     f"{len(r['trips'])} with the probe stalled > 5 ms while the frames were "
+                     "missing" + (f" (a moment picked at random: {chance:.0%})"
+                                  if chance is not None else "") + ":")
+        for t in r["trips"][:30]:
+            what = t["floor"]
+            if what == "stalled":
+                what = f"probe stalled {t['floor_stall_ms']:g} ms"
+            elif what == "running":
+                gap = t.get("last_floor_gap_end_s_before")
+                what = "probe ran" + (f" (its last gap > 1 ms ended {gap * 1e3:.0f} ms before)"
+                                      if gap is not None else "")
+            lines.append(f"  t={t['t_s']:9.3f} s  frame age {t['frame_age_ms']} ms  {what}")
+        if len(r["trips"]) > 30:
+            lines.append(f"  ... {len(r['trips']) - 30} more (--json)")
+        if r["states_dropped"]:
+            lines.append(f"  (the controller's report kept the first and the newest transitions: "
+                         f"{r['states_dropped']} in between are not listed)")
+    if r["per_minute"]:
+        lines.append("minute by minute (status at the end of each minute): "
+                     "t [s], state, ticks, overruns, stale ticks, 1-min load")
+        for m in r["per_minute"]:
+            lines.append(f"  {m['t_s']:7.1f}  {m['state']:<10} {m['ticks']:>9} {m['overruns']:>8} "
+                         f"{m['stale_ticks']:>6}  {m['load1']:.2f}")
+    lines.append(f"note: {fl['note']}")
+    return "\n".join(lines)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--minutes", type=float, required=True, metavar="N",
+                   help="length of the realtime session in minutes")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--record", nargs="?", const="", metavar="PATH",
+                   help="record the session (rerun) to PATH (default: in the work directory, "
+                        "removed at the end unless --workdir is given)")
+    p.add_argument("--floor-separately", action="store_true",
+                   help="run the floor probe (a spin loop: it takes a core) for half the soak "
+                        "before and half after the session instead of during it")
+    p.add_argument("--hold", action="store_true",
+                   help="let the scenario hold its last pose when it ends (default: start it "
+                        "again)")
+    p.add_argument("--gain-every", type=float, default=GAIN_EVERY_S, metavar="S",
+                   help=f"change joint {GAIN_JOINT}'s kp by x{GAIN_FACTOR:g} every S s, and back "
+                        f"S s later (default {GAIN_EVERY_S:g})")
+    p.add_argument("--workdir", metavar="DIR", help="keep the session files in DIR")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.minutes <= 0:
+        raise UserError("--minutes must be > 0", exit_code=2)
+    say = (lambda text: None) if args.json else (
+        lambda text: print(f"hil bench soak: {text}", file=sys.stderr, flush=True))
+    result = run_soak(args.minutes, record=args.record, floor_separately=args.floor_separately,
+                      hold=args.hold, gain_every_s=args.gain_every,
+                      workdir=Path(args.workdir) if args.workdir else None, log=say)
+    from hil.bench import machine
+    result["machine"] = machine()
+    print(json.dumps(result, indent=1) if args.json else render(result))
+    return 0 if result["hil_up_exit_code"] in (0, 130) else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m hil.bench.soak",
+                                description=__doc__.split("\n\n")[0])
+    add_arguments(p)
+    args = p.parse_args(argv)
+    try:
+        return run(args)
+    except UserError as exc:
+        print(f"hil bench soak: {exc}", file=sys.stderr)
+        return exc.exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,117 @@
+"""`python -m hil.bench.soak`: a realtime session held for minutes, read against the machine's
+floor (a bare spin loop's stalls). The pairing and the floor arithmetic are checked on
+made-up records; one short soak runs end to end for the report's shape (its figures depend
+on the machine and are never asserted)."""
+
+import json
+import os
+import subprocess
+import sys
+
+from hil.bench import floor
+from hil.bench.soak import Operator, chance_of_stall, render, summarize
+from hil_tests.programs import REPO
+
+
+def _probe(t0, t1, gaps):
+    return {"t0": t0, "t1": t1, "wall_t0": 0.0, "loops": int((t1 - t0) * 1e6),
+            "threshold_s": 1e-3, "gaps": [list(g) for g in gaps]}
+
+
+def test_floor_counts_gaps_over_each_level_and_the_time_covered():
+    p = _probe(100.0, 160.0, [(101.0, 0.0015), (102.0, 0.003), (103.0, 0.006), (104.0, 0.012)])
+    s = floor.summarize(p)
+    assert s["over_ms"] == {"1": 4, "2": 3, "5": 2, "10": 1}
+    assert s["over_ms_per_min"] == {"1": 4.0, "2": 3.0, "5": 2.0, "10": 1.0}
+    assert s["covered_s"] == 60.0 and s["max_ms"] == 12.0
+    assert abs(s["stalled_s"] - 0.0225) < 1e-9
+
+
+def test_the_spin_loop_records_only_gaps_over_its_threshold():
+    r = floor.spin(0.05, threshold_s=1e-3)
+    assert r["t1"] - r["t0"] >= 0.05 and r["loops"] > 0
+    assert all(g > 1e-3 and r["t0"] <= t < r["t1"] for t, g in r["gaps"])
+
+
+def _report(trip_times):
+    states = [{"tick": 0, "t_s": 0.0, "from": "BOOT", "state": "INIT_CHECK", "event": "link_up"}]
+    for t in trip_times:
+        states += [{"tick": int(t * 1000), "t_s": t, "from": "RUNNING", "state": "ESTOP",
+                    "event": "stale_data", "value": 6.0},
+                   {"tick": int(t * 1000), "t_s": t, "from": "ESTOP", "state": "SAFE_STOP",
+                    "event": "duty_zeroed"}]
+    lat = {"count": 10, "p50": 1.0, "p99": 2.0, "p999": 3.0, "max": 4.0}
+    return {"mode": "realtime", "scenario": "default", "exit": "ok", "hil_up_exit_code": 0,
+            "timing": {"ticks": 59_000, "overruns": 1_000, "stale_ticks": len(trip_times),
+                       "watchdog_trips": 0, "lateness_us": lat, "compute_us": lat,
+                       "physics_lateness_us": lat, "state_frames_dropped": 0, "reconnects": 0},
+            "states": states, "gain_changes": [], "link_losses": [], "states_dropped": 0}
+
+
+def test_each_stale_trip_is_paired_with_a_floor_stall_at_that_moment():
+    # the controller's loop started at perf_counter 100.0; trips at t_s 10, 20 and 50
+    op = Operator(("127.0.0.1", 1), None)
+    op.anchor = 100.0
+    probe = _probe(100.0, 140.0, [(109.995, 0.007),    # the frames stopped at 109.994: paired
+                                  (119.9, 0.02),       # ended 80 ms before the 2nd trip: not
+                                  (119.999, 0.003)])   # overlaps, but not > 5 ms
+    r = summarize(_report([10.0, 20.0, 50.0]), op, {"t0": 99.0, "t1": 161.0}, [probe], minutes=1,
+                  floor_mode="concurrent", record=None, hold=False,
+                  loads=([1.0, 1.0, 1.0], [1.5], [2.0, 1.0, 1.0]))
+    first, second, third = r["trips"]
+    assert first["floor"] == "stalled" and first["floor_stall_ms"] == 7.0
+    assert second["floor"] == "running" and second["floor_stall_ms"] is None
+    assert second["last_floor_gap_end_s_before"] == 0.0   # the 3 ms gap: over the trip
+    assert third["floor"] == "not running"                           # after the probe ended
+    assert r["trips_with_floor_stall"] == 1 and r["stale_estops"] == 3
+    assert 0 <= r["chance_of_floor_stall"] < 0.01
+    text = render(r)
+    assert "stale-data e-stops" in text and "1 of 3 with the probe stalled > 5 ms" in text
+    assert "takes a whole core" in text and "load average" in text
+
+
+def test_chance_of_a_stall_is_the_share_of_moments_that_pair_with_one():
+    # stalled 6 ms out of every 20 ms: with a window of 8 ms before, 0 after, a moment pairs
+    # if a stall overlaps [t - 8 ms, t]: 14 ms of every 20
+    gaps = [(100.0 + 0.02 * i, 0.006) for i in range(500)]
+    chance = chance_of_stall([_probe(100.0, 110.0, gaps)], (0.008, 0.0), samples=5000)
+    assert abs(chance - 0.7) < 0.02
+
+
+def test_a_short_soak_end_to_end_reports_the_session_and_the_floor():
+    r = subprocess.run([sys.executable, "-m", "hil.bench.soak", "--minutes", "0.2", "--json",
+                        "--gain-every", "4"], cwd=REPO, capture_output=True, text=True,
+                       timeout=240, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout)
+    assert out["mode"] == "realtime" and out["exit"] == "ok" and out["recorded"] is False
+    # the session: every period either ticked or was skipped (an overrun), 12 s of them
+    assert out["ticks"] > 0 and abs(out["ticks"] + out["overruns"] - 12_000) <= 240
+    for key in ("release_lateness_us", "compute_us", "plant_physics_lateness_us"):
+        assert {"p50", "p99", "p999", "max"} <= set(out[key]) and out[key]["count"] > 0
+    assert out["watchdog_trips"] >= 0 and out["state_frames_dropped"] >= 0
+    op = out["operator"]
+    assert op["status_polls"] > 20 and op["gain_changes"] >= 1
+    assert op["gain_changes_in_report"] == op["gain_changes"]
+    assert out["stale_estops"] == len(out["trips"]) or out["states_dropped"]
+    assert all(t["floor"] in ("stalled", "running") for t in out["trips"])
+    # the floor: nested counts, and it ran for the whole session
+    fl = out["floor"]
+    over = fl["over_ms"]
+    assert over["10"] <= over["5"] <= over["2"] <= over["1"]
+    assert fl["mode"] == "concurrent" and fl["loops_per_s"] > 0
+    assert fl["covered_s"] >= out["session_wall_s"] - 0.5
+    assert fl["overlap_s"] >= out["session_wall_s"] - 0.5
+    assert set(out["load_average"]) == {"start", "end", "during_1min"}
+    assert "takes a whole core" in fl["note"]
+
+
+def test_floor_separately_runs_the_probe_before_and_after_not_during():
+    r = subprocess.run([sys.executable, "-m", "hil.bench.soak", "--minutes", "0.05",
+                        "--floor-separately"], cwd=REPO, capture_output=True, text=True,
+                       timeout=180)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "floor: bare spin loop, separately" in r.stdout and "before and after" in r.stdout
+    covered = float(r.stdout.split("separately")[1].split()[0])
+    assert 2.9 <= covered <= 3.5   # half the soak before, half after
+    assert "floor probe alone for 1.5 s" in r.stderr
