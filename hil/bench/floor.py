@@ -24,6 +24,8 @@ import sys
 import time
 from dataclasses import dataclass
 
+from hil.errors import UserError
+
 THRESHOLD_S = 1e-3
 LEVELS_MS = (1, 2, 5, 10)
 
@@ -79,11 +81,18 @@ class Probe:
 
     proc: subprocess.Popen
 
-    def result(self, timeout_s: float = 30.0) -> dict:
-        if self.proc.poll() is None:
+    def result(self, timeout_s: float = 30.0, stop: bool = True) -> dict:
+        """Its record; ``stop``: end it now (else wait for its ``max_seconds``)."""
+        if stop and self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
-        out, _ = self.proc.communicate(timeout=timeout_s)
-        return json.loads(out)
+        try:
+            out, _ = self.proc.communicate(timeout=timeout_s)
+            return json.loads(out)
+        except (subprocess.TimeoutExpired, ValueError):
+            self.proc.kill()
+            self.proc.wait(5)
+            raise UserError(f"the floor probe ended without a record (exit {self.proc.returncode})",
+                            exit_code=1) from None
 
 
 def start(max_seconds: float, threshold_s: float = THRESHOLD_S) -> Probe:
@@ -95,7 +104,7 @@ def start(max_seconds: float, threshold_s: float = THRESHOLD_S) -> Probe:
 
 def measure(seconds: float, threshold_s: float = THRESHOLD_S) -> dict:
     """Run the probe for ``seconds`` in its own process and wait for it."""
-    return start(seconds, threshold_s).result(timeout_s=seconds + 30.0)
+    return start(seconds, threshold_s).result(timeout_s=seconds + 30.0, stop=False)
 
 
 def _main(argv: list[str]) -> None:

@@ -41,6 +41,7 @@ from hil.runners.launcher import _die_with_parent
 
 POLL_S = 0.3            # hil up's status line polls as often
 GAIN_EVERY_S = 20.0
+LOAD_EVERY_S = 10.0     # the 1-min load average is sampled this often during the session
 GAIN_JOINT = 2          # joint number (from 1) whose kp is stepped
 GAIN_FACTOR = 1.1
 START_TIMEOUT_S = 120.0
@@ -58,6 +59,7 @@ class Operator:
     token_file: str | None
     hold: bool = False
     gain_every_s: float = GAIN_EVERY_S
+    end_s: float = float("inf")        # the session's length: no answer after it is no error
     polls: int = 0
     poll_errors: int = 0
     reply_ms: list = field(default_factory=list)
@@ -73,12 +75,15 @@ class Operator:
     _stepped: bool = False
     _next_gain: float = 0.0
     _next_minute: float = 0.0
+    _next_load: float = 0.0
     _t_begin: float = 0.0
+    _t_s: float = 0.0
 
     def begin(self) -> None:
         self._t_begin = time.perf_counter()
         self._next_gain = self._t_begin + self.gain_every_s
         self._next_minute = self._t_begin + 60.0
+        self._next_load = self._t_begin + LOAD_EVERY_S
 
     def _ask(self, req: dict, timeout_s: float = 2.0) -> dict | None:
         try:
@@ -90,10 +95,13 @@ class Operator:
         t_send = time.perf_counter()
         st = self._ask({"cmd": "status"}, timeout_s=1.0)
         t_recv = time.perf_counter()
-        self.polls += 1
         if st is None or not st.get("ok"):
-            self.poll_errors += 1
+            if self._t_s < self.end_s - 1.0:
+                self.polls += 1
+                self.poll_errors += 1
             return
+        self.polls += 1
+        self._t_s = st["t_s"]
         self.reply_ms.append((t_recv - t_send) * 1e3)
         if "snapshot_age_s" not in st:
             # the snapshot's t_s is a release time before the reply: its smallest distance
@@ -103,9 +111,11 @@ class Operator:
         if self._kp0 is None and st.get("gains"):
             self._kp0 = st["gains"]["kp"][GAIN_JOINT - 1]
         self._act(st, t_recv)
+        if t_recv >= self._next_load:
+            self._next_load += LOAD_EVERY_S
+            self.loads.append(os.getloadavg()[0])
         if t_recv >= self._next_minute:
             self._next_minute += 60.0
-            self.loads.append(os.getloadavg()[0])
             self.minutes.append(_timing_row(st, t_recv - self._t_begin))
 
     def _act(self, st: dict, now: float) -> None:
@@ -181,7 +191,7 @@ def _stop(proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
 
 
 def run_session(seconds: float, workdir: Path, *, record: Path | None, hold: bool,
-                gain_every_s: float, on_begin=None) -> tuple[dict, Operator, dict]:
+                gain_every_s: float) -> tuple[dict, Operator, dict]:
     """``hil up --mode realtime`` for ``seconds`` with an operator on its admin port; returns
     (hil up's JSON report, the operator, the session's perf_counter span)."""
     session = workdir / "session"
@@ -190,37 +200,36 @@ def run_session(seconds: float, workdir: Path, *, record: Path | None, hold: boo
            "--json", "--workdir", str(session), "--port", "0", "--admin-port", "0"]
     if record is not None:
         cmd += ["--record", str(record)]
-    err = open(workdir / "hil_up.err", "w", encoding="utf-8")
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True,
-                            start_new_session=True, preexec_fn=_die_with_parent)
+    # files, not pipes: hil up prints its report at the end, and a report larger than a pipe
+    # buffer would block it while this process is still polling
+    out_path, err_path = workdir / "hil_up.json", workdir / "hil_up.err"
+    with open(out_path, "w", encoding="utf-8") as out, open(err_path, "w", encoding="utf-8") as err:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=err, text=True, start_new_session=True,
+                                preexec_fn=_die_with_parent)
     span = {"t0": time.perf_counter()}
+    give_up = span["t0"] + START_TIMEOUT_S + seconds + 60.0
     try:
-        if on_begin is not None:
-            on_begin()
         info = _read_admin(session, proc, START_TIMEOUT_S)
         host, _, port = info["admin"].rpartition(":")
         op = Operator((host, int(port)), info.get("token_file"), hold=hold,
-                      gain_every_s=gain_every_s)
+                      gain_every_s=gain_every_s, end_s=seconds)
         op.begin()
         next_poll = time.perf_counter()
         try:
-            while proc.poll() is None:
+            while proc.poll() is None and time.perf_counter() < give_up:
                 op.poll()
-                next_poll += POLL_S
-                time.sleep(max(0.0, next_poll - time.perf_counter()))
+                next_poll = max(next_poll + POLL_S, time.perf_counter())
+                time.sleep(next_poll - time.perf_counter())
         except KeyboardInterrupt:
             op.restore_gain()
-            _stop(proc)
-        out, _ = proc.communicate(timeout=60)
     finally:
         _stop(proc)
-        err.close()
     span["t1"] = time.perf_counter()
     try:
-        rep = json.loads(out)
-    except ValueError:
+        rep = json.loads(out_path.read_text())
+    except (OSError, ValueError):
         raise UserError(f"hil up printed no report (exit {proc.returncode}); see "
-                        f"{workdir / 'hil_up.err'}", exit_code=1) from None
+                        f"{err_path}", exit_code=1) from None
     rep["hil_up_exit_code"] = proc.returncode
     try:
         c = json.loads((session / "controller_report.json").read_text())
@@ -348,7 +357,7 @@ def summarize(rep: dict, op: Operator, span: dict, probes: list[dict], *, minute
         "exit": rep.get("exit"), "hil_up_exit_code": rep.get("hil_up_exit_code"),
         "session_wall_s": round(span["t1"] - span["t0"], 2),
         "load_average": {"start": load_start, "end": load_end,
-                         "during_1min": {"mean": round(sum(load_during) / len(load_during), 2),
+                         "during_1min_every_10s": {"mean": round(sum(load_during) / len(load_during), 2),
                                          "max": round(max(load_during), 2)} if load_during
                          else None},
         "ticks": t.get("ticks"), "overruns": t.get("overruns"),
@@ -382,7 +391,7 @@ def _q(d: dict | None, keys=("p50", "p99", "p999", "max")) -> str:
 
 def render(r: dict) -> str:
     la = r["load_average"]
-    during = la["during_1min"]
+    during = la["during_1min_every_10s"]
     load = (f"load average (1/5/15 min) {' '.join(map(str, la['start']))} at the start, "
             f"{' '.join(map(str, la['end']))} at the end"
             + (f"; 1-min load during: mean {during['mean']}, max {during['max']}" if during else ""))

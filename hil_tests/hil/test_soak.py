@@ -102,7 +102,7 @@ def test_a_short_soak_end_to_end_reports_the_session_and_the_floor():
     assert fl["mode"] == "concurrent" and fl["loops_per_s"] > 0
     assert fl["covered_s"] >= out["session_wall_s"] - 0.5
     assert fl["overlap_s"] >= out["session_wall_s"] - 0.5
-    assert set(out["load_average"]) == {"start", "end", "during_1min"}
+    assert set(out["load_average"]) == {"start", "end", "during_1min_every_10s"}
     assert "takes a whole core" in fl["note"]
 
 
