@@ -7,11 +7,15 @@ changed every ~20 s and put back 20 s later (``set``, with the session token), t
 started again when it has ended (``--hold``: let it hold), and after a stale-data e-stop a
 ``reset`` and a ``start``, so that the soak goes on and counts the trips.
 
-In the same minutes the machine's own floor (:mod:`hil.bench.floor`): a bare spin loop in
-its own process records every gap over 1 ms, i.e. every time the OS or the hypervisor
-stopped a running thread. Each stale-data trip is paired with the floor: was the probe
-stalled by more than 5 ms at that moment? The probe takes a whole core while it runs;
-``--floor-separately`` runs it for half the soak's length before and half after instead.
+Around it the machine's own floor (:mod:`hil.bench.floor`): a bare spin loop in its own
+process records every gap over 1 ms, i.e. every time the OS or the hypervisor stopped a
+running thread. The probe takes a whole core while it runs, so by default it runs for half
+the soak's length before the session and half after (``--floor-separately``): on 2 vCPUs a
+probe during the session doubled the session's overruns and stale-data trips and mostly
+measured its own contention with the session (docs/benchmarks.md, "soak").
+``--floor-during`` runs it during the session instead, and pairs each stale-data trip with
+it: was the probe stalled by more than 5 ms while the frames were missing (and how often
+is it at a moment picked at random)?
 
     python -m hil.bench.soak --minutes 60                # text table
     python -m hil.bench.soak --minutes 2 --json          # one JSON object
@@ -288,7 +292,7 @@ def _loads() -> list[float]:
 
 
 def run_soak(minutes: float, *, record: str | None = None,
-             floor_separately: bool = False, hold: bool = False,
+             floor_separately: bool = True, hold: bool = False,
              gain_every_s: float = GAIN_EVERY_S, workdir: Path | None = None,
              log=lambda text: None) -> dict:
     """The soak; returns the result (see :func:`render`). ``record``: a path, or "" for one
@@ -319,7 +323,7 @@ def run_soak(minutes: float, *, record: str | None = None,
             probes.append(floor.measure(seconds / 2))
             load_end = _loads()
         result = summarize(rep, op, span, probes, minutes=minutes,
-                           floor_mode="separately" if floor_separately else "concurrent",
+                           floor_mode="separately" if floor_separately else "during",
                            record=rec_path, hold=hold, loads=(load_start, op.loads, load_end))
         if rec_path is not None and tmp is not None and record == "":
             result["recorded"]["kept"] = False   # the work directory goes
@@ -345,9 +349,9 @@ def summarize(rep: dict, op: Operator, span: dict, probes: list[dict], *, minute
     fl = floor.summarize(merged)
     fl["covered_s"] = round(sum(p["t1"] - p["t0"] for p in probes), 3)
     fl["mode"] = floor_mode
-    fl["note"] = FLOOR_NOTE + ("" if floor_mode == "concurrent" else
+    fl["note"] = FLOOR_NOTE + ("" if floor_mode == "during" else
                                "; run before and after the session, not during it")
-    if floor_mode == "concurrent":
+    if floor_mode == "during":
         fl["overlap_s"] = round(min(span["t1"], merged["t1"]) - max(span["t0"], merged["t0"]), 3)
     size = record.stat().st_size if record is not None and record.exists() else None
     load_start, load_during, load_end = loads
@@ -380,7 +384,7 @@ def summarize(rep: dict, op: Operator, span: dict, probes: list[dict], *, minute
         "trips": trips,
         "trips_with_floor_stall": sum(r.get("floor") == "stalled" for r in trips),
         "chance_of_floor_stall": chance_of_stall(probes, _trip_window(None))
-        if floor_mode == "concurrent" else None,
+        if floor_mode == "during" else None,
     }
 
 
@@ -427,7 +431,12 @@ def render(r: dict) -> str:
     lines = [f"hil bench soak: {r['minutes']:g} min realtime, scenario {r['scenario']!r} "
              f"({r['scenario_handling']}), exit: {r['exit']}", load]
     lines += [f"  {k:<{w}}  {v}" for k, v in rows]
-    if r["trips"]:
+    if r["trips"] and fl["mode"] != "during":
+        shown = ", ".join(f"{t['t_s']:.3f}" for t in r["trips"][:40])
+        more = f", ... {len(r['trips']) - 40} more (--json)" if len(r["trips"]) > 40 else ""
+        lines.append(f"stale-data trips at t [s]: {shown}{more} (the probe ran before and after "
+                     "the session; --floor-during pairs each trip with it)")
+    elif r["trips"]:
         chance = r["chance_of_floor_stall"]
         lines.append(f"stale-data trips against the floor: {r['trips_with_floor_stall']} of "
                      f"{len(r['trips'])} with the probe stalled > 5 ms while the frames were "
@@ -444,9 +453,10 @@ def render(r: dict) -> str:
             lines.append(f"  t={t['t_s']:9.3f} s  frame age {t['frame_age_ms']} ms  {what}")
         if len(r["trips"]) > 30:
             lines.append(f"  ... {len(r['trips']) - 30} more (--json)")
-        if r["states_dropped"]:
-            lines.append(f"  (the controller's report kept the first and the newest transitions: "
-                         f"{r['states_dropped']} in between are not listed)")
+    if r["trips"] and r["states_dropped"]:
+        lines.append(f"  (the controller's report keeps the first and the newest transitions: "
+                     f"{r['states_dropped']} in between are not listed; the count above is "
+                     "its stale-data counter)")
     if r["per_minute"]:
         lines.append("minute by minute (status at the end of each minute): "
                      "t [s], state, ticks, overruns, stale ticks, 1-min load")
@@ -464,9 +474,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--record", nargs="?", const="", metavar="PATH",
                    help="record the session (rerun) to PATH (default: in the work directory, "
                         "removed at the end unless --workdir is given)")
-    p.add_argument("--floor-separately", action="store_true",
-                   help="run the floor probe (a spin loop: it takes a core) for half the soak "
-                        "before and half after the session instead of during it")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--floor-separately", dest="floor_during", action="store_false",
+                   help="run the floor probe (a spin loop: it takes a core) for half the soak's "
+                        "length before the session and half after (default)")
+    g.add_argument("--floor-during", dest="floor_during", action="store_true",
+                   help="run the floor probe during the session, to pair each stale-data trip "
+                        "with it (the probe's core is then missing from the session)")
+    p.set_defaults(floor_during=False)   # (store_false's own default would be True)
     p.add_argument("--hold", action="store_true",
                    help="let the scenario hold its last pose when it ends (default: start it "
                         "again)")
@@ -481,7 +496,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--minutes must be > 0", exit_code=2)
     say = (lambda text: None) if args.json else (
         lambda text: print(f"hil bench soak: {text}", file=sys.stderr, flush=True))
-    result = run_soak(args.minutes, record=args.record, floor_separately=args.floor_separately,
+    result = run_soak(args.minutes, record=args.record, floor_separately=not args.floor_during,
                       hold=args.hold, gain_every_s=args.gain_every,
                       workdir=Path(args.workdir) if args.workdir else None, log=say)
     from hil.bench import machine
@@ -492,7 +507,8 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m hil.bench.soak",
-                                description=__doc__.split("\n\n")[0])
+                                description="A realtime session held for N minutes, read "
+                                            "against the machine's floor (hil bench soak).")
     add_arguments(p)
     args = p.parse_args(argv)
     try:

@@ -56,7 +56,7 @@ def test_each_stale_trip_is_paired_with_a_floor_stall_at_that_moment():
                                   (119.9, 0.02),       # ended 80 ms before the 2nd trip: not
                                   (119.999, 0.003)])   # overlaps, but not > 5 ms
     r = summarize(_report([10.0, 20.0, 50.0]), op, {"t0": 99.0, "t1": 161.0}, [probe], minutes=1,
-                  floor_mode="concurrent", record=None, hold=False,
+                  floor_mode="during", record=None, hold=False,
                   loads=([1.0, 1.0, 1.0], [1.5], [2.0, 1.0, 1.0]))
     first, second, third = r["trips"]
     assert first["floor"] == "stalled" and first["floor_stall_ms"] == 7.0
@@ -80,7 +80,7 @@ def test_chance_of_a_stall_is_the_share_of_moments_that_pair_with_one():
 
 def test_a_short_soak_end_to_end_reports_the_session_and_the_floor():
     r = subprocess.run([sys.executable, "-m", "hil.bench.soak", "--minutes", "0.2", "--json",
-                        "--gain-every", "4"], cwd=REPO, capture_output=True, text=True,
+                        "--gain-every", "4", "--floor-during"], cwd=REPO, capture_output=True, text=True,
                        timeout=240, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout)
@@ -99,17 +99,16 @@ def test_a_short_soak_end_to_end_reports_the_session_and_the_floor():
     fl = out["floor"]
     over = fl["over_ms"]
     assert over["10"] <= over["5"] <= over["2"] <= over["1"]
-    assert fl["mode"] == "concurrent" and fl["loops_per_s"] > 0
+    assert fl["mode"] == "during" and fl["loops_per_s"] > 0
     assert fl["covered_s"] >= out["session_wall_s"] - 0.5
     assert fl["overlap_s"] >= out["session_wall_s"] - 0.5
     assert set(out["load_average"]) == {"start", "end", "during_1min_every_10s"}
     assert "takes a whole core" in fl["note"]
 
 
-def test_floor_separately_runs_the_probe_before_and_after_not_during():
-    r = subprocess.run([sys.executable, "-m", "hil.bench.soak", "--minutes", "0.05",
-                        "--floor-separately"], cwd=REPO, capture_output=True, text=True,
-                       timeout=180)
+def test_by_default_the_floor_probe_runs_before_and_after_the_session_not_during():
+    r = subprocess.run([sys.executable, "-m", "hil.bench.soak", "--minutes", "0.05"], cwd=REPO,
+                       capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "floor: bare spin loop, separately" in r.stdout and "before and after" in r.stdout
     covered = float(r.stdout.split("separately")[1].split()[0])
