@@ -88,6 +88,10 @@ class Probe:
         try:
             out, _ = self.proc.communicate(timeout=timeout_s)
             return json.loads(out)
+        except KeyboardInterrupt:
+            self.proc.kill()
+            self.proc.wait(5)
+            raise
         except (subprocess.TimeoutExpired, ValueError):
             self.proc.kill()
             self.proc.wait(5)
@@ -110,6 +114,7 @@ def measure(seconds: float, threshold_s: float = THRESHOLD_S) -> dict:
 def _main(argv: list[str]) -> None:
     stopped: list[bool] = []
     signal.signal(signal.SIGTERM, lambda *_: stopped.append(True))
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # a terminal's Ctrl-C: the soak decides
     seconds = float(argv[0])
     threshold = float(argv[1]) if len(argv) > 1 else THRESHOLD_S
     print(json.dumps(spin(seconds, threshold, lambda: bool(stopped))), flush=True)

@@ -292,7 +292,8 @@ def _loads() -> list[float]:
 
 
 def run_soak(minutes: float, *, record: str | None = None,
-             floor_separately: bool = True, hold: bool = False,
+             floor_separately: bool = True, floor_minutes: float | None = None,
+             hold: bool = False,
              gain_every_s: float = GAIN_EVERY_S, workdir: Path | None = None,
              log=lambda text: None) -> dict:
     """The soak; returns the result (see :func:`render`). ``record``: a path, or "" for one
@@ -306,9 +307,10 @@ def run_soak(minutes: float, *, record: str | None = None,
     load_start = _loads()
     probes: list[dict] = []
     try:
+        alone_s = (seconds if floor_minutes is None else floor_minutes * 60.0) / 2
         if floor_separately:
-            log(f"floor probe alone for {seconds / 2:g} s ...")
-            probes.append(floor.measure(seconds / 2))
+            log(f"floor probe alone for {alone_s:g} s ...")
+            probes.append(floor.measure(alone_s))
         probe = None if floor_separately else floor.start(seconds + START_TIMEOUT_S + 60.0)
         log(f"realtime session for {seconds:g} s ...")
         try:
@@ -318,9 +320,9 @@ def run_soak(minutes: float, *, record: str | None = None,
             if probe is not None:
                 probes.append(probe.result())
         load_end = _loads()
-        if floor_separately:
-            log(f"floor probe alone for {seconds / 2:g} s ...")
-            probes.append(floor.measure(seconds / 2))
+        if floor_separately and rep.get("hil_up_exit_code") != 130:   # not after a Ctrl-C
+            log(f"floor probe alone for {alone_s:g} s ...")
+            probes.append(floor.measure(alone_s))
             load_end = _loads()
         result = summarize(rep, op, span, probes, minutes=minutes,
                            floor_mode="separately" if floor_separately else "during",
@@ -482,6 +484,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="run the floor probe during the session, to pair each stale-data trip "
                         "with it (the probe's core is then missing from the session)")
     p.set_defaults(floor_during=False)   # (store_false's own default would be True)
+    p.add_argument("--floor-minutes", type=float, metavar="M",
+                   help="with --floor-separately: probe for M minutes in all, half before and "
+                        "half after (default: as long as the soak; an hour's soak then takes "
+                        "two hours)")
     p.add_argument("--hold", action="store_true",
                    help="let the scenario hold its last pose when it ends (default: start it "
                         "again)")
@@ -494,15 +500,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.minutes <= 0:
         raise UserError("--minutes must be > 0", exit_code=2)
+    if args.floor_minutes is not None and (args.floor_minutes <= 0 or args.floor_during):
+        raise UserError("--floor-minutes must be > 0, and goes with --floor-separately (the "
+                        "default), not --floor-during", exit_code=2)
     say = (lambda text: None) if args.json else (
         lambda text: print(f"hil bench soak: {text}", file=sys.stderr, flush=True))
     result = run_soak(args.minutes, record=args.record, floor_separately=not args.floor_during,
+                      floor_minutes=args.floor_minutes,
                       hold=args.hold, gain_every_s=args.gain_every,
                       workdir=Path(args.workdir) if args.workdir else None, log=say)
     from hil.bench import machine
     result["machine"] = machine()
     print(json.dumps(result, indent=1) if args.json else render(result))
-    return 0 if result["hil_up_exit_code"] in (0, 130) else 1
+    code = result["hil_up_exit_code"]
+    return code if code in (0, 130) else 1
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -516,6 +527,10 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as exc:
         print(f"hil bench soak: {exc}", file=sys.stderr)
         return exc.exit_code
+    except KeyboardInterrupt:
+        print("hil bench soak: interrupted (Ctrl-C) before the session ended: no report",
+              file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":
