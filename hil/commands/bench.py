@@ -34,6 +34,13 @@ def add_parser(sub) -> None:
                    help="an interpreter with roboticstoolbox-python installed, to measure it side "
                         "by side in the dynamics benchmark (it is not a dependency)")
     p.set_defaults(func=run)
+    # hil bench soak --minutes N: minutes of realtime, so not one of BENCHMARKS (docs/benchmarks.md)
+    from hil.commands import bench_soak
+    sp = p.add_subparsers(dest="bench_cmd", metavar="soak").add_parser(
+        "soak", help="a realtime session held for N minutes, read against the machine's floor "
+                     "(docs/benchmarks.md, soak)")
+    bench_soak.add_arguments(sp)
+    sp.set_defaults(func=bench_soak.run)
 
 
 def run(args: argparse.Namespace) -> int:

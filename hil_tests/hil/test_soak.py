@@ -1,4 +1,4 @@
-"""`python -m hil.bench.soak`: a realtime session held for minutes, read against the machine's
+"""`hil bench soak`: a realtime session held for minutes, read against the machine's
 floor (a bare spin loop's stalls). The pairing and the floor arithmetic are checked on
 made-up records; one short soak runs end to end for the report's shape (its figures depend
 on the machine and are never asserted)."""
@@ -9,7 +9,8 @@ import subprocess
 import sys
 
 from hil.bench import floor
-from hil.bench.soak import Operator, chance_of_stall, render, summarize
+from hil.bench.soak import Operator, chance_of_stall, summarize
+from hil.commands.bench_soak import render
 from hil_tests.programs import REPO
 
 
@@ -79,7 +80,7 @@ def test_chance_of_a_stall_is_the_share_of_moments_that_pair_with_one():
 
 
 def test_a_short_soak_end_to_end_reports_the_session_and_the_floor():
-    r = subprocess.run([sys.executable, "-m", "hil.bench.soak", "--minutes", "0.2", "--json",
+    r = subprocess.run([sys.executable, "-m", "hil", "bench", "soak", "--minutes", "0.2", "--json",
                         "--gain-every", "4", "--floor-during"], cwd=REPO, capture_output=True, text=True,
                        timeout=240, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     assert r.returncode == 0, r.stderr[-2000:]
@@ -107,7 +108,7 @@ def test_a_short_soak_end_to_end_reports_the_session_and_the_floor():
 
 
 def test_by_default_the_floor_probe_runs_before_and_after_the_session_not_during():
-    r = subprocess.run([sys.executable, "-m", "hil.bench.soak", "--minutes", "0.05"], cwd=REPO,
+    r = subprocess.run([sys.executable, "-m", "hil", "bench", "soak", "--minutes", "0.05"], cwd=REPO,
                        capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "floor: bare spin loop, separately" in r.stdout and "before and after" in r.stdout
