@@ -10,19 +10,10 @@ from pathlib import Path
 from controller_target.admin import MUTATING
 from controller_target.token import ENV_TOKEN, TokenError, default_token_path, read_token
 
+from hil.addresses import is_loopback
 from hil.errors import UserError
 
 DEFAULT_ADMIN = ("127.0.0.1", 50002)
-
-
-def _is_loopback(host: str) -> bool:
-    import ipaddress
-    if host in ("localhost", "localhost."):
-        return True
-    try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
-    except ValueError:
-        return False
 
 
 def find_token(address: tuple[str, int], token_file: str | os.PathLike | None = None) -> str:
@@ -30,7 +21,7 @@ def find_token(address: tuple[str, int], token_file: str | os.PathLike | None = 
     ``$HIL_ADMIN_TOKEN``, else the file the controller wrote for that port."""
     if token_file is None and os.environ.get(ENV_TOKEN):
         return os.environ[ENV_TOKEN]
-    if token_file is None and not _is_loopback(address[0]):
+    if token_file is None and not is_loopback(address[0]):
         # the default file is this machine's session on that port: never send it elsewhere
         raise UserError(f"the controller at {address[0]}:{address[1]} is on another host: give "
                         f"its session's token with --token-file FILE or ${ENV_TOKEN}", exit_code=1)

@@ -8,7 +8,8 @@ import threading
 
 from hil.admin_client import DEFAULT_ADMIN, find_token, parse_address
 from hil.errors import UserError
-from hil.dash.server import DEFAULT_PORT, DashServer, is_loopback
+from hil.addresses import is_loopback
+from hil.dash.server import DEFAULT_PORT, DashServer
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

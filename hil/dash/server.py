@@ -22,7 +22,6 @@ the token file for each change and never sent to the browser.
 from __future__ import annotations
 
 import hmac
-import ipaddress
 import json
 import logging
 import os
@@ -37,6 +36,7 @@ from urllib.parse import parse_qs, urlsplit
 from controller_target.admin_requests import RequestError, parse_set
 
 from hil.admin_client import request
+from hil.addresses import is_loopback
 from hil.errors import UserError
 from hil.dash.feed import AdminFeed
 
@@ -48,21 +48,9 @@ MAX_PAGE_TOKENS = 64          # page loads remembered (the oldest token expires 
 REQUEST_TIMEOUT_S = 10.0      # a client that sends nothing for this long is dropped
 COMMANDS = ("estop", "start", "stop", "reset")
 SET_KEYS = ("kp", "kd", "ki", "friction_comp_kf", "smith_delay_s")
-LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
 TOKEN_HEADER = "X-Dash-Token"
 ASSET_TYPES = {".js": "text/javascript; charset=utf-8", ".css": "text/css; charset=utf-8",
                ".html": "text/html; charset=utf-8"}
-
-
-def is_loopback(host: str) -> bool:
-    """localhost, ::1 or an IPv4 address in 127.0.0.0/8 (not a name that merely starts with
-    "127.", such as 127.0.0.1.attacker.example: DNS rebinding)."""
-    if host in LOOPBACK_NAMES:
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def split_host(value: str) -> tuple[str, int | None] | None:

@@ -3,8 +3,8 @@ warning for listening off loopback (the proxy process and its verbs share them).
 
 from __future__ import annotations
 
-import ipaddress
 
+from hil.addresses import is_loopback
 from hil.errors import UserError
 
 DEFAULT_LISTEN = "127.0.0.1:50011"
@@ -32,15 +32,6 @@ def parse_address(text: str, flag: str) -> tuple[str, int]:
 def format_address(addr: tuple[str, int]) -> str:
     host, port = addr[0], addr[1]
     return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
-
-
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def exposure_warning(what: str, host: str) -> str | None:
