@@ -175,7 +175,7 @@ class Firmware:
         self.sm = SafetyMachine()
         self.events = BoundedLog()            # transitions (report); first and newest kept
         self.gain_changes = BoundedLog()
-        self.on_event = None                  # optional callback(kind, text, tick, t_s)
+        self.on_event = None                  # optional callback(kind, text, tick, t_s, data)
         self._tick_events: list | None = None  # (kind, text) announced during the tick
         self._refusals_out = 0                # refusals total at the previous TickOutput
         self.stale_ticks = 0
@@ -273,11 +273,14 @@ class Firmware:
         return self.plan_done and self.sm.state is State.HOLD
 
     # ------------------------------------------------------------------ events
-    def _emit(self, kind: str, text: str) -> None:
+    def _emit(self, kind: str, text: str, data: dict | None = None) -> None:
+        """An event: into this tick's TickOutput (inside a tick) and to ``on_event`` (kind,
+        text, tick, t_s, data: the structured entry of a transition, gain change or
+        refusal), which sees the events between ticks too (admin requests, link events)."""
         if self._tick_events is not None:
             self._tick_events.append((kind, text))
         if self.on_event is not None:
-            self.on_event(kind, text, self.tick_k, self.t_s)
+            self.on_event(kind, text, self.tick_k, self.t_s, data)
 
     def handle(self, event: Event, cause: str, value: float | None = None) -> bool:
         """Feed the safety machine; log and record what happened. True if it moved.
@@ -295,12 +298,15 @@ class Firmware:
             log.info("state %s -> %s (%s): %s", tr.from_state.value, tr.to_state.value,
                      tr.event.value, cause)
             self._emit("state", f"{tr.from_state.value} -> {tr.to_state.value} "
-                                f"({tr.event.value}): {cause}")
+                                f"({tr.event.value}): {cause}", entry)
             self._entered(tr.to_state)
             return True
         if len(self.sm.refusals) > before:
             r = self.sm.refusals[-1]
             log.info("refused %s in %s: %s", r.event.value, r.state.value, r.reason)
+            self._emit("refusal", f"refused {r.event.value} in {r.state.value}: {r.reason}",
+                       {"tick": r.tick, "state": r.state.value, "event": r.event.value,
+                        "reason": r.reason})
         return False
 
     def _entered(self, state: State) -> None:
@@ -671,9 +677,11 @@ class Firmware:
         if req.cause:
             change["cause"] = req.cause
         self.gain_changes.append(change)
-        for key, ch in applied.items():
+        for i, (key, ch) in enumerate(applied.items()):
             log.info("tick %d: %s %s -> %s", self.tick_k, key, ch["old"], ch["new"])
-            self._emit("gain", f"tick {self.tick_k}: {key} {ch['old']} -> {ch['new']}")
+            # one event per key, the change's structured entry with the first
+            self._emit("gain", f"tick {self.tick_k}: {key} {ch['old']} -> {ch['new']}",
+                       change if i == 0 else None)
         return {"ok": True, "tick": self.tick_k, "applied": applied}
 
     # ------------------------------------------------------------------ report

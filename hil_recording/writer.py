@@ -537,9 +537,6 @@ class ControllerRecorder(RecordWriter):
     def __init__(self, **kw: Any) -> None:
         self.ticks_recorded = 0
         self.fw = None
-        self._rec_len = 0
-        self._refusals = 0
-        self._gains = 0
         self._rx_rows = 0
         self._rx_ids: dict[int, tuple] = {}
         self._rx_order: collections.deque = collections.deque()
@@ -562,7 +559,7 @@ class ControllerRecorder(RecordWriter):
     def attach(self, fw: Any) -> None:
         """Listen to the firmware's events between ticks (transitions on link events and
         admin requests, gain changes); what a tick decided comes in its TickOutput."""
-        self.fw = fw
+        self.fw = fw   # (tests compare the recorded rows with it; the hooks do not read it)
         fw.on_event = self.fw_event
 
     def tick(self, out: Any, lateness_s: float = math.nan, compute_s: float = math.nan,
@@ -581,8 +578,6 @@ class ControllerRecorder(RecordWriter):
         q.append((K_TICK, out.k, out.t_s, time.time(), frame_row, bool(out.enable),
                   out.sampled, out.stale_ticks, lateness_s, compute_s, rtt_s, vec))
         self.ticks_recorded += 1
-        if out.refusals_total != self._refusals:
-            self._new_refusals()
 
     def wire_frame(self, direction: str, frame: Any, data: bytes | None = None) -> None:
         """``PlantLink.on_wire``: a state frame decoded (downstream) or a command sent."""
@@ -595,17 +590,15 @@ class ControllerRecorder(RecordWriter):
                 self._rx_ids.pop(self._rx_order.popleft(), None)
         self._q.append((K_WIRE, direction, self.ticks_recorded, time.time(), frame, data))
 
-    def fw_event(self, kind: str, text: str, tick: int, t_s: float) -> None:
-        """``Firmware.on_event``: a transition or a gain change, with its structured entry."""
-        fw = self.fw
-        data = None
-        if kind == "state" and fw is not None and fw.events:
-            data = fw.events[-1]
-        elif kind == "gain" and fw is not None and fw.gain_changes.total != self._gains:
-            self._gains = fw.gain_changes.total
-            data = fw.gain_changes[-1]   # once per change (on_event fires once per key)
+    def fw_event(self, kind: str, text: str, tick: int, t_s: float,
+                 data: dict | None = None) -> None:
+        """``Firmware.on_event``: a transition, a gain change or a refusal, with the
+        structured entry the firmware passes (a gain change's with its first key)."""
+        if kind == "refusal":
+            t_s = None   # (as recorded before: a refusal row carries its tick only)
         self._q.append((K_EVENT, kind, text, tick, t_s, self.ticks_recorded, time.time(), data,
-                        "WARN" if "ESTOP" in text or "SAFE_STOP" in text else "INFO"))
+                        "WARN" if kind != "refusal" and ("ESTOP" in text or "SAFE_STOP" in text)
+                        else "INFO"))
 
     def admin(self, req: dict, reply: dict) -> None:
         """An admin request applied at a tick boundary (re-applied by ``--check``)."""
@@ -613,8 +606,6 @@ class ControllerRecorder(RecordWriter):
                 f"{'ok' if reply.get('ok') else reply.get('error', 'refused')}")
         self._q.append((K_EVENT, "admin", text, None, None, self.ticks_recorded, time.time(),
                         {"request": req, "reply": reply}, "INFO"))
-        if self.fw is not None and len(self.fw.sm.refusals) != self._refusals:
-            self._new_refusals()
 
     def link_event(self, code: str, cause: str) -> None:
         """What the executive told the firmware about the link (``link_up``, a loss code,
@@ -622,19 +613,6 @@ class ControllerRecorder(RecordWriter):
         self._q.append((K_EVENT, "link", f"link {code}: {cause}", None, None,
                         self.ticks_recorded, time.time(), {"code": code, "cause": cause},
                         "INFO" if code == "link_up" else "WARN"))
-
-    def _new_refusals(self) -> None:
-        fw = self.fw
-        if fw is None:
-            return
-        new = fw.sm.refusals.total - self._refusals
-        for r in (fw.sm.refusals[-new:] if 0 < new <= len(fw.sm.refusals) else fw.sm.refusals[:]):
-            entry = {"tick": r.tick, "state": r.state.value, "event": r.event.value,
-                     "reason": r.reason}
-            self._q.append((K_EVENT, "refusal", f"refused {r.event.value} in {r.state.value}: "
-                            f"{r.reason}", r.tick, None, self.ticks_recorded, time.time(), entry,
-                            "INFO"))
-        self._refusals = fw.sm.refusals.total
 
     # writer thread -----------------------------------------------------------------
     def _write(self, items: list, final: bool) -> None:
