@@ -122,10 +122,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.minutes <= 0:
-        raise UserError("--minutes must be > 0", exit_code=2)
+        raise UserError(f"--minutes {args.minutes:g}: expected a length > 0 minutes, e.g. "
+                        "--minutes 10", exit_code=2)
     if args.floor_minutes is not None and (args.floor_minutes <= 0 or args.floor_during):
-        raise UserError("--floor-minutes must be > 0, and goes with --floor-separately (the "
-                        "default), not --floor-during", exit_code=2)
+        raise UserError(f"--floor-minutes {args.floor_minutes:g}: expected a length > 0 minutes, "
+                        "with --floor-separately (the default), not --floor-during",
+                        exit_code=2)
     say = (lambda text: None) if args.json else (
         lambda text: print(f"hil bench soak: {text}", file=sys.stderr, flush=True))
     result = run_soak(args.minutes, record=args.record, floor_separately=not args.floor_during,
