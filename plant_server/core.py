@@ -17,6 +17,10 @@ drift of both on an unforced, frictionless arm.) With the brakes engaged (drives
 The ``tau_nm`` a state reports is the actuator torque actually applied, averaged over the
 last step, after saturation: what a joint torque sensor with an anti-alias filter reads.
 Same seed and inputs give bit-identical states.
+
+The arithmetic between two Pinocchio calls runs compiled (plant_server.kernels: numba,
+bit-identical to the numpy formulas of actuator.py, friction.py, stops.py and this module);
+``integrator = "rk4"`` and the LuGre friction run as numpy.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ import pinocchio as pin
 from hil_config.schema import Config, joint_vector
 from robot_model import RobotModel
 
+from plant_server import kernels as K
 from plant_server.actuator import Actuator, ActuatorParams
 from plant_server.friction import Friction, FrictionParams
 from plant_server.stops import StopParams, stop_torque
@@ -133,7 +138,7 @@ class PlantDiverged(ValueError):
     """The simulation left the physical range (a joint angle beyond 1000 rad or not finite)."""
 
 
-MAX_ABS_Q_RAD = 1e3
+MAX_ABS_Q_RAD = K.MAX_ABS_Q_RAD
 
 
 @dataclass(frozen=True)
@@ -162,21 +167,32 @@ class Plant:
         self._pm = model.pin_model
         self._pd = model.new_data()
         self.h = 1.0 / params.physics_rate_hz
-        self.actuator = Actuator(params.actuator)
+        # the state and the step's intermediates (plant_server.kernels); q, v, the drives'
+        # current and command and the winding temperature are views of its rows
+        self._w = w = np.zeros((K.ROWS, self.n))
+        self.q, self.v, self.temperature_c = w[K.Q], w[K.V], w[K.TEMP]
+        self._u, self._th, self._tnet = w[K.U], w[K.TH], w[K.TNET]
+        self.actuator = Actuator(params.actuator, w[K.CUR], w[K.ICMD])
         self.friction = Friction(params.friction)
         if params.integrator not in ("semi_implicit_euler", "rk4"):
             raise ValueError(f"integrator {params.integrator!r}: expected 'semi_implicit_euler' or 'rk4'")
         self._substep = self._euler if params.integrator == "semi_implicit_euler" else self._rk4
-        self._fast = params.integrator == "semi_implicit_euler" and params.friction.model != "lugre"
+        # compiled: semi-implicit Euler with stateless friction (LuGre and RK4 run as numpy)
+        self._compiled = (params.integrator == "semi_implicit_euler"
+                          and params.friction.model != "lugre")
+        self._friction_on = params.friction.model == "viscous_coulomb"
+        self._inv_eps = self.friction._inv_eps
         self.p = _stable_stops(params, model, self.h)
+        self._params = K.params_array(self.actuator, self.p.friction, self.p.stops, self.p.thermal,
+                                      self.n)
+        self._decay_dt: float | None = None
         self.drives_enabled = False
-        self.q = np.zeros(self.n)
-        self.v = np.zeros(self.n)
         self.t_s = 0.0
-        self.temperature_c = np.full(self.n, params.thermal.ambient_c)
+        self.temperature_c[:] = params.thermal.ambient_c
         self._rng = np.random.default_rng(0)
         self._duty = np.zeros(self.n)
         self._last: PlantState | None = None
+        K.compile_kernels()
 
     # ------------------------------------------------------------------ API
     def reset(self, q0, qd0=None, seed: int = 0) -> PlantState:
@@ -184,18 +200,18 @@ class Plant:
         q0 = np.array(q0, dtype=np.float64)
         if q0.shape != (self.n,) or not np.isfinite(q0).all():
             raise ValueError(f"q0 must be {self.n} finite joint angles in rad, got {q0!r}")
-        self.q = q0.copy()
-        self.v = np.zeros(self.n) if qd0 is None else np.array(qd0, dtype=np.float64).reshape(self.n)
+        self.q[:] = q0
+        self.v[:] = 0.0 if qd0 is None else np.array(qd0, dtype=np.float64).reshape(self.n)
         self.t_s = 0.0
-        self.temperature_c = np.full(self.n, self.p.thermal.ambient_c)
+        self.temperature_c[:] = self.p.thermal.ambient_c
         self._rng = np.random.default_rng(seed)
         self.actuator.reset()
         self.friction.reset()
         self.drives_enabled = False
         self._duty = np.zeros(self.n)
-        zero = np.zeros(self.n)
-        self._last = self._state(zero, zero)
-        return self._last
+        self._w[K.TAU_OUT] = 0.0
+        self._w[K.FRIC_OUT] = 0.0
+        return self._finish()
 
     @property
     def state(self) -> PlantState:
@@ -225,8 +241,15 @@ class Plant:
         lag = act.p.electrical_lag_s > 0.0
         braked = self.braked
         stops = self._stops_needed(dt_s)
-        if not (lag or braked or stops) and self._fast:
-            return self._step_fast(duty, dt_s, n_sub, h, switch_substeps)
+        if dt_s != self._decay_dt:   # numpy's exp (kernels module docstring), once per dt
+            self._w[K.DECAY_T] = np.exp(-dt_s / self.p.thermal.time_constant_s)
+            self._decay_dt = dt_s
+        if self._compiled:
+            duty_c = np.ascontiguousarray(duty, dtype=np.float64)
+            if not (lag or braked or stops):
+                return self._step_fast(duty, duty_c, dt_s, n_sub, h, switch_substeps)
+            return self._step_general(duty, duty_c, dt_s, n_sub, h, switch_substeps, lag,
+                                      braked, stops)
         tau_sum = np.zeros(self.n)
         fric_sum = np.zeros(self.n)
         i2_sum = np.zeros(self.n)
@@ -246,56 +269,74 @@ class Plant:
                 continue
             fric_sum += self._substep(tau, h, stops)
         self.t_s += dt_s
-        self._thermal(i2_sum / n_sub, dt_s)
-        self._check_finite()
-        self._last = self._state(tau_sum / n_sub, fric_sum / n_sub)
-        return self._last
+        w = self._w
+        w[K.TAU_SUM], w[K.FSUM], w[K.I2_SUM] = tau_sum, fric_sum, i2_sum
+        if not K.general_end(w, self._params, n_sub, self.p.thermal.ambient_c):
+            self._diverged()
+        return self._finish()
 
-    def _check_finite(self) -> None:
-        if not np.abs(self.q).max() < MAX_ABS_Q_RAD or not np.isfinite(self.v).all():
-            j = int(np.argmax(~(np.abs(self.q) < MAX_ABS_Q_RAD) | ~np.isfinite(self.v)))
-            raise PlantDiverged(
-                f"the simulation diverged at t = {self.t_s:.4f} s: joint {j + 1} q = {self.q[j]:.3g} "
-                f"rad, qd = {self.v[j]:.3g} rad/s; the physics step (1/{self.p.physics_rate_hz:g} s) "
-                "is too long for this model or the commanded torques: raise plant.physics_rate_hz "
-                "or lower the gains")
+    def _diverged(self) -> None:
+        j = int(np.argmax(~(np.abs(self.q) < MAX_ABS_Q_RAD) | ~np.isfinite(self.v)))
+        raise PlantDiverged(
+            f"the simulation diverged at t = {self.t_s:.4f} s: joint {j + 1} q = {self.q[j]:.3g} "
+            f"rad, qd = {self.v[j]:.3g} rad/s; the physics step (1/{self.p.physics_rate_hz:g} s) "
+            "is too long for this model or the commanded torques: raise plant.physics_rate_hz "
+            "or lower the gains")
 
-    def _step_fast(self, duty: np.ndarray, dt_s: float, n_sub: int, h: float, switch: int
-                   ) -> PlantState:
-        """The common case, inlined: semi-implicit Euler, no electrical lag, no brake, no
-        joint near a stop, stateless friction. Same arithmetic as the general path (the
-        tests hold both to the same results), a third of the Python overhead."""
-        act = self.actuator
-        tau_old = act.torque(h)
-        i2_old = act.current_a * act.current_a
+    def _step_fast(self, duty: np.ndarray, duty_c: np.ndarray, dt_s: float, n_sub: int,
+                   h: float, switch: int) -> PlantState:
+        """The common case: semi-implicit Euler, no electrical lag, no brake, no joint near a
+        stop, stateless friction. The torque is the old duty's for the first ``switch``
+        substeps, then the new one's; the step's mean torque and square current are weighted
+        by those counts (not summed, as on the general path: the tests hold both to the same
+        results)."""
+        w, p, inv_eps = self._w, self._params, self._inv_eps
         self._duty = duty
-        act.command(duty, self.drives_enabled)
-        tau_new = act.torque(h)
+        K.fast_begin(w, p, duty_c, self.drives_enabled, inv_eps)
         sw = min(max(switch, 0), n_sub)
         aba, pm, pd = pin.aba, self._pm, self._pd
-        friction = self.friction.torque
-        q, v = self.q, self.v
-        fric_sum = np.zeros(self.n)
+        tanh, forces, update = np.tanh, K.substep_forces, K.euler_update
+        q, v, u, th, tnet = self.q, self.v, self._u, self._th, self._tnet
+        fr = self._friction_on
         for s in range(n_sub):
-            tau = tau_old if s < sw else tau_new
-            f = friction(v, h)
-            v += h * aba(pm, pd, q, v, tau - f)
-            q += h * v
-            fric_sum += f
+            if fr:
+                tanh(u, out=th)
+            forces(w, p, K.TAU_OLD if s < sw else K.TAU_NEW, fr, False)
+            update(w, aba(pm, pd, q, v, tnet), h, inv_eps)
         self.t_s += dt_s
-        self._check_finite()
-        w_old = sw / n_sub
-        i2_mean = w_old * i2_old + (1.0 - w_old) * act.current_a * act.current_a
-        self._thermal(i2_mean, dt_s)
-        self._last = self._state(w_old * tau_old + (1.0 - w_old) * tau_new, fric_sum / n_sub)
-        return self._last
+        if not K.fast_end(w, p, n_sub, sw, self.p.thermal.ambient_c):
+            self._diverged()
+        return self._finish()
+
+    def _step_general(self, duty: np.ndarray, duty_c: np.ndarray, dt_s: float, n_sub: int,
+                      h: float, switch: int, lag: bool, braked: bool, stops: bool
+                      ) -> PlantState:
+        """Semi-implicit Euler with an electrical lag, the brakes or a joint near a stop: the
+        drives advance every substep, the step reports the means of the substeps' sums."""
+        w, p, inv_eps = self._w, self._params, self._inv_eps
+        decay = math.exp(-h / self.actuator.p.electrical_lag_s) if lag else 0.0
+        enabled, fr = self.drives_enabled, self._friction_on
+        aba, pm, pd = pin.aba, self._pm, self._pd
+        q, v, u, th, tnet = self.q, self.v, self._u, self._th, self._tnet
+        K.general_begin(w, p, lag, inv_eps)
+        for s in range(n_sub):
+            if s == switch:
+                self._duty = duty
+            K.general_drive(w, p, duty_c, s == switch, enabled, lag, decay, braked)
+            if braked:
+                continue
+            if fr:
+                np.tanh(u, out=th)
+            K.substep_forces(w, p, K.TAU, fr, stops)
+            K.euler_update(w, aba(pm, pd, q, v, tnet), h, inv_eps)
+        self.t_s += dt_s
+        if not K.general_end(w, p, n_sub, self.p.thermal.ambient_c):
+            self._diverged()
+        return self._finish()
 
     def _stops_needed(self, dt_s: float) -> bool:
         """Can any joint reach an end stop within ``dt_s``? (skips the check on the fast path)"""
-        st = self.p.stops
-        room = min(float((st.q_max_rad - self.q).min()), float((self.q - st.q_min_rad).min()))
-        reach = (float(np.abs(self.v).max()) + _MAX_ACCEL_RAD_S2 * dt_s) * dt_s
-        return room <= reach + _STOP_MARGIN_RAD
+        return K.stops_needed(self._w, self._params, dt_s, _MAX_ACCEL_RAD_S2, _STOP_MARGIN_RAD)
 
     def energy_j(self) -> float:
         """Kinetic (incl. reflected rotor inertia) plus potential energy, for drift checks."""
@@ -329,21 +370,21 @@ class Plant:
         a3 = self._accel(q + 0.5 * h * v2, v3, tau, stops).copy()
         v4 = v + h * a3
         a4 = self._accel(q + h * v3, v4, tau, stops).copy()
-        self.q = q + h / 6.0 * (v + 2 * v2 + 2 * v3 + v4)
-        self.v = v + h / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4)
+        q[:] = q + h / 6.0 * (v + 2 * v2 + 2 * v3 + v4)
+        v[:] = v + h / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4)
         return f
 
-    def _thermal(self, i2_mean: np.ndarray, dt_s: float) -> None:
-        th = self.p.thermal
-        t_ss = th.ambient_c + i2_mean * th.resistance_ohm * th.thermal_resistance_k_w
-        self.temperature_c = t_ss + (self.temperature_c - t_ss) * np.exp(-dt_s / th.time_constant_s)
+    def _finish(self) -> PlantState:
+        self._last = self._state()
+        return self._last
 
-    def _state(self, tau: np.ndarray, fric: np.ndarray) -> PlantState:
-        q = self.q.copy()
+    def _state(self) -> PlantState:
+        """The state rows (kernels.STATE_ROWS) copied in one block."""
+        b = self._w[:K.STATE_ROWS].copy()
+        q = b[K.Q]
         if self.p.q_noise_std_rad > 0.0:
             q_meas = q + self._rng.normal(0.0, self.p.q_noise_std_rad, self.n)
         else:
             q_meas = q
-        return PlantState(self.t_s, q, self.v.copy(), q_meas, tau, fric,
-                          self.actuator.current_a.copy(), self.temperature_c.copy(),
-                          self.drives_enabled, self.braked)
+        return PlantState(self.t_s, q, b[K.V], q_meas, b[K.TAU_OUT], b[K.FRIC_OUT], b[K.CUR],
+                          b[K.TEMP], self.drives_enabled, self.braked)

@@ -20,6 +20,11 @@
   over a substep the z equation is linear and is integrated exactly
   (``z <- z_ss + (z - z_ss) exp(-sigma0 |v| dt / g)``), which is stable for any step; the
   sigma1 term uses the mean dz/dt over the substep.
+
+``viscous_coulomb_nm`` is the per-joint formula, a numba function: the plant's compiled
+substep (plant_server.kernels) and :class:`Friction` both call it. The tanh stays numpy's
+(``np.tanh``, computed by the caller): numpy's SIMD tanh and the C library's, which compiled
+code calls, differ in the last bit for about a quarter of all arguments.
 """
 
 from __future__ import annotations
@@ -28,6 +33,23 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from plant_server._jit import jit
+
+
+@jit
+def viscous_coulomb_nm(v: float, tanh_v: float, viscous: float, coulomb_pos: float,
+                       coulomb_neg: float) -> float:
+    """``B v + Tc(sign v) tanh(v / v_eps)`` for one joint; ``tanh_v`` is
+    ``np.tanh(v * (1 / v_eps))``."""
+    level = coulomb_pos if v >= 0.0 else coulomb_neg
+    return viscous * v + level * tanh_v
+
+
+@jit
+def _viscous_coulomb_into(v, tanh_v, viscous, coulomb_pos, coulomb_neg, out) -> None:
+    for j in range(out.shape[0]):
+        out[j] = viscous_coulomb_nm(v[j], tanh_v[j], viscous[j], coulomb_pos[j], coulomb_neg[j])
 
 
 @dataclass(frozen=True)
@@ -63,8 +85,10 @@ class Friction:
 
     def _vc(self, v: np.ndarray, dt_s: float) -> np.ndarray:
         p = self.p
-        level = np.where(v >= 0.0, p.coulomb_pos_nm, p.coulomb_neg_nm)
-        return p.viscous_nms_rad * v + level * np.tanh(v * self._inv_eps)
+        out = np.empty(v.shape[0])
+        _viscous_coulomb_into(v, np.tanh(v * self._inv_eps), p.viscous_nms_rad,
+                              p.coulomb_pos_nm, p.coulomb_neg_nm, out)
+        return out
 
     def _lugre(self, v: np.ndarray, dt_s: float) -> np.ndarray:
         p = self.p

@@ -6,6 +6,9 @@ on the whole region beyond the limit, so a fast joint cannot tunnel through it: 
 penetrates about ``v / sqrt(K / I)`` before it is turned around. With the defaults (K = 2e4
 N m/rad, D = 400 N m s/rad) and the PUMA560's smallest reflected inertia (~0.19 kg m^2 at
 joint 6), ``sqrt(K/I) dt`` is 0.06 at 5 kHz: well inside the stability region.
+
+``joint_stop_nm`` is the per-joint formula, a numba function: the plant's compiled substep
+(plant_server.kernels) and :func:`stop_torque` both call it.
 """
 
 from __future__ import annotations
@@ -13,6 +16,30 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from plant_server._jit import jit
+
+
+@jit
+def joint_stop_nm(q: float, v: float, q_min: float, q_max: float, stiffness: float,
+                  damping: float) -> float:
+    """The stop torque on one joint: ``-K delta - D v_in`` beyond a limit (``v_in`` the
+    velocity into the stop, 0 moving out), ``-0.0`` inside (adding it changes nothing)."""
+    over = q - q_max
+    under = q - q_min
+    if over > 0.0:
+        k, vin = over, (v if v >= 0.0 or v != v else 0.0)
+    elif under < 0.0:
+        k, vin = under, (v if v <= 0.0 or v != v else 0.0)
+    else:
+        k, vin = 0.0, 0.0
+    return -stiffness * k - damping * vin
+
+
+@jit
+def _stop_into(q, v, q_min, q_max, stiffness, damping, out) -> None:
+    for j in range(out.shape[0]):
+        out[j] = joint_stop_nm(q[j], v[j], q_min[j], q_max[j], stiffness[j], damping[j])
 
 
 @dataclass(frozen=True)
@@ -30,6 +57,9 @@ def stop_torque(q: np.ndarray, v: np.ndarray, p: StopParams) -> np.ndarray | Non
     if over.max() <= 0.0 and under.min() >= 0.0:
         return None
     # per-joint K and D (light joints get softer stops: core._stable_stops)
-    k = np.where(over > 0.0, over, np.where(under < 0.0, under, 0.0))
-    vin = np.where(over > 0.0, np.maximum(v, 0.0), np.where(under < 0.0, np.minimum(v, 0.0), 0.0))
-    return -p.stiffness_nm_rad * k - p.damping_nms_rad * vin
+    n = q.shape[0]
+    out = np.empty(n)
+    k, d = (np.broadcast_to(np.asarray(x, dtype=np.float64), n)
+            for x in (p.stiffness_nm_rad, p.damping_nms_rad))
+    _stop_into(q, v, p.q_min_rad, p.q_max_rad, k, d, out)
+    return out
