@@ -167,11 +167,12 @@ class Plant:
         self._pm = model.pin_model
         self._pd = model.new_data()
         self.h = 1.0 / params.physics_rate_hz
-        # the state and the step's intermediates (plant_server.kernels); q, v, the drives'
-        # current and command and the winding temperature are views of its rows
+        # the state and the step's intermediates (plant_server.kernels); the drives' current
+        # and command and the winding temperature are views of its rows
         self._w = w = np.zeros((K.ROWS, self.n))
-        self.q, self.v, self.temperature_c = w[K.Q], w[K.V], w[K.TEMP]
-        self._u, self._th, self._tnet = w[K.U], w[K.TH], w[K.TNET]
+        self.q, self.v, self._tnet = np.zeros(self.n), np.zeros(self.n), np.zeros(self.n)
+        self.temperature_c = w[K.TEMP]
+        self._u, self._th = w[K.U], w[K.TH]
         self.actuator = Actuator(params.actuator, w[K.CUR], w[K.ICMD])
         self.friction = Friction(params.friction)
         if params.integrator not in ("semi_implicit_euler", "rk4"):
@@ -209,8 +210,8 @@ class Plant:
         self.friction.reset()
         self.drives_enabled = False
         self._duty = np.zeros(self.n)
-        self._w[K.TAU_OUT] = 0.0
-        self._w[K.FRIC_OUT] = 0.0
+        w = self._w
+        w[K.Q], w[K.V], w[K.TAU_OUT], w[K.FRIC_OUT] = self.q, self.v, 0.0, 0.0
         return self._finish()
 
     @property
@@ -271,7 +272,8 @@ class Plant:
         self.t_s += dt_s
         w = self._w
         w[K.TAU_SUM], w[K.FSUM], w[K.I2_SUM] = tau_sum, fric_sum, i2_sum
-        if not K.general_end(w, self._params, n_sub, self.p.thermal.ambient_c):
+        if not K.general_end(w, self._params, self.q, self.v, n_sub,
+                             self.p.thermal.ambient_c):
             self._diverged()
         return self._finish()
 
@@ -292,7 +294,7 @@ class Plant:
         results)."""
         w, p, inv_eps = self._w, self._params, self._inv_eps
         self._duty = duty
-        K.fast_begin(w, p, duty_c, self.drives_enabled, inv_eps)
+        K.fast_begin(w, p, self.v, duty_c, self.drives_enabled, inv_eps)
         sw = min(max(switch, 0), n_sub)
         aba, pm, pd = pin.aba, self._pm, self._pd
         tanh, forces, update = np.tanh, K.substep_forces, K.euler_update
@@ -301,10 +303,10 @@ class Plant:
         for s in range(n_sub):
             if fr:
                 tanh(u, out=th)
-            forces(w, p, K.TAU_OLD if s < sw else K.TAU_NEW, fr, False)
-            update(w, aba(pm, pd, q, v, tnet), h, inv_eps)
+            forces(w, p, q, v, tnet, K.TAU_OLD if s < sw else K.TAU_NEW, fr, False)
+            update(w, q, v, aba(pm, pd, q, v, tnet), h, inv_eps)
         self.t_s += dt_s
-        if not K.fast_end(w, p, n_sub, sw, self.p.thermal.ambient_c):
+        if not K.fast_end(w, p, q, v, n_sub, sw, self.p.thermal.ambient_c):
             self._diverged()
         return self._finish()
 
@@ -318,25 +320,26 @@ class Plant:
         enabled, fr = self.drives_enabled, self._friction_on
         aba, pm, pd = pin.aba, self._pm, self._pd
         q, v, u, th, tnet = self.q, self.v, self._u, self._th, self._tnet
-        K.general_begin(w, p, lag, inv_eps)
+        K.general_begin(w, p, v, lag, inv_eps)
         for s in range(n_sub):
             if s == switch:
                 self._duty = duty
-            K.general_drive(w, p, duty_c, s == switch, enabled, lag, decay, braked)
+            K.general_drive(w, p, v, duty_c, s == switch, enabled, lag, decay, braked)
             if braked:
                 continue
             if fr:
                 np.tanh(u, out=th)
-            K.substep_forces(w, p, K.TAU, fr, stops)
-            K.euler_update(w, aba(pm, pd, q, v, tnet), h, inv_eps)
+            K.substep_forces(w, p, q, v, tnet, K.TAU, fr, stops)
+            K.euler_update(w, q, v, aba(pm, pd, q, v, tnet), h, inv_eps)
         self.t_s += dt_s
-        if not K.general_end(w, p, n_sub, self.p.thermal.ambient_c):
+        if not K.general_end(w, p, q, v, n_sub, self.p.thermal.ambient_c):
             self._diverged()
         return self._finish()
 
     def _stops_needed(self, dt_s: float) -> bool:
         """Can any joint reach an end stop within ``dt_s``? (skips the check on the fast path)"""
-        return K.stops_needed(self._w, self._params, dt_s, _MAX_ACCEL_RAD_S2, _STOP_MARGIN_RAD)
+        return K.stops_needed(self._params, self.q, self.v, dt_s, _MAX_ACCEL_RAD_S2,
+                              _STOP_MARGIN_RAD)
 
     def energy_j(self) -> float:
         """Kinetic (incl. reflected rotor inertia) plus potential energy, for drift checks."""

@@ -18,10 +18,12 @@ to it). Two functions stay numpy's because compiled code would call the C librar
 version, which differs from numpy's SIMD one in the last bit: ``np.tanh`` (once per substep,
 by the caller) and the thermal decay ``np.exp(-dt / tau_th)`` (once per step length).
 
-The work array ``w`` (ROWS, n) holds the state (rows Q, V, CUR, ICMD, TEMP: ``Plant.q``,
-``Plant.v``, the actuator's current and command, the winding temperature are views of it)
-and the step's intermediates; ``p`` (PARAM_ROWS, n) the per-joint parameters. The first
-STATE_ROWS rows are what a ``PlantState`` reports, copied in one block.
+The kernels work on ``q``, ``v``, ``tnet`` (n,) (arrays of their own: Pinocchio's binding
+takes them 0.5 us faster than views), the work array ``w`` (ROWS, n) with the rest of the
+state (rows CUR, ICMD, TEMP: the actuator's current and command, the winding temperature are
+views of it) and the step's intermediates, and ``p`` (PARAM_ROWS, n), the per-joint
+parameters. The first STATE_ROWS rows of ``w`` are what a ``PlantState`` reports (the
+``*_end`` kernels copy q and v there), copied in one block.
 """
 
 from __future__ import annotations
@@ -62,26 +64,26 @@ def winding_temperature_c(temp: float, i2: float, ambient: float, res: float, rt
 
 
 @jit
-def finite(w) -> bool:
-    """Every ``|q| < MAX_ABS_Q_RAD`` and every ``v`` finite (core.Plant._check_finite)."""
-    for j in range(w.shape[1]):
-        if not (abs(w[Q, j]) < MAX_ABS_Q_RAD) or not math.isfinite(w[V, j]):
+def finite(q, v) -> bool:
+    """Every ``|q| < MAX_ABS_Q_RAD`` and every ``v`` finite."""
+    for j in range(q.shape[0]):
+        if not (abs(q[j]) < MAX_ABS_Q_RAD) or not math.isfinite(v[j]):
             return False
     return True
 
 
 @jit
-def stops_needed(w, p, dt_s: float, max_accel: float, margin: float) -> bool:
+def stops_needed(p, q, v, dt_s: float, max_accel: float, margin: float) -> bool:
     """Can a joint reach an end stop within ``dt_s``: ``room <= (max|v| + A dt) dt + margin``
     with numpy's NaN rules (a NaN angle or velocity: no)."""
-    n = w.shape[1]
+    n = q.shape[0]
     above = math.inf
     below = math.inf
     vmax = -math.inf
     for j in range(n):   # numpy's min / max: a NaN wins
-        a = p[Q_MAX, j] - w[Q, j]
-        b = w[Q, j] - p[Q_MIN, j]
-        s = abs(w[V, j])
+        a = p[Q_MAX, j] - q[j]
+        b = q[j] - p[Q_MIN, j]
+        s = abs(v[j])
         if a < above or a != a:
             above = a if above == above else above
         if b < below or b != b:
@@ -105,7 +107,7 @@ def _command(w, p, duty, enabled: bool) -> None:
 
 
 @jit
-def fast_begin(w, p, duty, enabled: bool, inv_eps: float) -> None:
+def fast_begin(w, p, v, duty, enabled: bool, inv_eps: float) -> None:
     """The fast path's drives: the torque before (``TAU_OLD``, ``I2_OLD``) and after
     (``TAU_NEW``) latching ``duty`` (no electrical lag: the current is the command)."""
     n = w.shape[1]
@@ -118,11 +120,11 @@ def fast_begin(w, p, duty, enabled: bool, inv_eps: float) -> None:
         w[CUR, j] = w[ICMD, j]
         w[TAU_NEW, j] = w[CUR, j] * p[NM_PER_A, j]
         w[FSUM, j] = 0.0
-        w[U, j] = w[V, j] * inv_eps
+        w[U, j] = v[j] * inv_eps
 
 
 @jit
-def general_begin(w, p, lag: bool, inv_eps: float) -> None:
+def general_begin(w, p, v, lag: bool, inv_eps: float) -> None:
     """The general path's start: sums to zero; without lag the torque of the held command."""
     for j in range(w.shape[1]):
         w[TAU_SUM, j] = 0.0
@@ -131,11 +133,11 @@ def general_begin(w, p, lag: bool, inv_eps: float) -> None:
         if not lag:
             w[CUR, j] = w[ICMD, j]
             w[TAU, j] = w[CUR, j] * p[NM_PER_A, j]
-        w[U, j] = w[V, j] * inv_eps
+        w[U, j] = v[j] * inv_eps
 
 
 @jit
-def general_drive(w, p, duty, switch: bool, enabled: bool, lag: bool, decay: float,
+def general_drive(w, p, v, duty, switch: bool, enabled: bool, lag: bool, decay: float,
                   braked: bool) -> None:
     """One substep's drives (``switch``: latch ``duty`` now): the torque ``TAU`` over the
     substep, its sums; braked joints held (``v = 0``)."""
@@ -151,43 +153,43 @@ def general_drive(w, p, duty, switch: bool, enabled: bool, lag: bool, decay: flo
         w[TAU_SUM, j] += w[TAU, j]
         w[I2_SUM, j] += w[CUR, j] * w[CUR, j]
         if braked:
-            w[V, j] = 0.0
+            v[j] = 0.0
 
 
 @jit
-def substep_forces(w, p, tau_row: int, friction: bool, stops: bool) -> None:
+def substep_forces(w, p, q, v, tnet, tau_row: int, friction: bool, stops: bool) -> None:
     """Friction ``F`` (from ``TH`` = np.tanh(v / v_eps)) and the net torque for the ABA,
     ``TNET = tau - F (+ stop)``."""
     for j in range(w.shape[1]):
         f = 0.0
         if friction:
-            f = viscous_coulomb_nm(w[V, j], w[TH, j], p[VISCOUS, j], p[COULOMB_POS, j],
+            f = viscous_coulomb_nm(v[j], w[TH, j], p[VISCOUS, j], p[COULOMB_POS, j],
                                    p[COULOMB_NEG, j])
         w[F, j] = f
         t = w[tau_row, j] - f
         if stops:
-            t = t + joint_stop_nm(w[Q, j], w[V, j], p[Q_MIN, j], p[Q_MAX, j], p[K_STOP, j],
+            t = t + joint_stop_nm(q[j], v[j], p[Q_MIN, j], p[Q_MAX, j], p[K_STOP, j],
                                   p[D_STOP, j])
-        w[TNET, j] = t
+        tnet[j] = t
 
 
 @jit
-def euler_update(w, a, h: float, inv_eps: float) -> None:
+def euler_update(w, q, v, a, h: float, inv_eps: float) -> None:
     """Semi-implicit Euler with the ABA's ``a``: ``v += h a; q += h v``; the friction sum;
     the next substep's tanh argument ``U = v / v_eps``."""
     for j in range(w.shape[1]):
-        v = w[V, j] + h * a[j]
-        w[V, j] = v
-        w[Q, j] = w[Q, j] + h * v
+        vj = v[j] + h * a[j]
+        v[j] = vj
+        q[j] = q[j] + h * vj
         w[FSUM, j] = w[FSUM, j] + w[F, j]
-        w[U, j] = v * inv_eps
+        w[U, j] = vj * inv_eps
 
 
 @jit
-def fast_end(w, p, n_sub: int, switch: int, ambient: float) -> bool:
+def fast_end(w, p, q, v, n_sub: int, switch: int, ambient: float) -> bool:
     """The fast path's step: False if diverged (nothing else done), else the means (weights
-    ``switch / n_sub`` and the rest) and the winding temperature."""
-    if not finite(w):
+    ``switch / n_sub`` and the rest), the winding temperature and the state rows."""
+    if not finite(q, v):
         return False
     w_old = switch / n_sub
     for j in range(w.shape[1]):
@@ -196,19 +198,23 @@ def fast_end(w, p, n_sub: int, switch: int, ambient: float) -> bool:
                                            w[DECAY_T, j])
         w[TAU_OUT, j] = w_old * w[TAU_OLD, j] + (1.0 - w_old) * w[TAU_NEW, j]
         w[FRIC_OUT, j] = w[FSUM, j] / n_sub
+        w[Q, j] = q[j]
+        w[V, j] = v[j]
     return True
 
 
 @jit
-def general_end(w, p, n_sub: int, ambient: float) -> bool:
-    """The general path's step: the means of the sums, the winding temperature; False if
-    diverged."""
+def general_end(w, p, q, v, n_sub: int, ambient: float) -> bool:
+    """The general path's step: the means of the sums, the winding temperature, the state
+    rows; False if diverged."""
     for j in range(w.shape[1]):
         w[TAU_OUT, j] = w[TAU_SUM, j] / n_sub
         w[FRIC_OUT, j] = w[FSUM, j] / n_sub
         w[TEMP, j] = winding_temperature_c(w[TEMP, j], w[I2_SUM, j] / n_sub, ambient,
                                            p[RES, j], p[RTH, j], w[DECAY_T, j])
-    return finite(w)
+        w[Q, j] = q[j]
+        w[V, j] = v[j]
+    return finite(q, v)
 
 
 # ----------------------------------------------------------------------------- compiling
@@ -216,16 +222,15 @@ _F = numba.float64
 _W = numba.float64[:, ::1]
 _A = numba.float64[::1]
 SIGNATURES = {
-    finite: [(_W,)],
-    stops_needed: [(_W, _W, _F, _F, _F)],
-    fast_begin: [(_W, _W, _A, numba.boolean, _F)],
-    general_begin: [(_W, _W, numba.boolean, _F)],
-    general_drive: [(_W, _W, _A, numba.boolean, numba.boolean, numba.boolean, _F,
+    stops_needed: [(_W, _A, _A, _F, _F, _F)],
+    fast_begin: [(_W, _W, _A, _A, numba.boolean, _F)],
+    general_begin: [(_W, _W, _A, numba.boolean, _F)],
+    general_drive: [(_W, _W, _A, _A, numba.boolean, numba.boolean, numba.boolean, _F,
                      numba.boolean)],
-    substep_forces: [(_W, _W, numba.int64, numba.boolean, numba.boolean)],
-    euler_update: [(_W, _A, _F, _F)],
-    fast_end: [(_W, _W, numba.int64, numba.int64, _F)],
-    general_end: [(_W, _W, numba.int64, _F)],
+    substep_forces: [(_W, _W, _A, _A, _A, numba.int64, numba.boolean, numba.boolean)],
+    euler_update: [(_W, _A, _A, _A, _F, _F)],
+    fast_end: [(_W, _W, _A, _A, numba.int64, numba.int64, _F)],
+    general_end: [(_W, _W, _A, _A, numba.int64, _F)],
 }
 COMPILE_S = 10     # a cold compile of SIGNATURES, 2 vCPUs (a warm load: ~0.1 s)
 _compiled = False
