@@ -193,7 +193,7 @@ class Plant:
         self._rng = np.random.default_rng(0)
         self._duty = np.zeros(self.n)
         self._last: PlantState | None = None
-        K.compile_kernels()
+        K.compile_kernels(numpy_path=not self._compiled)
 
     # ------------------------------------------------------------------ API
     def reset(self, q0, qd0=None, seed: int = 0) -> PlantState:
@@ -222,7 +222,11 @@ class Plant:
     def set_drives(self, enabled: bool) -> None:
         """Enable or disable the drives (disabled: no current; brakes if configured)."""
         self.drives_enabled = bool(enabled)
-        self.actuator.command(self._duty, self.drives_enabled)
+        if self._compiled:
+            K.command(self._w, self._params, np.ascontiguousarray(self._duty, dtype=np.float64),
+                      self.drives_enabled)
+        else:
+            self.actuator.command(self._duty, self.drives_enabled)
 
     @property
     def braked(self) -> bool:

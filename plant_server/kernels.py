@@ -33,6 +33,7 @@ import math
 import numpy as np
 
 from plant_server._jit import compiling_notice, jit, numba
+from plant_server import actuator as _actuator, friction as _friction, stops as _stops
 from plant_server.actuator import current_command, lag_step
 from plant_server.friction import viscous_coulomb_nm
 from plant_server.stops import joint_stop_nm
@@ -96,7 +97,7 @@ def stops_needed(p, q, v, dt_s: float, max_accel: float, margin: float) -> bool:
 
 
 @jit
-def _command(w, p, duty, enabled: bool) -> None:
+def command(w, p, duty, enabled: bool) -> None:
     """Actuator.command: latch the duty's current command; disabled drives carry none."""
     for j in range(w.shape[1]):
         if enabled:
@@ -115,7 +116,7 @@ def fast_begin(w, p, v, duty, enabled: bool, inv_eps: float) -> None:
         w[CUR, j] = w[ICMD, j]
         w[TAU_OLD, j] = w[CUR, j] * p[NM_PER_A, j]
         w[I2_OLD, j] = w[CUR, j] * w[CUR, j]
-    _command(w, p, duty, enabled)
+    command(w, p, duty, enabled)
     for j in range(n):
         w[CUR, j] = w[ICMD, j]
         w[TAU_NEW, j] = w[CUR, j] * p[NM_PER_A, j]
@@ -142,7 +143,7 @@ def general_drive(w, p, v, duty, switch: bool, enabled: bool, lag: bool, decay: 
     """One substep's drives (``switch``: latch ``duty`` now): the torque ``TAU`` over the
     substep, its sums; braked joints held (``v = 0``)."""
     if switch:
-        _command(w, p, duty, enabled)
+        command(w, p, duty, enabled)
     for j in range(w.shape[1]):
         if switch and not lag:
             w[CUR, j] = w[ICMD, j]
@@ -231,22 +232,34 @@ SIGNATURES = {
     euler_update: [(_W, _A, _A, _A, _F, _F)],
     fast_end: [(_W, _W, _A, _A, numba.int64, numba.int64, _F)],
     general_end: [(_W, _W, _A, _A, numba.int64, _F)],
+    command: [(_W, _W, _A, numba.boolean)],
 }
-COMPILE_S = 10     # a cold compile of SIGNATURES, 2 vCPUs (a warm load: ~0.1 s)
-_compiled = False
+# the components' array functions: the numpy path (RK4, LuGre) calls them
+NUMPY_PATH_SIGNATURES = {
+    _actuator._command_into: [(_A, _A, _A, _A)],
+    _actuator._lag_into: [(_A, _A, _F)],
+    _friction._viscous_coulomb_into: [(_A, _A, _A, _A, _A, _A)],
+    _stops._stop_into: [(_A, _A, _A, _A, _A, _A, _A)],
+}
+COMPILE_S = 3      # a cold compile of SIGNATURES on 2 loaded vCPUs: 2.6 s (a warm load: 0.25 s)
+_compiled: set[str] = set()
 
 
-def compile_kernels() -> None:
+def compile_kernels(numpy_path: bool = False) -> None:
     """Compile (or load from the cache) every kernel for the plant's argument types, once per
-    process: the plant's first step then runs compiled code, not the compiler."""
-    global _compiled
-    if _compiled:
+    process (``numpy_path``: the components' functions too): the plant's first step then runs
+    compiled code, not the compiler."""
+    todo = [("kernels", SIGNATURES)] + ([("numpy path", NUMPY_PATH_SIGNATURES)] if numpy_path
+                                        else [])
+    todo = [(name, sigs) for name, sigs in todo if name not in _compiled]
+    if not todo:
         return
     with compiling_notice("the plant kernels", COMPILE_S):
-        for fn, sigs in SIGNATURES.items():
-            for sig in sigs:
-                fn.compile(sig)
-    _compiled = True
+        for name, table in todo:
+            for fn, sigs in table.items():
+                for sig in sigs:
+                    fn.compile(sig)
+            _compiled.add(name)
 
 
 def params_array(actuator, friction, stops, thermal, n: int) -> np.ndarray:

@@ -59,7 +59,7 @@ def stop_torque(q: np.ndarray, v: np.ndarray, p: StopParams) -> np.ndarray | Non
     # per-joint K and D (light joints get softer stops: core._stable_stops)
     n = q.shape[0]
     out = np.empty(n)
-    k, d = (np.broadcast_to(np.asarray(x, dtype=np.float64), n)
+    k, d = (np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype=np.float64), n))
             for x in (p.stiffness_nm_rad, p.damping_nms_rad))
     _stop_into(q, v, p.q_min_rad, p.q_max_rad, k, d, out)
     return out
