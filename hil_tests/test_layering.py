@@ -17,10 +17,13 @@ ALLOWED = {
     "protocol": set(),
     "hil_config": set(),
     "hil_timing": set(),
+    "hil_jit": set(),
     "robot_model": set(),
     "hil_recording": {"protocol", "hil_config", "hil_timing"},
-    "plant_server": {"protocol", "hil_config", "hil_timing", "hil_recording", "robot_model"},
-    "controller_target": {"protocol", "hil_config", "hil_timing", "hil_recording", "robot_model"},
+    "plant_server": {"protocol", "hil_config", "hil_timing", "hil_recording", "robot_model",
+                     "hil_jit"},
+    "controller_target": {"protocol", "hil_config", "hil_timing", "hil_recording", "robot_model",
+                          "hil_jit"},
 }
 ALLOWED["hil"] = set(ALLOWED) | {"hil"}
 LEAVES = {p for p, below in ALLOWED.items() if not below}
