@@ -26,6 +26,7 @@ All multi-byte fields are little-endian on every platform. See docs/protocol.md 
 
 from __future__ import annotations
 
+import math
 import struct
 import zlib
 
@@ -92,6 +93,50 @@ def _to_f32(values: np.ndarray, what: str) -> bytes:
     return f.tobytes()
 
 
+_F32_STRUCTS: dict[int, struct.Struct] = {}
+_BODY_STRUCTS: dict[int, struct.Struct] = {}
+
+
+def f32_struct(m: int) -> struct.Struct:
+    """The precompiled ``struct.Struct`` of ``m`` little-endian float32 values (cached)."""
+    st = _F32_STRUCTS.get(m)
+    if st is None:
+        st = _F32_STRUCTS[m] = struct.Struct(f"<{m}f")
+    return st
+
+
+def body_struct(m: int) -> struct.Struct:
+    """The precompiled header + ``m`` float32 payload of a framed data frame (cached)."""
+    st = _BODY_STRUCTS.get(m)
+    if st is None:
+        st = _BODY_STRUCTS[m] = struct.Struct(HEADER.format + f"{m}f")
+    return st
+
+
+def _values(frame: Frame) -> list | None:
+    """A state or command frame's values as Python floats ready for ``struct`` 'f' (the
+    same bytes as :func:`_to_f32`), or None when :func:`_to_f32` must decide (a value that
+    is not finite, in the float32 denormal range, or not a float64 array)."""
+    cls = frame.__class__
+    try:
+        if cls is StateFrame:
+            vals = frame[0].tolist() + frame[1].tolist()
+        elif cls is CommandFrame:
+            vals = frame[0].tolist()
+        else:
+            return None
+        # every value finite (a NaN or Inf makes the sum so; a float64 overflow of the sum
+        # only sends a finite frame to the exact path), none in the float32 denormal range
+        if not math.isfinite(sum(vals)) or \
+                min(filter(None, map(abs, vals)), default=1.0) < F32_TINY:
+            return None
+        if 0.0 in vals:   # zeros are common and legal; -0.0 goes out as +0.0 (_to_f32)
+            vals = [v + 0.0 for v in vals]
+    except (AttributeError, TypeError):   # not arrays of floats: the exact path says why
+        return None
+    return vals
+
+
 def _payload(frame: Frame) -> bytes:
     if isinstance(frame, StateFrame):
         return _to_f32(np.concatenate((frame.q_rad, frame.tau_nm)), "state")
@@ -110,6 +155,18 @@ def encode(frame: Frame, wire: Wire | str = Wire.RAW) -> bytes:
     >>> encode(CommandFrame([0.5, -1.0])).hex()
     '0000003f000080bf'
     """
+    vals = _values(frame)
+    if vals is not None:
+        try:
+            if wire is Wire.RAW or wire == "raw":
+                return f32_struct(len(vals)).pack(*vals)
+            if wire is Wire.FRAMED or wire == "framed":
+                body = body_struct(len(vals)).pack(
+                    MAGIC, VERSION, int(frame.kind), 4 * len(vals), frame.flags, frame.seq, frame.ack,
+                    frame.sim_time_s, *vals)
+                return body + CRC.pack(zlib.crc32(body))
+        except (OverflowError, struct.error):   # beyond float32, or a bad header field:
+            pass                                # the exact path below says which
     wire = Wire.parse(wire)
     payload = _payload(frame)
     if wire is Wire.RAW:

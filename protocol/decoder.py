@@ -22,6 +22,7 @@ It buffers at most one partial frame beyond what the caller has not yet pulled o
 
 from __future__ import annotations
 
+import math
 import struct
 import zlib
 from collections import deque
@@ -31,7 +32,7 @@ import numpy as np
 
 from protocol import errors as E
 from protocol.codec import (CRC, CRC_SIZE, F32, F32_TINY, HEADER, HEADER_SIZE, HELLO, MAGIC,
-                    MAX_REFUSE_BYTES, VERSION, payload_size)
+                    MAX_REFUSE_BYTES, VERSION, body_struct, f32_struct, payload_size)
 from protocol.errors import LocalProtocolError, RemoteProtocolError
 from protocol.frames import (CommandFrame, FrameKind, HelloFrame, Mode, RefuseFrame, Role,
                      StateFrame, Wire)
@@ -96,8 +97,13 @@ class Decoder:
             self._index = list(range(self.n))
             lim = [limits.duty_abs_max] * self.n
         self._limit = np.array(lim, dtype=np.float64)
+        self._lim_min = min(lim)   # the fast paths' one bound (the others: per value)
         self._single = self.wire is Wire.RAW
-        self._unpack = struct.Struct(f"<{self._values}f").unpack_from
+        self._unpack = f32_struct(self._values).unpack_from
+        # framed: one whole data frame (header, values, CRC) in one unpack
+        self._framed_size = HEADER_SIZE + self._payload + CRC_SIZE
+        self._framed_unpack = struct.Struct(body_struct(self._values).format + "I").unpack_from
+        self._framed_head = (MAGIC, VERSION, int(kind), self._payload)
         self._state = kind is FrameKind.STATE
         self._buf = bytearray()
         self._pos = 0
@@ -158,21 +164,13 @@ class Decoder:
             return self._ready.popleft()
         if self._error is not None:
             raise self._error
-        if self._single and len(self._buf) - self._pos == self._payload and self._deferred is None:
-            # Fast path: exactly one raw frame buffered (the common case on a live link).
-            row = np.array(self._unpack(self._buf, self._pos))
-            mag = np.abs(row)
-            if np.count_nonzero(mag <= self._limit) == self._values and (
-                    not np.count_nonzero(mag < F32_TINY)
-                    or np.count_nonzero(mag < F32_TINY) == np.count_nonzero(row == 0.0)):
-                self._buf.clear()
-                self._pos = 0
-                self.bytes_consumed += self._payload
-                self.frames_decoded += 1
-                row.flags.writeable = False
-                if self._state:
-                    return StateFrame._trusted(row[:self.n], row[self.n:])
-                return CommandFrame._trusted(row)
+        if len(self._buf) - self._pos == (self._payload if self._single else self._framed_size) \
+                and self._deferred is None:
+            # Fast path: exactly one data frame buffered (the common case on a live link)
+            # that passes every check; anything else takes the full path below.
+            frame = self._one_raw() if self._single else self._one_framed()
+            if frame is not None:
+                return frame
         try:
             frame = self._next_raw() if self.wire is Wire.RAW else self._next_framed()
         except RemoteProtocolError as exc:
@@ -206,6 +204,47 @@ class Decoder:
             raise
         self.frames_decoded += rows.shape[0]
         return rows
+
+    def _one_raw(self):
+        """The one buffered raw frame if every value is finite, within the smallest
+        plausibility bound and not a float32 denormal (zeros are legal), else None."""
+        vals = self._unpack(self._buf, self._pos)
+        lim = self._lim_min
+        if not math.isfinite(sum(vals)) or max(vals) > lim or min(vals) < -lim or \
+                (min(map(abs, vals)) < F32_TINY and   # zeros are legal, denormals are not
+                 min(filter(None, map(abs, vals)), default=1.0) < F32_TINY):
+            return None
+        self._buf.clear()
+        self._pos = 0
+        self.bytes_consumed += self._payload
+        self.frames_decoded += 1
+        row = np.array(vals)
+        row.flags.writeable = False
+        if self._state:
+            return StateFrame._trusted(row[:self.n], row[self.n:])
+        return CommandFrame._trusted(row)
+
+    def _one_framed(self):
+        """The one buffered framed data frame of this stream's kind if its header, CRC and
+        values are good, else None."""
+        buf, p = self._buf, self._pos
+        vals = self._framed_unpack(buf, p)
+        if vals[:4] != self._framed_head:
+            return None
+        values = vals[8:-1]
+        if zlib.crc32(buf[p:p + self._framed_size - CRC_SIZE]) != vals[-1] or \
+                not math.isfinite(sum(values)):
+            return None
+        buf.clear()
+        self._pos = 0
+        self.bytes_consumed += self._framed_size
+        self.frames_decoded += 1
+        row = np.array(values)
+        row.flags.writeable = False
+        _, _, _, _, flags, seq, ack, sim_time_s = vals[:8]
+        if self._state:
+            return StateFrame._trusted(row[:self.n], row[self.n:], seq, ack, sim_time_s, flags)
+        return CommandFrame._trusted(row, seq, ack, sim_time_s, flags)
 
     # ------------------------------------------------------------------ raw wire
     def _row_of(self, frame) -> np.ndarray:
