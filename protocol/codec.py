@@ -27,8 +27,10 @@ All multi-byte fields are little-endian on every platform. See docs/protocol.md 
 from __future__ import annotations
 
 import math
+import re
 import struct
 import zlib
+from functools import lru_cache
 
 import numpy as np
 
@@ -93,48 +95,78 @@ def _to_f32(values: np.ndarray, what: str) -> bytes:
     return f.tobytes()
 
 
-_F32_STRUCTS: dict[int, struct.Struct] = {}
-_BODY_STRUCTS: dict[int, struct.Struct] = {}
-
-
+@lru_cache(maxsize=None)
 def f32_struct(m: int) -> struct.Struct:
-    """The precompiled ``struct.Struct`` of ``m`` little-endian float32 values (cached)."""
-    st = _F32_STRUCTS.get(m)
-    if st is None:
-        st = _F32_STRUCTS[m] = struct.Struct(f"<{m}f")
-    return st
+    """The precompiled ``struct.Struct`` of ``m`` little-endian float32 values."""
+    return struct.Struct(f"<{m}f")
 
 
+@lru_cache(maxsize=None)
 def body_struct(m: int) -> struct.Struct:
-    """The precompiled header + ``m`` float32 payload of a framed data frame (cached)."""
-    st = _BODY_STRUCTS.get(m)
-    if st is None:
-        st = _BODY_STRUCTS[m] = struct.Struct(HEADER.format + f"{m}f")
-    return st
+    """The precompiled header + ``m`` float32 payload of a framed data frame."""
+    return struct.Struct(HEADER.format + f"{m}f")
 
 
-def _values(frame: Frame) -> list | None:
-    """A state or command frame's values as Python floats ready for ``struct`` 'f' (the
-    same bytes as :func:`_to_f32`), or None when :func:`_to_f32` must decide (a value that
-    is not finite, in the float32 denormal range, or not a float64 array)."""
+@lru_cache(maxsize=None)
+def plain_f32(bounds: tuple[float, ...], negative_zero: bool = True) -> re.Pattern:
+    """A compiled pattern that matches ``len(bounds)`` little-endian float32 values only if
+    each is exactly zero (-0.0 too with ``negative_zero``) or a normal number of magnitude
+    below a power of two no larger than its bound: no NaN, Inf or denormal, nothing
+    implausible. The fast paths take what it matches as it is; what it does not match
+    (rare, and sometimes legal: 2 ** -126 <= |x| < 2 ** -125, or |x| just under a bound)
+    goes to the exact numpy paths, which decide.
+
+    The test reads the top byte only: its low 7 bits ``k`` hold the exponent's top bits, so
+    ``1 <= k <= K`` means ``2 ** -125 <= |x| < 2 ** (2 K - 125)``.
+    """
+    zero = rb"\x00\x00\x00[\x00\x80]" if negative_zero else rb"\x00\x00\x00\x00"
+    parts = []
+    for bound in bounds:
+        k = min(126, math.floor((math.log2(bound) + 125) / 2)) if bound > 0 else 0
+        parts.append(zero if k < 1 else
+                     rb"(?:%s|...[\x01-\x%02x\x81-\x%02x])" % (zero, k, 0x80 + k))
+    return re.compile(rb"(?s)" + b"".join(parts))
+
+
+@lru_cache(maxsize=None)
+def _sendable(m: int) -> re.Pattern:
+    """``m`` float32 values the encoder sends as packed (+0.0, normal numbers)."""
+    return plain_f32((F32_MAX,) * m, False)
+
+
+_F64 = np.dtype(np.float64)
+
+
+def _fast(frame: Frame, wire: Wire | str) -> bytes | None:
+    """A state or command frame packed with one precompiled struct (the bytes of the exact
+    path below), or None when the exact path must decide: a value that is not finite, in
+    the float32 denormal range, -0.0 (sent as +0.0), beyond float32, a bad header field,
+    or arrays that are not float64."""
     cls = frame.__class__
     try:
         if cls is StateFrame:
-            vals = frame[0].tolist() + frame[1].tolist()
+            q, tau = frame[0], frame[1]
+            if q.dtype is not _F64 or tau.dtype is not _F64:
+                return None
+            vals = q.tolist() + tau.tolist()
         elif cls is CommandFrame:
+            if frame[0].dtype is not _F64:
+                return None
             vals = frame[0].tolist()
         else:
             return None
-        # every value finite (a NaN or Inf makes the sum so; a float64 overflow of the sum
-        # only sends a finite frame to the exact path), none in the float32 denormal range
-        if not math.isfinite(sum(vals)) or \
-                min(filter(None, map(abs, vals)), default=1.0) < F32_TINY:
-            return None
-        if 0.0 in vals:   # zeros are common and legal; -0.0 goes out as +0.0 (_to_f32)
-            vals = [v + 0.0 for v in vals]
-    except (AttributeError, TypeError):   # not arrays of floats: the exact path says why
-        return None
-    return vals
+        m = len(vals)
+        if wire is Wire.RAW or wire == "raw":
+            data = f32_struct(m).pack(*vals)
+            return data if _sendable(m).fullmatch(data) else None
+        if wire is Wire.FRAMED or wire == "framed":
+            body = body_struct(m).pack(MAGIC, VERSION, int(frame.kind), 4 * m, frame.flags,
+                                       frame.seq, frame.ack, frame.sim_time_s, *vals)
+            if _sendable(m).fullmatch(body, HEADER_SIZE):
+                return body + CRC.pack(zlib.crc32(body))
+    except (AttributeError, TypeError, OverflowError, struct.error):
+        pass
+    return None
 
 
 def _payload(frame: Frame) -> bytes:
@@ -155,18 +187,9 @@ def encode(frame: Frame, wire: Wire | str = Wire.RAW) -> bytes:
     >>> encode(CommandFrame([0.5, -1.0])).hex()
     '0000003f000080bf'
     """
-    vals = _values(frame)
-    if vals is not None:
-        try:
-            if wire is Wire.RAW or wire == "raw":
-                return f32_struct(len(vals)).pack(*vals)
-            if wire is Wire.FRAMED or wire == "framed":
-                body = body_struct(len(vals)).pack(
-                    MAGIC, VERSION, int(frame.kind), 4 * len(vals), frame.flags, frame.seq, frame.ack,
-                    frame.sim_time_s, *vals)
-                return body + CRC.pack(zlib.crc32(body))
-        except (OverflowError, struct.error):   # beyond float32, or a bad header field:
-            pass                                # the exact path below says which
+    data = _fast(frame, wire)
+    if data is not None:
+        return data
     wire = Wire.parse(wire)
     payload = _payload(frame)
     if wire is Wire.RAW:

@@ -22,7 +22,6 @@ It buffers at most one partial frame beyond what the caller has not yet pulled o
 
 from __future__ import annotations
 
-import math
 import struct
 import zlib
 from collections import deque
@@ -32,7 +31,7 @@ import numpy as np
 
 from protocol import errors as E
 from protocol.codec import (CRC, CRC_SIZE, F32, F32_TINY, HEADER, HEADER_SIZE, HELLO, MAGIC,
-                    MAX_REFUSE_BYTES, VERSION, body_struct, f32_struct, payload_size)
+                    F32_MAX, MAX_REFUSE_BYTES, VERSION, payload_size, plain_f32)
 from protocol.errors import LocalProtocolError, RemoteProtocolError
 from protocol.frames import (CommandFrame, FrameKind, HelloFrame, Mode, RefuseFrame, Role,
                      StateFrame, Wire)
@@ -97,12 +96,12 @@ class Decoder:
             self._index = list(range(self.n))
             lim = [limits.duty_abs_max] * self.n
         self._limit = np.array(lim, dtype=np.float64)
-        self._lim_min = min(lim)   # the fast paths' one bound (the others: per value)
         self._single = self.wire is Wire.RAW
-        self._unpack = f32_struct(self._values).unpack_from
-        # framed: one whole data frame (header, values, CRC) in one unpack
+        self._unpack = struct.Struct(f"<{self._values}f").unpack_from
+        # the fast paths (one whole data frame buffered): the values they take as they are
+        # (raw: finite, plausible, no denormal; framed: finite), and the framed header
+        self._plain = plain_f32(tuple(lim) if self._single else (F32_MAX,) * self._values)
         self._framed_size = HEADER_SIZE + self._payload + CRC_SIZE
-        self._framed_unpack = struct.Struct(body_struct(self._values).format + "I").unpack_from
         self._framed_head = (MAGIC, VERSION, int(kind), self._payload)
         self._state = kind is FrameKind.STATE
         self._buf = bytearray()
@@ -206,42 +205,37 @@ class Decoder:
         return rows
 
     def _one_raw(self):
-        """The one buffered raw frame if every value is finite, within the smallest
-        plausibility bound and not a float32 denormal (zeros are legal), else None."""
-        vals = self._unpack(self._buf, self._pos)
-        lim = self._lim_min
-        if not math.isfinite(sum(vals)) or max(vals) > lim or min(vals) < -lim or \
-                (min(map(abs, vals)) < F32_TINY and   # zeros are legal, denormals are not
-                 min(filter(None, map(abs, vals)), default=1.0) < F32_TINY):
+        """The one buffered raw frame if every value is plainly good (``_plain``), else
+        None."""
+        buf, p = self._buf, self._pos
+        if self._plain.fullmatch(buf, p) is None:
             return None
-        self._buf.clear()
+        row = np.frombuffer(buf, F32, self._values, p).astype(np.float64)
+        buf.clear()
         self._pos = 0
         self.bytes_consumed += self._payload
         self.frames_decoded += 1
-        row = np.array(vals)
         row.flags.writeable = False
         if self._state:
             return StateFrame._trusted(row[:self.n], row[self.n:])
         return CommandFrame._trusted(row)
 
     def _one_framed(self):
-        """The one buffered framed data frame of this stream's kind if its header, CRC and
-        values are good, else None."""
+        """The one buffered framed data frame of this stream's kind if its header and CRC
+        are good and its values plainly finite (``_plain``), else None."""
         buf, p = self._buf, self._pos
-        vals = self._framed_unpack(buf, p)
-        if vals[:4] != self._framed_head:
+        head = HEADER.unpack_from(buf, p)
+        end = p + HEADER_SIZE + self._payload
+        if head[:4] != self._framed_head or self._plain.fullmatch(buf, p + HEADER_SIZE, end) \
+                is None or zlib.crc32(buf[p:end]) != CRC.unpack_from(buf, end)[0]:
             return None
-        values = vals[8:-1]
-        if zlib.crc32(buf[p:p + self._framed_size - CRC_SIZE]) != vals[-1] or \
-                not math.isfinite(sum(values)):
-            return None
+        row = np.frombuffer(buf, F32, self._values, p + HEADER_SIZE).astype(np.float64)
         buf.clear()
         self._pos = 0
         self.bytes_consumed += self._framed_size
         self.frames_decoded += 1
-        row = np.array(values)
         row.flags.writeable = False
-        _, _, _, _, flags, seq, ack, sim_time_s = vals[:8]
+        _, _, _, _, flags, seq, ack, sim_time_s = head
         if self._state:
             return StateFrame._trusted(row[:self.n], row[self.n:], seq, ack, sim_time_s, flags)
         return CommandFrame._trusted(row, seq, ack, sim_time_s, flags)

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from protocol import (NEED_DATA, CommandFrame, Decoder, FrameKind, LocalProtocolError,
                       RemoteProtocolError, StateFrame, encode)
-from protocol.codec import CRC, HEADER, MAGIC, VERSION, _payload
+from protocol.codec import CRC, HEADER, MAGIC, VERSION, _payload, plain_f32
 
 TINY = float(np.finfo(np.float32).tiny)
 # values at every edge of the float32 encoding: zeros of both signs, the denormal range and
@@ -94,7 +94,9 @@ def dec_result(dec):
 
 raw_words = st.lists(st.integers(0, 2**32 - 1), min_size=12, max_size=12)
 edge_words = st.lists(st.sampled_from([0, 0x80000000, 1, 0x807FFFFF, 0x00800000, 0x7F800000,
-                                       0x7FC00000, 0x3F800000, 0x447A0000, 0x447A0001,
+                                       0x7FC00000, 0x3F800000, 0x43FFFFFF, 0x44000000,
+                                       0x447A0000, 0x447A0001, 0x7F000000, 0x7F7FFFFF,
+                                       0x00FFFFFF, 0x01000000,
                                        0x49742400, 0xC9742401, 0x0000803F]),
                       min_size=12, max_size=12)
 
@@ -128,3 +130,18 @@ def test_decoded_fast_path_frames_are_read_only():
         frame.q_rad[0] = 2.0
     with pytest.raises(ValueError):
         frame.tau_nm[0] = 2.0
+
+
+@settings(max_examples=500, deadline=None)
+@given(word=st.one_of(st.integers(0, 2**32 - 1), st.sampled_from([0, 0x80000000, 0x00800000,
+                                                                   0x43FFFFFF, 0x44000000])),
+       bound=st.sampled_from([1e3, 1e6, 512.0, 3.4028234e38, 1e-30]),
+       negative_zero=st.booleans())
+def test_plain_f32_matches_only_zeros_and_normals_below_the_bound(word, bound, negative_zero):
+    data = struct.pack("<I", word)
+    (x,) = struct.unpack("<f", data)
+    matched = plain_f32((bound,), negative_zero).fullmatch(data) is not None
+    if matched:
+        assert x == 0.0 and (negative_zero or word == 0) or TINY <= abs(x) < bound
+    if 2.0**-125 <= abs(x) < 2.0**-125 * 4 or 1.0 <= abs(x) < 2.0:
+        assert matched == (abs(x) < bound)   # the common magnitudes are taken
