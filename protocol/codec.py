@@ -130,18 +130,19 @@ def plain_f32(bounds: tuple[float, ...], negative_zero: bool = True) -> re.Patte
 
 @lru_cache(maxsize=None)
 def _sendable(m: int) -> re.Pattern:
-    """``m`` float32 values the encoder sends as packed (+0.0, normal numbers)."""
-    return plain_f32((F32_MAX,) * m, False)
+    """``m`` float32 values the encoder sends as packed (zeros, normal numbers)."""
+    return plain_f32((F32_MAX,) * m)
 
 
 _F64 = np.dtype(np.float64)
+_NEGATIVE_ZERO = struct.pack("<f", -0.0)
 
 
 def _fast(frame: Frame, wire: Wire | str) -> bytes | None:
     """A state or command frame packed with one precompiled struct (the bytes of the exact
     path below), or None when the exact path must decide: a value that is not finite, in
-    the float32 denormal range, -0.0 (sent as +0.0), beyond float32, a bad header field,
-    or arrays that are not float64."""
+    the float32 denormal range or beyond it, a bad header field, or arrays that are not
+    float64."""
     cls = frame.__class__
     try:
         if cls is StateFrame:
@@ -157,16 +158,23 @@ def _fast(frame: Frame, wire: Wire | str) -> bytes | None:
             return None
         m = len(vals)
         if wire is Wire.RAW or wire == "raw":
-            data = f32_struct(m).pack(*vals)
-            return data if _sendable(m).fullmatch(data) else None
-        if wire is Wire.FRAMED or wire == "framed":
-            body = body_struct(m).pack(MAGIC, VERSION, int(frame.kind), 4 * m, frame.flags,
-                                       frame.seq, frame.ack, frame.sim_time_s, *vals)
-            if _sendable(m).fullmatch(body, HEADER_SIZE):
-                return body + CRC.pack(zlib.crc32(body))
+            pack, head, at = f32_struct(m).pack, (), 0
+        elif wire is Wire.FRAMED or wire == "framed":
+            pack, at = body_struct(m).pack, HEADER_SIZE
+            head = (MAGIC, VERSION, int(frame.kind), 4 * m, frame.flags, frame.seq, frame.ack,
+                    frame.sim_time_s)
+        else:
+            return None
+        data = pack(*head, *vals)
+        if _sendable(m).fullmatch(data, at) is None:
+            return None
+        if data.find(_NEGATIVE_ZERO, at) >= 0:
+            # -0.0 goes out as +0.0, as _to_f32 flushes it (every value is a normal float32
+            # or packed to a zero here: the zeros are exactly the ones below F32_TINY)
+            data = pack(*head, *[v if abs(v) >= F32_TINY else 0.0 for v in vals])
     except (AttributeError, TypeError, OverflowError, struct.error):
-        pass
-    return None
+        return None
+    return data if not at else data + CRC.pack(zlib.crc32(data))
 
 
 def _payload(frame: Frame) -> bytes:
