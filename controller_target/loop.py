@@ -262,8 +262,17 @@ class ControllerLoop:
         k = 0
         sent_at = None
         step_timeout = pacing.timeout_s
+        # per tick: bound methods and what stays fixed for the run, looked up once
+        link, stats = self.link, self.stats
+        release, receive, command, pop_due = (pacing.release, driver.receive, driver.command,
+                                              driver.pop_due)
+        tick = self.fw.tick
+        send = link.send_command
+        admin = self.admin is not None
+        record = self.recorder is not None or self.trace is not None
+        on_iteration = self.on_iteration
         while not self.stop_requested:
-            if not self.link.connected:
+            if not link.connected:
                 if k > 0 and not self.cfg.link.reconnect:
                     self.exit_reason = "link lost (reconnect disabled)"
                     break
@@ -274,8 +283,7 @@ class ControllerLoop:
                 driver.reset()
                 sent_at = None
             try:
-                rel = pacing.release(k)
-                got = rel.got
+                now, t_s, _, got = release(k)
                 self._state_owed = False
                 t_rx = clock.now() if timed else nan
                 if got is None:
@@ -283,29 +291,30 @@ class ControllerLoop:
                                    "lockstep", "stale")
                 rtt = t_rx - sent_at if sent_at is not None else nan
                 if sent_at is not None:
-                    self.stats.rtt.add(rtt)
-                self._drain_admin()
-                frame = driver.receive(rel.now, got)
-                self.last = out = self.fw.tick(k, rel.t_s, frame)
-                driver.command(rel.now, rel.t_s, out.duty, out.enable, frame)
+                    stats.rtt.add(rtt)
+                if admin:
+                    self._drain_admin()
+                frame = receive(now, got)
+                self.last = out = tick(k, t_s, frame)
+                command(now, t_s, out.duty, out.enable, frame)
                 if timed:
                     compute = clock.now() - t_rx
-                    self.stats.compute.add(compute)
+                    stats.compute.add(compute)
                 else:
                     compute = nan
-                c = driver.pop_due(rel.now)
-                sent = self.link.send_command(c.duty, ack=c.ack, sim_time_s=c.sim_time_s,
-                                              enable=c.enable)
+                c = pop_due(now)
+                sent = send(c.duty, ack=c.ack, sim_time_s=c.sim_time_s, enable=c.enable)
                 self._state_owed = True
                 if timed:
                     sent_at = clock.now()
-                self._record(out, nan, compute, rtt)
-                if self.on_iteration is not None:
-                    self.on_iteration(k, out, [sent])
+                if record:
+                    self._record(out, nan, compute, rtt)
+                if on_iteration is not None:
+                    on_iteration(k, out, [sent])
             except LinkLost as exc:
                 self._lost(exc)
                 continue
-            self.stats.ticks += 1
+            stats.ticks += 1
             k += 1
             if self._finished(k * T, duration_s, out):
                 break

@@ -83,6 +83,10 @@ class PlantEndpoint:
         self.on_drives: Callable[[bool, str], None] | None = None
 
     def validate(self, frame: CommandFrame) -> str | None:
+        duty = frame.duty.tolist()
+        if max(duty) <= DUTY_LIMIT and min(duty) >= -DUTY_LIMIT:
+            return None   # (the common case, without numpy: a NaN either passes, as below, or
+            #              makes max/min NaN and takes the numpy check)
         bad = np.flatnonzero(np.abs(frame.duty) > DUTY_LIMIT)
         if bad.size:
             j = int(bad[0])
@@ -108,7 +112,7 @@ class PlantEndpoint:
         if self.wire is Wire.FRAMED and not frame.flags & FLAG_DRIVES_ENABLED:
             self.reason = "controller requested drives off"
             return frame.duty, False, None
-        if frame.duty.any():
+        if any(frame.duty.tolist()):   # (a NaN counts as non-zero, as ndarray.any says)
             self._zero_since_s = None
             self.reason = "valid commands resumed"
             return frame.duty, True, None
