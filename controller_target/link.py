@@ -28,7 +28,10 @@ from controller_target.driver import command_frame
 from protocol.sequence import SequenceTracker
 
 
-SPIN_S = 1e-3  # lockstep: busy-poll this long for the plant's answer before blocking
+# lockstep: busy-poll this long for the plant's answer before blocking; 0: block at once
+# (spinning took the CPU the plant needed when the cores are shared: plant_server/loop.py,
+# LOCKSTEP_SPIN_S)
+SPIN_S = 0.0
 
 
 class LinkError(ConnectionError):
@@ -198,14 +201,15 @@ class PlantLink:
         self.decoder.feed(memoryview(self._buf)[:nbytes] if nbytes else b"")  # type: ignore[union-attr]
 
     def _spin_recv(self, sock: socket.socket, timeout_s: float) -> int | None:
-        """Wait for data: poll without sleeping for up to ``spin_s`` (lockstep), then block.
+        """Wait for data: poll without sleeping for up to ``spin_s`` (lockstep), then block
+        (``spin_s`` 0, the default: block at once, one ``select`` and one ``recv``).
 
         On a virtual machine an idle vCPU halts, and waking it costs tens of microseconds at
-        every lockstep step; the plant answers within ~0.3 ms, so a short busy poll keeps the
-        core awake and roughly doubles lockstep throughput. Returns bytes read or None."""
-        end = time.perf_counter() + min(self.spin_s, timeout_s)
+        every lockstep step; a busy poll keeps the core awake, but it also keeps it from the
+        plant when the cores are shared (``SPIN_S``). Returns bytes read or None."""
         buf = self._buf
-        while True:
+        end = time.perf_counter() + min(self.spin_s, timeout_s)
+        while self.spin_s > 0:
             try:
                 return sock.recv_into(buf, len(buf), socket.MSG_DONTWAIT)
             except BlockingIOError:

@@ -36,7 +36,12 @@ from plant_server.endpoint import ControllerRanAhead, PlantEndpoint
 log = logging.getLogger("plant")
 
 IDLE_SPIN_S = 30e-6  # realtime, no controller connected: sleep to this before a substep
-LOCKSTEP_SPIN_S = 1e-3  # lockstep: busy-poll this long for the next command before blocking
+# lockstep: busy-poll this long for the next command before blocking. 0: block at once. A
+# busy poll kept an idle vCPU from halting (docs/architecture.md), but with other work on
+# the cores the spinning programs took the CPU their peer needed: two-process lockstep ran
+# at 1,075 steps/s spinning 1 ms and 1,650 blocking (medians of 6 alternated runs, 2 vCPUs
+# shared with other sessions; spinning 0.1 ms: 1,380)
+LOCKSTEP_SPIN_S = 0.0
 STALL_SUBSTEPS = 10     # realtime: this far behind the clock (in substeps), skip deadlines
 CATCH_UP_FRAMES = 200   # realtime: at most this many frame periods of catch-up substeps
 # per physics substep / lockstep wait: decode at most this many frames (a flooding client
@@ -89,7 +94,7 @@ class Lockstep:
     """Pacing: state k out, wait for command k, step one control period, state k + 1 out.
     No command within ``timeout_s`` of the last state frame sent (whatever trickles in
     meanwhile: a byte every 0.3 s, or framed duplicates, must not hold the slot) ends the
-    stream. Waiting busy-polls ``spin_s`` first (the stream's ``wait``)."""
+    stream. Waiting busy-polls ``spin_s`` first (the stream's ``wait``; 0: it blocks)."""
 
     def __init__(self, clock, timeout_s: float, spin_s: float = LOCKSTEP_SPIN_S) -> None:
         self.clock = clock

@@ -252,10 +252,11 @@ class _RealtimeStream:
 
     def wait(self, timeout_s: float, spin_s: float) -> bool:
         """Lockstep: wait for bytes, busy-polling ``spin_s`` first (an idle vCPU halts and
-        takes tens of microseconds to wake at every step), then blocking. True if readable."""
+        takes tens of microseconds to wake at every step), then blocking (``spin_s`` 0: one
+        blocking ``select``). True if readable."""
         end = time.perf_counter() + min(spin_s, timeout_s)
         fd = self.sock
-        while True:
+        while spin_s > 0:
             r, _, _ = select.select([fd], [], [], 0)
             if r:
                 return True
