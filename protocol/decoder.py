@@ -97,7 +97,6 @@ class Decoder:
             lim = [limits.duty_abs_max] * self.n
         self._limit = np.array(lim, dtype=np.float64)
         self._single = self.wire is Wire.RAW
-        self._unpack = struct.Struct(f"<{self._values}f").unpack_from
         # the fast paths (one whole data frame buffered): the values they take as they are
         # (raw: finite, plausible, no denormal; framed: finite), and the framed header
         self._plain = plain_f32(tuple(lim) if self._single else (F32_MAX,) * self._values)
