@@ -23,7 +23,7 @@ from typing import Callable
 
 from controller_target.driver import command_frame
 from controller_target.link import LinkLost
-from protocol import Decoder, FrameKind, Wire, encode
+from protocol import Decoder, FrameKind, StateFrame, Wire, encode
 
 from hil.errors import UserError
 
@@ -38,12 +38,16 @@ class RecordedLockstepLink:
 
     address = "the recording"
     states_duplicated = states_missing = send_stalls = 0
+    BATCH_ROWS = 4096   # raw wire: the rows' state frames are decoded this many at a time
 
     def __init__(self, fw, n: int, wire: str, rows: int, rx_at: dict, tx_at: dict,
                  events: dict, *, source: str, on_divergence: Callable, stop: Callable) -> None:
         self.fw = fw
+        self.n = n
         self.wire = Wire.parse(wire)
         self.dec_state = Decoder(FrameKind.STATE, n, wire)
+        self._batch = None        # raw wire: rows [_batch_at, _batch_end) decoded at once
+        self._batch_at = self._batch_end = 0
         self.rows = rows          # the rows to replay (each has its frames)
         self.rx_at, self.tx_at, self.events = rx_at, tx_at, events
         self.source = source
@@ -95,8 +99,30 @@ class RecordedLockstepLink:
             else:
                 self.connected = False
                 raise LinkLost(data["cause"], code)
+        if self.wire is Wire.RAW:
+            return self._raw_state(self.row)
         self.dec_state.feed(self.rx_at[self.row][-1])
         return self.dec_state.next_frame()
+
+    def _raw_state(self, row: int):
+        """Raw wire: the row's state frame, decoded with the next rows in one batch by the
+        same decoder (the same frames; a bad one fails at its own row with the same error:
+        the batch stops before it and the decoder raises it when that row asks)."""
+        if row >= self._batch_end:
+            end = min(self.rows, row + self.BATCH_ROWS)
+            self._batch, self._batch_at, self._batch_end = None, row, end
+            frames = [self.rx_at[i][-1] for i in range(row, end)]
+            if all(len(f) == self.dec_state.frame_bytes for f in frames):
+                self.dec_state.feed(b"".join(frames))
+                self._batch = self.dec_state.next_batch()
+        batch = self._batch
+        if batch is None:   # a frame of another size among them: row by row, as recorded
+            self.dec_state.feed(self.rx_at[row][-1])
+            return self.dec_state.next_frame()
+        i = row - self._batch_at
+        if i < batch.shape[0]:
+            return StateFrame._trusted(batch[i, :self.n], batch[i, self.n:])
+        return self.dec_state.next_frame()   # the bad frame the batch stopped at: its error
 
     def send_command(self, duty, *, ack: int = 0, sim_time_s: float = 0.0, enable: bool = True):
         cmd = command_frame(self._seq, duty, ack=ack, sim_time_s=sim_time_s, enable=enable)
