@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Protocol
 
+from hil_jit import is_notice
+
 from hil.errors import UserError
 
 READY_TIMEOUT_S = 60.0
@@ -409,6 +411,14 @@ def proxy_args_of(cfg) -> dict | None:
     return args
 
 
+def echo_notices(name: str, line: str) -> None:
+    """What ``hil up`` shows of a program's stderr (the rest is in its log): the lines that
+    say what a slow start is doing (compiling the kernels or loading them from the cache, a
+    cache directory fallback: hil_jit), prefixed with the program's name."""
+    if is_notice(line):
+        print(f"{name}: {line}", file=sys.stderr, flush=True)
+
+
 def run_programs(cfg, workdir: Path, *, label: str = "", console: Console | None = None,
                  extra_ports: tuple = ()) -> ProgramsRun:
     """Run ``cfg`` on the plant and controller programs until the controller ends (its
@@ -433,7 +443,7 @@ def run_programs(cfg, workdir: Path, *, label: str = "", console: Console | None
     _check_ports(((cfg.link.port, "plant data"), (cfg.link.admin_port, "controller admin"),
                   *extra_ports),
                  "choose another port (--port / --admin-port / --dash PORT, 0 = any free port)")
-    launcher = Launcher(cfg_path, workdir, proxy_args=proxy_args_of(cfg))
+    launcher = Launcher(cfg_path, workdir, proxy_args=proxy_args_of(cfg), echo=echo_notices)
     hits = {"n": 0, "signal": signal.SIGINT}
 
     def on_sigint(signum, frame):

@@ -56,6 +56,7 @@ def test_a_temp_fallback_shared_with_another_user_is_refused(tmp_path):
 
 
 def test_no_notice_when_the_block_ends_before_the_threshold():
+    assert hil_jit.NOTICE_AFTER_S == 1.0   # the default: anything over a second says so
     out = io.StringIO()
     with hil_jit.compiling_notice("the kernels", 3, stream=out):
         pass

@@ -1,0 +1,80 @@
+"""``hil up``'s start (issue 16): what a cold start says while it compiles, a cache home that
+cannot be written, the controller started before the plant is ready, and the ``hil``
+processes that have no kernels to load not importing numba."""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from hil_tests.programs import REPO
+
+PR_CAPBSET_DROP, CAP_DAC_OVERRIDE = 24, 1
+
+
+def _without_dac_override() -> None:
+    """In the child before exec: root without CAP_DAC_OVERRIDE, so a mode 0555 directory is
+    read-only for it too (as for any other user)."""
+    if ctypes.CDLL(None, use_errno=True).prctl(PR_CAPBSET_DROP, CAP_DAC_OVERRIDE, 0, 0, 0):
+        raise OSError(ctypes.get_errno(), "prctl(PR_CAPBSET_DROP)")
+
+
+def _read_only_dir(path):
+    """``path`` made read-only, and how to start a child that cannot write it (root: without
+    CAP_DAC_OVERRIDE; skipped if that cannot be dropped)."""
+    path.mkdir()
+    path.chmod(0o555)
+    if not os.access(path, os.W_OK):
+        return None
+    probe = subprocess.run([sys.executable, "-c", f"import os; print(os.access({str(path)!r}, 2))"],
+                           preexec_fn=_without_dac_override, capture_output=True, text=True)
+    if probe.returncode != 0 or probe.stdout.strip() != "False":
+        pytest.skip(f"cannot make {path} read-only for a child process: {probe.stderr.strip()}")
+    return _without_dac_override
+
+
+def test_a_cold_start_with_a_read_only_cache_home_runs_and_says_what_it_does(tmp_path):
+    """XDG_CACHE_HOME read-only, an empty temp dir: the plant caches its kernels in the temp
+    dir and says so in one line; it compiles them (the notice threshold shortened to 0 s, so
+    that the line does not depend on how fast this machine compiles) and hil up shows that
+    line too, once, prefixed with the program's name; the session runs."""
+    ro = tmp_path / "ro-home"
+    preexec = _read_only_dir(ro)
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env.update(XDG_CACHE_HOME=str(ro), TMPDIR=str(tmp), HIL_JIT_NOTICE_AFTER_S="0")
+    r = subprocess.run([sys.executable, "-m", "hil", "up", "--duration", "0.05", "--json",
+                        "--port", "0", "--admin-port", "0"], cwd=REPO, env=env,
+                       capture_output=True, text=True, timeout=300, preexec_fn=preexec)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["exit"] == "ok"
+    fallback = tmp / f"hil-workbench-{os.getuid()}" / "numba"
+    lines = r.stderr.splitlines()
+    said = [line for line in lines if line.startswith("plant: kernel cache: ")]
+    assert said == [f"plant: kernel cache: cannot write {ro}/hil-workbench/numba (Permission "
+                    f"denied); caching in {fallback} instead"], r.stderr
+    compiling = [line for line in lines if "compiling" in line]
+    assert compiling == [f"plant: compiling the plant kernels (first run, ~3 s; cached in "
+                         f"{fallback})"], r.stderr
+    assert any(fallback.rglob("*.nbi")), "the kernels were not cached in the fallback"
+    assert not any(ro.iterdir())
+
+
+def test_the_hil_processes_without_kernels_do_not_import_numba():
+    """hil --help, the hil up parent (launcher, report) and hil replay's summary: numba's
+    import (0.2-0.4 s, more on a loaded machine) is for the programs that run kernels."""
+    code = ("import sys\n"
+            "from hil.cli import build_parser\n"
+            "build_parser().format_help()\n"
+            "import hil.runners.launcher, hil.report, hil.replay.summary, controller_target.metrics\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'llvmlite')))\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"
