@@ -78,6 +78,13 @@ def config_from_args(args: argparse.Namespace):
     return with_flags(cfg, flags)
 
 
+def preload() -> None:
+    """What every start costs before the arguments matter: the program's imports (and, with
+    them, any compiled kernels the firmware loads at import). ``hil up`` runs this while the
+    plant starts (hil/runners/preload.py), ``main`` after it."""
+    import controller_target.program  # noqa: F401
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="controller: %(message)s",

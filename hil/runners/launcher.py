@@ -42,14 +42,19 @@ class Child:
 
     ``wait_ready`` blocks until a stdout line contains `` ready`` (the programs print their
     bound address in it: ``host``/``port``); the tests start the programs with it too.
+    ``args=None`` starts the program before its arguments are known
+    (:mod:`hil.runners.preload`: it imports what it needs and waits); :meth:`run` gives them.
     """
 
-    def __init__(self, name: str, module: str, args: list[str], echo_stderr=None,
+    def __init__(self, name: str, module: str, args: list[str] | None, echo_stderr=None,
                  log_path: Path | None = None, *, env: dict | None = None,
                  cwd: Path | None = None) -> None:
         self.name = name
-        self.cmd = [sys.executable, "-m", module, *args]
+        deferred = args is None
+        self.cmd = ([sys.executable, "-m", "hil.runners.preload", module] if deferred
+                    else [sys.executable, "-m", module, *args])
         self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     stdin=subprocess.PIPE if deferred else None,
                                      text=True, start_new_session=True, preexec_fn=_die_with_parent,
                                      env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})),
                                      cwd=cwd)
@@ -80,6 +85,15 @@ class Child:
                     self._echo(self.name, line.rstrip("\n"))
         if is_stdout:
             self._ready.set()
+
+    def run(self, args: list[str]) -> None:
+        """A child started with ``args=None``: run the program with ``args`` now (a child
+        that already died is left to :meth:`wait_ready` to report)."""
+        try:
+            self.proc.stdin.write(json.dumps(list(args)) + "\n")
+            self.proc.stdin.close()
+        except (BrokenPipeError, OSError):
+            pass
 
     def _drain(self, timeout_s: float = 2.0) -> None:
         """After the process ended: let the pumps read what was still in the pipes."""
@@ -231,8 +245,9 @@ class LaunchResult:
 
 
 class Launcher:
-    """One run of the two programs: plant first (wait ready), then the controller (wait
-    ready), supervise."""
+    """One run of the two programs: both started at once (the controller waits for its
+    arguments while it imports, :mod:`hil.runners.preload`), the plant ready, then the
+    controller told where to connect (ready), supervise."""
 
     def __init__(self, config_path: Path, workdir: Path, *, plant_args: list[str] = (),
                  controller_args: list[str] = (), echo=None, proxy_args: dict | None = None) -> None:
@@ -263,21 +278,28 @@ class Launcher:
         self.plant = Child("plant", "plant_server",
                            ["--config", str(self.config_path), "--stats", str(self.stats_path),
                             *self.plant_args], self.echo, self.workdir / "plant.log")
-        line = self.plant.wait_ready()
-        self.plant_address = address_of(line)
-        target = connect or self.plant_address
-        if self.proxy_args is not None:
-            from hil.faults.process import ProxyProcess
-            try:
-                self.proxy = ProxyProcess(upstream=self.plant_address, **self.proxy_args)
-            except UserError:
-                self.plant.stop()
-                raise
-            target = self.proxy.listen
-        self.controller = Child("controller", "controller_target",
-                                ["--config", str(self.config_path), "--connect",
-                                 f"{target[0]}:{target[1]}", "--report", str(self.report_path),
-                                 *self.controller_args], self.echo, self.workdir / "controller.log")
+        # the controller's imports overlap the plant's start; its arguments need the plant's
+        # (or the proxy's) address
+        self.controller = Child("controller", "controller_target", None, self.echo,
+                                self.workdir / "controller.log")
+        try:
+            line = self.plant.wait_ready()
+            self.plant_address = address_of(line)
+            target = connect or self.plant_address
+            if self.proxy_args is not None:
+                from hil.faults.process import ProxyProcess
+                try:
+                    self.proxy = ProxyProcess(upstream=self.plant_address, **self.proxy_args)
+                except UserError:
+                    self.plant.stop()
+                    raise
+                target = self.proxy.listen
+        except BaseException:
+            self.controller.kill()
+            raise
+        self.controller.run(["--config", str(self.config_path), "--connect",
+                             f"{target[0]}:{target[1]}", "--report", str(self.report_path),
+                             *self.controller_args])
         (self.workdir / "pids.json").write_text(json.dumps(
             {"plant": self.plant.proc.pid, "controller": self.controller.proc.pid}))
         try:

@@ -12,6 +12,7 @@ import sys
 
 import pytest
 
+from hil.runners.launcher import Child
 from hil_tests.programs import REPO
 
 PR_CAPBSET_DROP, CAP_DAC_OVERRIDE = 24, 1
@@ -64,6 +65,21 @@ def test_a_cold_start_with_a_read_only_cache_home_runs_and_says_what_it_does(tmp
                          f"{fallback})"], r.stderr
     assert any(fallback.rglob("*.nbi")), "the kernels were not cached in the fallback"
     assert not any(ro.iterdir())
+
+
+def test_a_controller_started_before_its_arguments_runs_with_the_ones_given_later():
+    with Child("controller", "controller_target", None, cwd=REPO) as child:
+        child.run(["--help"])
+        assert child.wait(60) == 0, child.stderr
+    assert child.stdout.startswith("usage: python -m controller_target"), child.stderr
+
+
+def test_a_controller_started_before_its_arguments_exits_quietly_if_none_come():
+    """What the launcher leaves when the plant did not start: end of input, exit 0."""
+    with Child("controller", "controller_target", None, cwd=REPO) as child:
+        child.proc.stdin.close()
+        assert child.wait(60) == 0
+    assert child.stdout == "" and child.stderr == ""
 
 
 def test_the_hil_processes_without_kernels_do_not_import_numba():
