@@ -11,7 +11,10 @@ after the invocation, are taken:
 * ``first_tick``: the controller logged its first transition (``BOOT -> INIT_CHECK``:
   connected, first state frame; ``DIR/controller.log`` polled every 5 ms);
 * ``ready``: ``hil up`` printed ``session ready`` (both programs up);
-* ``exit``: ``hil up`` exited with its report.
+* ``exit``: ``hil up`` exited with its report;
+
+and ``cpu``, the CPU time ``hil up`` and the two programs had used at the first tick (on a
+loaded machine the wall-clock figures mostly measure the other load; this one much less).
 
 ``--breakdown`` times, in a fresh process of each tree, where a plant's and a controller's
 start goes: the imports, numba's import, each plant kernel's load from a warm cache, the
@@ -43,6 +46,18 @@ def python_of(tree: Path) -> str:
     return str(tree / ".venv" / "bin" / "python")
 
 
+def _cpu_s(pids) -> float:
+    """The CPU time (user + system) the processes ``pids`` have used so far [s]."""
+    total = 0
+    for pid in pids:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += int(fields[11]) + int(fields[12])   # utime, stime (fields 14, 15)
+    return total / os.sysconf("SC_CLK_TCK")
+
+
 def time_up(tree: Path, mode: str, cache: Path, duration_s: float = 0.5,
             timeout_s: float = 180.0) -> dict:
     """One ``hil up`` in ``tree`` with ``NUMBA_CACHE_DIR=cache``: the three instants [s]."""
@@ -70,7 +85,9 @@ def time_up(tree: Path, mode: str, cache: Path, duration_s: float = 0.5,
                 try:
                     if FIRST_TICK in log.read_text():
                         marks["first_tick"] = time.monotonic() - t0
-                except OSError:
+                        marks["cpu"] = _cpu_s([proc.pid, *json.loads(
+                            (workdir / "pids.json").read_text()).values()])
+                except (OSError, ValueError):
                     pass
             time.sleep(0.005)
         if proc.poll() is None:
@@ -110,7 +127,7 @@ def measure(trees: dict[str, Path], modes, runs: int, duration_s: float = 0.5,
                             raise RuntimeError(f"{label} {mode} {kind}: hil up exited with "
                                                f"{marks.get('code')}: "
                                                + "".join(marks.get("stderr", [])[-5:]))
-                        for k in ("first_tick", "ready", "exit"):
+                        for k in ("first_tick", "ready", "exit", "cpu"):
                             if k in marks:
                                 out[label][mode][kind].setdefault(k, []).append(round(marks[k], 3))
                         if echo is not None:
@@ -180,12 +197,13 @@ def medians(result: dict) -> dict:
 
 
 def render(result: dict) -> str:
-    lines = ["tree        mode      cache  first tick [s]  ready [s]  exit [s]  (median, min-max)"]
+    lines = ["tree        mode      cache  first tick [s]     ready [s]          exit [s]"
+             "           CPU to first tick [s]  (median (min-max))"]
     for label, by_mode in result.items():
         for mode, by_kind in by_mode.items():
             for kind, marks in by_kind.items():
                 cells = []
-                for k in ("first_tick", "ready", "exit"):
+                for k in ("first_tick", "ready", "exit", "cpu"):
                     v = marks.get(k, [])
                     cells.append(f"{statistics.median(v):.2f} ({min(v):.2f}-{max(v):.2f})"
                                  if v else "-")
