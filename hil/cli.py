@@ -36,7 +36,9 @@ COMMANDS = [
 ]
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``hil`` parser; ``command``: with only that subcommand (only its module imported:
+    ``hil up`` starts its programs sooner without the others' imports, Pinocchio among them)."""
     parser = argparse.ArgumentParser(
         prog="hil",
         description="Hardware-in-the-loop workbench for robot-arm joint control "
@@ -45,13 +47,22 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"hil {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for module, _ in COMMANDS:
-        importlib.import_module(module).add_parser(sub)
+    for module, name in COMMANDS:
+        if command is None or name == command:
+            importlib.import_module(module).add_parser(sub)
     return parser
 
 
+def command_of(argv: list[str]) -> str | None:
+    """The subcommand ``argv`` runs, if its first word is one (None: ``--help``,
+    ``--version``, no command or an unknown one: those need every subcommand's parser)."""
+    first = argv[0] if argv else ""
+    return first if first in {name for _, name in COMMANDS} else None
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(command_of(argv))
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

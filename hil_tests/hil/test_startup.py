@@ -94,3 +94,29 @@ def test_the_hil_processes_without_kernels_do_not_import_numba():
                        timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]"
+
+
+def test_a_command_builds_only_its_own_parser_and_it_is_the_same_one(capsys):
+    """``hil up`` imports none of the other commands (Pinocchio among their imports: 0.1-0.3 s
+    before the plant could start), and each command's parser is the one the full ``hil``
+    parser has (``hil CMD --help`` is unchanged)."""
+    from hil.cli import COMMANDS, build_parser, command_of
+
+    code = ("import sys\n"
+            "from hil.cli import build_parser, command_of\n"
+            "build_parser(command_of(['up', '--duration', '1']))\n"
+            "print('pinocchio' in sys.modules, 'hil.commands.invdyn' in sys.modules)\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
+                       timeout=60)
+    assert r.stdout.strip() == "False False", r.stderr
+    assert command_of(["--help"]) is None and command_of([]) is None
+    assert command_of(["upp"]) is None and command_of(["--version", "up"]) is None
+
+    def help_of(parser, name):
+        with pytest.raises(SystemExit):
+            parser.parse_args([name, "--help"])
+        return capsys.readouterr().out
+
+    full = build_parser()
+    for _, name in COMMANDS:
+        assert help_of(build_parser(command_of([name])), name) == help_of(full, name)
