@@ -31,7 +31,9 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     if not line.strip():
         return 0
-    return program.main(json.loads(line))
+    args = json.loads(line)
+    sys.argv = [program.__file__, *args]   # what python -m MODULE ARGS has (recordings keep it)
+    return program.main(args)
 
 
 if __name__ == "__main__":

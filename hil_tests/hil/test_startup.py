@@ -74,6 +74,20 @@ def test_a_controller_started_before_its_arguments_runs_with_the_ones_given_late
     assert child.stdout.startswith("usage: python -m controller_target"), child.stderr
 
 
+def test_a_program_run_later_has_the_argv_python_m_gives_it(tmp_path):
+    """sys.argv as under ``python -m MODULE ARGS`` (the recordings' metadata keep it)."""
+    pkg = tmp_path / "argv_probe"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "__main__.py").write_text("import sys\n\n\ndef main(args):\n"
+                                     "    print(sys.argv == [__file__, *args], args)\n    return 3\n")
+    env = {"PYTHONPATH": f"{tmp_path}{os.pathsep}{REPO}"}
+    with Child("probe", "argv_probe", None, cwd=REPO, env=env) as child:
+        child.run(["--x", "1"])
+        assert child.wait(60) == 3, child.stderr
+    assert child.stdout.strip() == "True ['--x', '1']"
+
+
 def test_a_controller_started_before_its_arguments_exits_quietly_if_none_come():
     """What the launcher leaves when the plant did not start: end of input, exit 0."""
     with Child("controller", "controller_target", None, cwd=REPO) as child:
