@@ -150,7 +150,7 @@ def lap(name, t0):
 t0 = time.perf_counter(); import numpy; lap("import numpy", t0)
 t0 = time.perf_counter(); import pinocchio; lap("import pinocchio", t0)
 try:
-    t0 = time.perf_counter(); import hil_jit; lap("import hil_jit (numba)", t0)
+    t0 = time.perf_counter(); from hil_jit import numba; lap("import numba (hil_jit)", t0)
 except ImportError:
     pass
 t0 = time.perf_counter(); import plant_server.__main__; lap("import plant_server.__main__ (rest)", t0)
@@ -177,7 +177,7 @@ print(json.dumps(t))
 '''
 
 
-def breakdown(tree: Path, cache: Path, runs: int = 3) -> dict:
+def breakdown(tree: Path, cache: Path, runs: int = 5) -> dict:
     """{step: median s} over ``runs`` fresh processes with the warm ``cache``."""
     env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
     rows: dict = {}
@@ -244,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(render(result["runs"]))
         for label, rows in result.get("breakdown", {}).items():
-            print(f"\nbreakdown, {label} (warm cache, median of 3 fresh processes):")
+            print(f"\nbreakdown, {label} (warm cache, median of 5 fresh processes):")
             for k, v in rows.items():
                 print(f"  {k:45} {v * 1e3:8.1f} ms")
     return 0
