@@ -222,21 +222,27 @@ def general_end(w, p, q, v, n_sub: int, ambient: float) -> bool:
 _F = numba.float64
 _W = numba.float64[:, ::1]
 _A = numba.float64[::1]
+# the duty as the wire decodes it (np.frombuffer: read-only), a type of its own for numba:
+# left out, it compiles at the session's first command (a cold realtime plant then sends no
+# frame for seconds and its controller drops the link)
+_D = numba.types.Array(numba.float64, 1, "C", readonly=True)
 SIGNATURES = {
     stops_needed: [(_W, _A, _A, _F, _F, _F)],
-    fast_begin: [(_W, _W, _A, _A, numba.boolean, _F)],
+    fast_begin: [(_W, _W, _A, _A, numba.boolean, _F), (_W, _W, _A, _D, numba.boolean, _F)],
     general_begin: [(_W, _W, _A, numba.boolean, _F)],
     general_drive: [(_W, _W, _A, _A, numba.boolean, numba.boolean, numba.boolean, _F,
+                     numba.boolean),
+                    (_W, _W, _A, _D, numba.boolean, numba.boolean, numba.boolean, _F,
                      numba.boolean)],
     substep_forces: [(_W, _W, _A, _A, _A, numba.int64, numba.boolean, numba.boolean)],
     euler_update: [(_W, _A, _A, _A, _F, _F)],
     fast_end: [(_W, _W, _A, _A, numba.int64, numba.int64, _F)],
     general_end: [(_W, _W, _A, _A, numba.int64, _F)],
-    command: [(_W, _W, _A, numba.boolean)],
+    command: [(_W, _W, _A, numba.boolean), (_W, _W, _D, numba.boolean)],
 }
 # the components' array functions: the numpy path (RK4, LuGre) calls them
 NUMPY_PATH_SIGNATURES = {
-    _actuator._command_into: [(_A, _A, _A, _A)],
+    _actuator._command_into: [(_A, _A, _A, _A), (_D, _A, _A, _A)],
     _actuator._lag_into: [(_A, _A, _F)],
     _friction._viscous_coulomb_into: [(_A, _A, _A, _A, _A, _A)],
     _stops._stop_into: [(_A, _A, _A, _A, _A, _A, _A)],
