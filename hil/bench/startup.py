@@ -105,9 +105,9 @@ def time_up(tree: Path, mode: str, cache: Path, duration_s: float = 0.5,
 
 
 def measure(trees: dict[str, Path], modes, runs: int, duration_s: float = 0.5,
-            echo=None) -> dict:
+            echo=None, kinds=("cold", "warm")) -> dict:
     """{label: {mode: {cold|warm: {instant: [s per run]}}}}, the trees alternated."""
-    out: dict = {label: {m: {"cold": {}, "warm": {}} for m in modes} for label in trees}
+    out: dict = {label: {m: {k: {} for k in kinds} for m in modes} for label in trees}
     warm_caches = {label: Path(tempfile.mkdtemp(prefix=f"hil-numba-{label}-")) for label in trees}
     try:
         for label, tree in trees.items():   # prime the warm caches
@@ -115,7 +115,7 @@ def measure(trees: dict[str, Path], modes, runs: int, duration_s: float = 0.5,
         for i in range(runs):
             for mode in modes:
                 for label, tree in trees.items():
-                    for kind in ("cold", "warm"):
+                    for kind in kinds:
                         cache = (warm_caches[label] if kind == "warm"
                                  else Path(tempfile.mkdtemp(prefix="hil-numba-cold-")))
                         try:
@@ -219,6 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--modes", nargs="+", default=["lockstep", "realtime"],
                    choices=("lockstep", "realtime"))
     p.add_argument("--duration", type=float, default=0.5)
+    p.add_argument("--warm-only", action="store_true", help="no cold runs")
     p.add_argument("--breakdown", action="store_true", help="also time where a start goes")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
@@ -227,7 +228,8 @@ def main(argv: list[str] | None = None) -> int:
         label, _, path = item.partition("=")
         trees[label] = Path(path or label).resolve()
     echo = (lambda s: print(s, file=sys.stderr, flush=True))
-    result = {"runs": measure(trees, args.modes, args.runs, args.duration, echo=echo),
+    kinds = ("warm",) if args.warm_only else ("cold", "warm")
+    result = {"runs": measure(trees, args.modes, args.runs, args.duration, echo=echo, kinds=kinds),
               "load_avg_end": os.getloadavg()}
     if args.breakdown:
         result["breakdown"] = {}
