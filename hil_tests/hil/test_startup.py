@@ -60,9 +60,11 @@ def test_a_cold_start_with_a_read_only_cache_home_runs_and_says_what_it_does(tmp
     said = [line for line in lines if line.startswith("plant: kernel cache: ")]
     assert said == [f"plant: kernel cache: cannot write {ro}/hil-workbench/numba (Permission "
                     f"denied); caching in {fallback} instead"], r.stderr
-    compiling = [line for line in lines if "compiling" in line]
+    compiling = [line for line in lines if line.startswith("plant: compiling")]
     assert compiling == [f"plant: compiling the plant kernels (first run, ~3 s; cached in "
                          f"{fallback})"], r.stderr
+    notices = [line for line in lines if line.startswith(("plant: ", "controller: "))]
+    assert len(notices) == len(set(notices)), r.stderr   # each program says each thing once
     assert any(fallback.rglob("*.nbi")), "the kernels were not cached in the fallback"
     assert not any(ro.iterdir())
 
