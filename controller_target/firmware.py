@@ -31,9 +31,9 @@ from hil_timing.stats import BoundedLog
 from hil_timing.ticks import nearest_ticks
 from robot_model import RobotModel
 
-from controller_target.control.feedforward import coulomb_feedforward, rne_nominal
-from controller_target.control.friction import FrictionCompParams, friction_compensation
-from controller_target.control.pd import pd_gravity
+from controller_target import kernels as K
+from controller_target.control.feedforward import COULOMB_FF_THRESHOLD_RAD_S, rne_nominal
+from controller_target.control.friction import FrictionCompParams, _velocity_into
 from controller_target.hal import ParameterError
 from controller_target.control.pid import PidParams, pid_init, pid_step
 from controller_target.control.smith import (AUTO_DELAY_FACTOR, NominalDynamics, SmithParams, SmithPredictor,
@@ -41,8 +41,8 @@ from controller_target.control.smith import (AUTO_DELAY_FACTOR, NominalDynamics,
 from controller_target.estimation.velocity_observers import ObserverParams, VelocityObserver
 from controller_target.gains import default_gains
 from controller_target.hal.encoder import EncoderParams, EncoderReader, counter_value
-from controller_target.hal.pwm import PwmParams, duty_to_torque, torque_to_duty
-from controller_target.hal.velocity import VelocityParams, velocity_init, velocity_step
+from controller_target.hal.pwm import PwmParams, torque_to_duty
+from controller_target.hal.velocity import VelocityParams
 from controller_target.admin_requests import Request, RequestError, parse_request
 from controller_target.driver import transport_ticks
 from controller_target.metrics import TrackingAccumulator
@@ -51,7 +51,7 @@ from controller_target.scheduler import RateTable
 from controller_target.safety import (DRIVES_ON, Event, SafetyMachine, SafetyParams, State, check_soft_limits,
                      check_stale, check_temperature, check_torque, estop_duty,
                      estop_ramp_ticks)
-from controller_target.thermal import ThermalEstimateParams, derating_factor, thermal_init, thermal_step
+from controller_target.thermal import ThermalEstimateParams, decay_factor, thermal_init
 
 log = logging.getLogger("controller")
 
@@ -69,15 +69,40 @@ class _Series:
         self.a = np.empty((4096, m))
         self.len = 0
 
-    def append(self, row: np.ndarray) -> None:
+    def append(self, t: float, a: np.ndarray, b: np.ndarray) -> None:
+        """One row ``(t, a, b)``."""
         if self.len == self.a.shape[0]:
             self.a = np.concatenate((self.a, np.empty_like(self.a)))
-        self.a[self.len] = row
+        row = self.a[self.len]
+        m = a.shape[0]
+        row[0] = t
+        row[1:1 + m] = a
+        row[1 + m:] = b
         self.len += 1
 
     @property
     def data(self) -> np.ndarray:
         return self.a[:self.len]
+
+
+class _KernelRow:
+    """A per-joint gain vector of the firmware, kept in the kernels' parameter row ``row``
+    too (set whole: ``fw.kp = vec``); ``flag``: an attribute set to ``vec.any()``."""
+
+    def __init__(self, row: int, flag: str | None = None) -> None:
+        self.row, self.flag = row, flag
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.attr = "_" + name
+
+    def __get__(self, fw, owner=None):
+        return self if fw is None else getattr(fw, self.attr)
+
+    def __set__(self, fw, vec: np.ndarray) -> None:
+        setattr(fw, self.attr, vec)
+        fw.p[self.row] = vec
+        if self.flag is not None:
+            setattr(fw, self.flag, bool(vec.any()))
 
 
 class TickOutput:
@@ -97,8 +122,10 @@ class TickOutput:
     ``refusals_total`` and ``refusals``: the safety machine's refusals so far and those made
     since the previous tick's output (usually ``()``).
 
-    The arrays are the firmware's own (it replaces them, never writes into them): valid
-    as they are after the next tick too; copy before changing one. Iterating gives
+    The arrays are fresh each tick (the ones a tick did not recompute are the previous
+    tick's, e.g. ``q`` without a new frame) and the firmware never writes into them after
+    the tick that made them: valid as they are after the next tick too (the driver's delay
+    line and the recorder's queue keep them); copy before changing one. Iterating gives
     ``(duty, enable)``, so ``duty, enable = fw.tick(...)`` keeps working.
     """
 
@@ -127,6 +154,12 @@ class Firmware:
         self.reader = EncoderReader(self.enc)
         self.vel_p = VelocityParams.from_config(c.velocity)
         self.pwm = PwmParams.from_config(c.pwm, cfg.plant.actuator, d)
+        # the compiled tick's arrays (kernels.py): w the state carried between ticks and
+        # the intermediates, p the per-joint parameters, s the law's constants
+        K.compile_kernels()
+        self.w = np.zeros((K.ROWS, n))
+        self.p = np.zeros((K.PARAM_ROWS, n))
+        self.s = np.zeros(K.CONSTANTS)
         kp0, kd0 = default_gains(model)
         self.kp = np.array(joint_vector(c.kp, n, "controller.kp", kp0))
         self.kd = np.array(joint_vector(c.kd, n, "controller.kd", kd0))
@@ -140,6 +173,7 @@ class Firmware:
         self.pid = PidParams(self.kp, self.ki, self.kd, anti_windup=c.anti_windup) if c.law == "pid" else None
         self.safety_p = SafetyParams.from_config(c.safety, model.qlim_rad, self.pwm.peak_torque_nm, self.T)
         self.thermal_p = ThermalEstimateParams.from_config(cfg.plant.thermal, c.safety, d)
+        self._fill_kernel_arrays()
         dl = c.delays
         self.loop_delay_s = 2 * cfg.link.delay_ms * 1e-3 + (dl.sensor_us + dl.compute_us + dl.actuation_us) * 1e-6
         self._dyn = NominalDynamics.from_model(model, cfg.plant.coulomb_smoothing_rad_s)
@@ -186,11 +220,62 @@ class Firmware:
         self._tau_visible = 3.0 * float(self.pwm.torque_resolution_nm.max())
         self.reset_state()
 
+    def _fill_kernel_arrays(self) -> None:
+        p, s, w = self.p, self.s, self.w
+        c = self.cfg.controller
+        p[K.CPR], p[K.OFF_F] = self.enc.counts_per_rad, self.enc._off_f
+        p[K.TORQUE_LIMIT] = self.torque_limit
+        sp = self.safety_p
+        p[K.ASSERT] = sp.torque_assert_nm
+        p[K.SOFT_LO] = sp.qlim_rad[:, 0] + sp.soft_limit_margin_rad   # as check_soft_limits
+        p[K.SOFT_HI] = sp.qlim_rad[:, 1] - sp.soft_limit_margin_rad
+        p[K.INV_PEAK], p[K.I_PEAK] = self.pwm._inv_peak, self.pwm.peak_current_a
+        p[K.PEAK] = self.pwm.peak_torque_nm
+        th = self.thermal_p
+        p[K.HEAT], p[K.DECAY] = th._heat, decay_factor(th, self.T)
+        s[K.KF_THRESHOLD] = COULOMB_FF_THRESHOLD_RAD_S
+        s[K.TEMP_WARN], s[K.TEMP_LIMIT], s[K.AMBIENT] = th.temp_warn_c, th.temp_limit_c, th.ambient_c
+        s[K.COUNTS], s[K.DEADBAND] = self.pwm.counts_per_period, self.pwm.deadband
+        mode = (K.GRAVITY if c.gravity_comp else 0) | (K.PD if self.pid is None else 0)
+        fp = self.friction_p
+        if fp is not None:
+            mode |= K.FRICTION
+            p[K.VISCOUS], p[K.TC_POS], p[K.TC_NEG] = (fp.viscous_nms_rad, fp.coulomb_nm[:, 0],
+                                                      fp.coulomb_nm[:, 1])
+            s[K.ERROR_GAIN], s[K.SMOOTHING] = fp.error_gain_per_s, fp.smoothing_rad_s
+            self._tp, self._gp = fp.temp_points_c, fp.gain_points
+        else:
+            self._tp = self._gp = np.zeros(1)
+            self._tp.flags.writeable = False
+        self._mode = mode
+        self._ct = c.computed_torque_ff
+        # rows the tick passes to Pinocchio and numpy (views made once)
+        self._zero, self._vc, self._u, self._th = w[K.ZERO], w[K.VC], w[K.U], w[K.TH]
+        self._tau_unsat, self._qdd, self._ff, self._limit = (w[K.TAU_UNSAT], w[K.QDD_REF],
+                                                             w[K.FF], w[K.LIMIT])
+        self.tau_sent = w[K.TAU_SENT]   # the torque the drives apply (updated each tick)
+
+    # the gains live in the kernels' parameter rows too (admin 'set' swaps whole vectors)
+    kp = _KernelRow(K.KP)
+    kd = _KernelRow(K.KD)
+    kf = _KernelRow(K.KF, flag="_kf_on")
+
+    @property
+    def temp_c(self) -> np.ndarray:
+        """The winding temperature estimate [degC] (n,): the kernels' row, updated in place
+        each tick (copy to keep a value)."""
+        return self.w[K.TEMP]
+
+    @temp_c.setter
+    def temp_c(self, v) -> None:
+        self.w[K.TEMP] = v
+
     # ------------------------------------------------------------------ state
     def reset_state(self) -> None:
         n = self.n
         self.reader.reset()
-        self.vel = None
+        self._vel_on = False                 # the velocity filter has a first sample
+        self._alpha_dt = (math.nan, math.nan)  # (dt, alpha) of the last sample
         self.t_sample = 0.0
         self.q = np.zeros(n)
         self.qd = np.zeros(n)
@@ -202,7 +287,7 @@ class Firmware:
         self.integral = pid_init(n)
         self.duty = np.zeros(n)
         self.tau_cmd = np.zeros(n)
-        self.tau_sent = np.zeros(n)
+        self.tau_sent[:] = 0.0
         self.q_ref = np.zeros(n)
         self.qd_ref = np.zeros(n)
         self.q_hold: np.ndarray | None = None
@@ -363,7 +448,7 @@ class Firmware:
                 return
             if self.sm.state is State.SAFE_STOP or self.sm.state is State.BOOT:
                 self.reader.reset()
-                self.vel = None
+                self._vel_on = False
                 self.have_q = False
             self.handle(Event.LINK_UP, cause)
         elif code == "shutdown":
@@ -446,15 +531,15 @@ class Firmware:
         if c0 is not None:
             pos.account(self._clock() - c0)
         self._driving = state in DRIVES_ON
-        if sm.state is State.ESTOP and not duty.any():
+        on = K.any_nonzero(duty)
+        if sm.state is State.ESTOP and not on:
             self.handle(Event.DUTY_ZEROED, f"duty is zero {sm.ticks_in_state(k)} tick(s) after ESTOP")
-        if sm.state in DRIVES_ON and not duty.any():
+        if sm.state in DRIVES_ON and not on:
             duty = self._keep_driving(duty)
-        enable = sm.state in DRIVES_ON or (sm.state is State.ESTOP and bool(duty.any()))
+        enable = sm.state in DRIVES_ON or (sm.state is State.ESTOP and on)
         self.duty = duty
-        self.tau_sent = duty_to_torque(duty, self.pwm) if enable else np.zeros(self.n)
-        self.temp_c = thermal_step(self.temp_c, np.abs(duty) * self.pwm.peak_current_a,
-                                   self.thermal_p, self.T)
+        # tau_sent = duty peak_torque (0 when disabled); the winding estimate at |duty| I_peak
+        K.actuate(self.w, self.p, self.s, duty, enable)
         return duty, enable
 
     def _keep_driving(self, duty: np.ndarray) -> np.ndarray:
@@ -489,21 +574,35 @@ class Firmware:
                         "SAFE_STOP", ms)
 
     def _sense(self, q_frame: np.ndarray, t_s: float) -> None:
-        self.counts = counter_value(q_frame, self.enc)
-        q = self.reader.read(self.counts)
-        if self.vel is None:
-            self.vel = velocity_init(q)
-            qd = np.zeros(self.n)
-            if self.observer is not None:
-                self.observer.reset(q)
-        else:
+        """counter_value -> EncoderReader.read -> velocity_step, as one kernel (kernels.sense)
+        on the reader's and the filter's state."""
+        n = self.n
+        counts, q, qd = np.empty(n, dtype=np.int32), np.empty(n), np.empty(n)
+        first = not self._vel_on
+        dt = alpha = 0.0
+        if not first:
             # the time since the last sample, not the nominal period: after missed ticks or
             # stale frames (realtime) dividing by T would inflate the velocity (and Kd qd)
             dt = max(self.T, t_s - self.t_sample)
-            self.vel, qd = velocity_step(self.vel, q, self.vel_p, dt)
-            if self.observer is not None:
+            last_dt, alpha = self._alpha_dt
+            if dt != last_dt:
+                alpha = self.vel_p.alpha(dt)
+                self._alpha_dt = (dt, alpha)
+        r = self.reader
+        if not K.sense(self.w, self.p, q_frame, r._pos, r._prev, self.enc.offset_counts, counts,
+                       q, qd, not r.started, first, dt, alpha):
+            counts = counter_value(q_frame, self.enc)   # beyond 2^62 counts: numpy wraps it
+            K.decode(self.w, self.p, r._pos, r._prev, self.enc.offset_counts, counts, q, qd,
+                     not r.started, first, dt, alpha)
+        r.started = True
+        self._vel_on = True
+        if self.observer is not None:
+            if first:
+                self.observer.reset(q)
+            else:
                 qd = self.observer.step(q, self.tau_sent, dt)
         self.t_sample = t_s
+        self.counts = counts
         self.q, self.qd = q, qd
         self.have_q = True
 
@@ -540,9 +639,9 @@ class Firmware:
             if self._traj is None:
                 self._trajectory_task(t_s)
             t_k, q_k, qd_k, qdd_k, j_k = self._traj
-            h = t_s - t_k                      # constant-jerk hold of the task loop's sample
-            q_ref = q_k + h * (qd_k + h * (0.5 * qdd_k + h * j_k / 6.0))
-            qd_ref, qdd_ref = qd_k + h * (qdd_k + 0.5 * h * j_k), qdd_k + h * j_k
+            q_ref, qd_ref, qdd_ref = np.empty(n), np.empty(n), self._qdd
+            # constant-jerk hold of the task loop's sample
+            K.jerk_hold(q_k, qd_k, qdd_k, j_k, t_s - t_k, q_ref, qd_ref, qdd_ref)
             if self.plan.done(tp):
                 q_ref, qd_ref, qdd_ref = self.plan.sample(tp)
                 self.plan_done = True
@@ -564,35 +663,47 @@ class Firmware:
         else:
             q_fb, qd_fb = self.q, self.qd
         self.q_fb = q_fb
-        e = q_ref - q_fb
-        ed = qd_ref - qd_fb
-        c = self.cfg.controller
-        ff = np.zeros(n)
-        if c.computed_torque_ff and qdd_ref is not None:
-            ff = ff + rne_nominal(self.model, q_ref, qd_ref, qdd_ref, include_gravity=not c.gravity_comp)
-        if c.gravity_comp:
-            ff = ff + self.model.gravload(q_fb)
-        if self.kf.any():
-            ff = ff + coulomb_feedforward(qd_ref, self.kf)
-        if self.friction_p is not None:
-            ff = ff + friction_compensation(q_ref, q_fb, qd_ref, self.temp_c, self.friction_p)
-        limit = self.torque_limit * derating_factor(self.temp_c, self.thermal_p)
-        if self.pid is not None:
-            self.integral, tau_unsat, tau = pid_step(self.integral, e, ed, self.pid, self.T_pos, limit, ff)
-        else:
-            tau_unsat = pd_gravity(q_fb, qd_fb, q_ref, qd_ref, self.kp, self.kd, ff)
-            tau = np.clip(tau_unsat, -limit, limit)
+        # the law (kernels.law): ff = 0 + rne_nominal (computed torque, RUNNING) + g(q_fb)
+        # + Kf sign(qd_ref) + friction_compensation; limit = torque_limit x derating_factor;
+        # tau = clip(pd_gravity(...), -limit, limit); the checks; torque_to_duty
+        mode = self._mode
+        ct_ff = g_fb = self._zero
+        if self._ct and qdd_ref is not None:
+            mode |= K.CT
+            ct_ff = rne_nominal(self.model, q_ref, qd_ref, qdd_ref,
+                                include_gravity=not mode & K.GRAVITY)
+        if mode & K.GRAVITY:
+            g_fb = self.model.gravload(q_fb)
+        if self._kf_on:
+            mode |= K.COULOMB
+        if mode & K.FRICTION:
+            s = self.s
+            _velocity_into(q_ref, q_fb, qd_ref, s[K.ERROR_GAIN], s[K.SMOOTHING], self._vc, self._u)
+            np.tanh(self._u, out=self._th)   # numpy's tanh (kernels.py)
+        tau, duty = np.empty(n), np.empty(n)
+        status = K.law(self.w, self.p, self.s, self._tp, self._gp, self.q, q_ref, qd_ref, q_fb,
+                       qd_fb, ct_ff, g_fb, tau, duty, mode)
+        tau_unsat = self._tau_unsat
+        if status < 0:   # PID (numpy) on the kernel's feed-forward and limit
+            self.integral, tau_unsat, tau = pid_step(self.integral, q_ref - q_fb, qd_ref - qd_fb,
+                                                     self.pid, self.T_pos, self._limit.copy(),
+                                                     self._ff.copy())
+            status = K.finish(self.w, self.p, self.s, self.q, tau_unsat, tau, duty)
         self.tau_cmd = tau
-        fault = (check_torque(tau_unsat, self.safety_p.torque_assert_nm)
-                 or check_soft_limits(self.q, self.safety_p.qlim_rad, self.safety_p.soft_limit_margin_rad)
-                 or check_temperature(self.temp_c, self.thermal_p.temp_limit_c))
+        fault = None
+        if status & K.CHECKS:   # one failed its fast test: the check functions say which, how
+            fault = (check_torque(tau_unsat, self.safety_p.torque_assert_nm)
+                     or check_soft_limits(self.q, self.safety_p.qlim_rad, self.safety_p.soft_limit_margin_rad)
+                     or check_temperature(self.temp_c, self.thermal_p.temp_limit_c))
         self.tracking.add(t_s, q_ref, self.q)
         if self.record is not None:
-            self.record.append(np.concatenate(((t_s,), q_ref, self.q)))
+            self.record.append(t_s, q_ref, self.q)
         if fault is not None:
             self.handle(fault.event, fault.message, fault.value)
             return estop_duty(self.duty, 0, self.cfg.controller.safety.estop_ramp_ms, self.T)
-        return torque_to_duty(tau, self.pwm).duty
+        if status & K.NOT_FINITE:
+            torque_to_duty(tau, self.pwm)   # raises, naming the joint
+        return duty
 
     # ------------------------------------------------------------------ admin
     def restart_scenario(self, cause: str) -> bool:

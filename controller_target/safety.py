@@ -47,6 +47,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from hil_jit import jit
 from hil_timing.stats import BoundedLog
 
 from controller_target.hal import ParameterError, joint_array, set_frozen, whole_number
@@ -348,6 +349,33 @@ class SafetyParams:
         return self.qlim_rad + np.array([m, -m])
 
 
+@jit
+def within(q, lo, hi) -> bool:
+    """``(q >= lo).all() and (q <= hi).all()`` (a NaN is outside)."""
+    for j in range(q.shape[0]):
+        if not (q[j] >= lo[j] and q[j] <= hi[j]):
+            return False
+    return True
+
+
+@jit
+def torque_within(tau, limit) -> bool:
+    """``(|tau| <= limit).all()`` (a NaN is beyond)."""
+    for j in range(tau.shape[0]):
+        if not abs(tau[j]) <= limit[j]:
+            return False
+    return True
+
+
+@jit
+def below(t, limit: float) -> bool:
+    """``t.max() < limit`` (a NaN is not below)."""
+    for j in range(t.shape[0]):
+        if not t[j] < limit:
+            return False
+    return True
+
+
 def check_stale(ticks_since_frame: int, stale_ticks: int, period_s: float) -> Fault | None:
     """``stale_data`` if more than ``stale_ticks`` ticks have passed without a new frame."""
     if ticks_since_frame <= stale_ticks:
@@ -366,7 +394,7 @@ def check_soft_limits(q_rad: np.ndarray, qlim_rad: np.ndarray,
     q = np.asarray(q_rad, dtype=np.float64)
     lo = qlim_rad[:, 0] + margin_rad
     hi = qlim_rad[:, 1] - margin_rad
-    if (q >= lo).all() and (q <= hi).all():  # the common case, without building a message
+    if within(q, lo, hi):  # the common case, without building a message
         return None
     excess = np.maximum(lo - q, q - hi)
     j = int(np.argmax(excess))
@@ -385,7 +413,7 @@ def check_torque(tau_unsat_nm: np.ndarray, torque_assert_nm: np.ndarray) -> Faul
     """``torque_assert`` naming the joint whose |law output| most exceeds its limit (the
     seed's assertion on |tau_cmd|, checked on the unsaturated output)."""
     tau = np.asarray(tau_unsat_nm, dtype=np.float64)
-    if (np.abs(tau) <= torque_assert_nm).all():
+    if torque_within(tau, torque_assert_nm):
         return None
     ratio = np.abs(tau) / torque_assert_nm
     j = int(np.argmax(ratio))
@@ -411,7 +439,7 @@ def check_finite(values: np.ndarray, name: str) -> Fault | None:
 def check_temperature(temp_c: np.ndarray, temp_limit_c: float) -> Fault | None:
     """``over_temperature`` naming the hottest winding at or above ``temp_limit_c``."""
     t = np.asarray(temp_c, dtype=np.float64)
-    if t.max() < temp_limit_c:
+    if below(t, float(temp_limit_c)):
         return None
     j = int(np.argmax(t))
     if not t[j] >= temp_limit_c:
@@ -422,5 +450,5 @@ def check_temperature(temp_c: np.ndarray, temp_limit_c: float) -> Fault | None:
 
 __all__ = ["DRIVES_ON", "FAULTS", "Cell", "Event", "Fault", "Ignore", "MAX_ESTOP_RAMP_MS",
            "Refusal", "Refuse", "SafetyMachine", "SafetyParams", "State", "TABLE", "Transition",
-           "check_finite", "check_soft_limits", "check_stale", "check_temperature",
-           "check_torque", "estop_duty", "estop_ramp_ticks"]
+           "below", "check_finite", "check_soft_limits", "check_stale", "check_temperature",
+           "check_torque", "estop_duty", "estop_ramp_ticks", "torque_within", "within"]

@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from hil_jit import jit
+
 from controller_target.hal import ParameterError, joint_array, set_frozen
 
 
@@ -101,26 +103,65 @@ def steady_temperature_c(current_a: Any, params: ThermalEstimateParams) -> np.nd
     return params.ambient_c + i * i * params.resistance_ohm * params.thermal_resistance_k_w
 
 
-def thermal_step(temp_c: np.ndarray, current_a: Any, params: ThermalEstimateParams,
-                 dt_s: float) -> np.ndarray:
-    """Advance the winding temperatures (n,) [degC] by ``dt_s`` at ``current_a`` (n,) [A]."""
+def decay_factor(params: ThermalEstimateParams, dt_s: float) -> np.ndarray:
+    """``exp(-dt / tau_th)`` (n,) for a step of ``dt_s`` > 0: numpy's exp, one per distinct
+    step length, cached (the firmware uses one)."""
     if not dt_s > 0.0:
         raise ParameterError(f"dt_s = {dt_s!r}: expected a period > 0 s")
     decay = params._decay.get(dt_s)  # type: ignore[attr-defined]
-    if decay is None:  # one exp per distinct step length, cached (the firmware uses one)
+    if decay is None:
         decay = params._decay.setdefault(dt_s, np.exp(-dt_s / params.time_constant_s))  # type: ignore[attr-defined]
-    i = np.asarray(current_a, dtype=np.float64)
-    t_ss = params.ambient_c + i * i * params._heat  # type: ignore[attr-defined]
-    return t_ss + (temp_c - t_ss) * decay
+    return decay
+
+
+@jit
+def winding_estimate_c(temp: float, current: float, ambient: float, heat: float,
+                       decay: float) -> float:
+    """One winding after a step at ``current``: ``T_ss + (T - T_ss) decay``, ``T_ss = T_amb
+    + i^2 R R_th`` (``heat`` = R R_th, ``decay`` = exp(-dt / tau_th))."""
+    t_ss = ambient + current * current * heat
+    return t_ss + (temp - t_ss) * decay
+
+
+@jit
+def derating(temp: float, warn: float, limit: float) -> float:
+    """One joint's k(T): 1 up to ``warn``, linear to 0 at ``limit`` (NaN stays NaN)."""
+    if temp <= warn:
+        return 1.0
+    k = (limit - temp) / (limit - warn)
+    k = k if (k >= 0.0 or k != k) else 0.0      # np.clip(k, 0, 1)
+    return k if (k <= 1.0 or k != k) else 1.0
+
+
+@jit
+def _thermal_into(temp, current, ambient: float, heat, decay, out) -> None:
+    for j in range(temp.shape[0]):
+        out[j] = winding_estimate_c(temp[j], current[j], ambient, heat[j], decay[j])
+
+
+@jit
+def _derating_into(temp, warn: float, limit: float, out) -> None:
+    for j in range(temp.shape[0]):
+        out[j] = derating(temp[j], warn, limit)
+
+
+def thermal_step(temp_c: np.ndarray, current_a: Any, params: ThermalEstimateParams,
+                 dt_s: float) -> np.ndarray:
+    """Advance the winding temperatures (n,) [degC] by ``dt_s`` at ``current_a`` (n,) [A]."""
+    decay = decay_factor(params, dt_s)
+    out = np.empty(params.n)
+    _thermal_into(np.asarray(temp_c, dtype=np.float64), np.asarray(current_a, dtype=np.float64),
+                  params.ambient_c, params._heat, decay, out)  # type: ignore[attr-defined]
+    return out
 
 
 def derating_factor(temp_c: Any, params: ThermalEstimateParams) -> np.ndarray:
     """Torque-limit factor k(T) in [0, 1] (n,), linear from temp_warn_c to temp_limit_c."""
     t = np.asarray(temp_c, dtype=np.float64)
-    if t.max() <= params.temp_warn_c:  # the common case: nothing to derate
-        return np.ones(t.shape)
-    return np.clip((params.temp_limit_c - t) / (params.temp_limit_c - params.temp_warn_c), 0.0, 1.0)
+    out = np.empty(t.shape)
+    _derating_into(t, params.temp_warn_c, params.temp_limit_c, out)
+    return out
 
 
-__all__ = ["ThermalEstimateParams", "derating_factor", "steady_temperature_c", "thermal_init",
-           "thermal_step"]
+__all__ = ["ThermalEstimateParams", "decay_factor", "derating", "derating_factor",
+           "steady_temperature_c", "thermal_init", "thermal_step", "winding_estimate_c"]

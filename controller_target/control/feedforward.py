@@ -23,7 +23,24 @@ from typing import Any
 
 import numpy as np
 
+from hil_jit import jit
+
 COULOMB_FF_THRESHOLD_RAD_S = 1e-3
+
+
+@jit
+def coulomb_nm(v: float, kf: float, threshold: float) -> float:
+    """One joint's ``Kf sign(v)``, 0 for ``|v| <= threshold`` (numpy's sign and where)."""
+    s = 0.0
+    if abs(v) > threshold:
+        s = 1.0 if v > 0.0 else (-1.0 if v < 0.0 else (0.0 if v == 0.0 else v))
+    return s * kf
+
+
+@jit
+def _coulomb_into(v, kf, threshold: float, out) -> None:
+    for j in range(v.shape[0]):
+        out[j] = coulomb_nm(v[j], kf[j], threshold)
 
 
 def coulomb_feedforward(qd_ref_rad_s: np.ndarray, kf_nm: np.ndarray,
@@ -33,7 +50,10 @@ def coulomb_feedforward(qd_ref_rad_s: np.ndarray, kf_nm: np.ndarray,
     qd_ref in rad/s (n,), kf in N m (n,) or a scalar; returns N m (n,).
     """
     v = np.asarray(qd_ref_rad_s, dtype=np.float64)
-    return np.where(np.abs(v) > threshold_rad_s, np.sign(v), 0.0) * kf_nm
+    out = np.empty(v.shape)
+    _coulomb_into(v, np.broadcast_to(np.asarray(kf_nm, dtype=np.float64), v.shape),
+                  float(threshold_rad_s), out)
+    return out
 
 
 def rne_nominal(model: Any, q_ref_rad: np.ndarray, qd_ref_rad_s: np.ndarray,
@@ -50,4 +70,4 @@ def rne_nominal(model: Any, q_ref_rad: np.ndarray, qd_ref_rad_s: np.ndarray,
     return tau
 
 
-__all__ = ["COULOMB_FF_THRESHOLD_RAD_S", "coulomb_feedforward", "rne_nominal"]
+__all__ = ["COULOMB_FF_THRESHOLD_RAD_S", "coulomb_feedforward", "coulomb_nm", "rne_nominal"]

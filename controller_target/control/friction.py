@@ -42,6 +42,8 @@ from typing import Any
 
 import numpy as np
 
+from hil_jit import jit
+
 from controller_target.hal import ParameterError, joint_array, set_frozen
 
 
@@ -93,10 +95,73 @@ class FrictionCompParams:
                    temp_points_c=friction.temp_points_c, gain_points=friction.gain_points)
 
 
+@jit
+def table_gain(x: float, xp, fp) -> float:
+    """``np.interp(x, xp, fp)`` for one value (xp increasing): numpy's algorithm and IEEE
+    operations (ends held flat, NaN in NaN out, the value at a point exactly)."""
+    m = xp.shape[0]
+    if m == 1:
+        return fp[0] if not (x < xp[0] or x > xp[0]) else fp[0]
+    if x != x:
+        return x
+    if x < xp[0]:
+        return fp[0]
+    if x > xp[m - 1]:
+        return fp[m - 1]
+    j = 0
+    while j < m - 1 and xp[j + 1] <= x:
+        j += 1
+    if j == m - 1 or xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    y = slope * (x - xp[j]) + fp[j]
+    if y != y:
+        y = slope * (x - xp[j + 1]) + fp[j + 1]
+        if y != y and fp[j] == fp[j + 1]:
+            y = fp[j]
+    return y
+
+
+@jit
+def intended_velocity(q_ref: float, q: float, qd_ref: float, error_gain: float) -> float:
+    """``v_c = qd_ref + lambda (q_ref - q)`` [rad/s]."""
+    return qd_ref + error_gain * (q_ref - q)
+
+
+@jit
+def compensation_nm(v_c: float, tanh_u: float, qd_ref: float, viscous: float, tc_pos: float,
+                    tc_neg: float, gain: float) -> float:
+    """``k (B qd_ref + Tc(sign v_c) tanh_u)``, ``tanh_u = np.tanh(v_c / v_s)`` (numpy's)."""
+    level = tc_pos if v_c >= 0.0 else tc_neg
+    return gain * (viscous * qd_ref + level * tanh_u)
+
+
+@jit
+def _gain_into(temp, xp, fp, out) -> None:
+    for j in range(temp.shape[0]):
+        out[j] = table_gain(temp[j], xp, fp)
+
+
+@jit
+def _velocity_into(q_ref, q, qd_ref, error_gain: float, v_s: float, v_c, u) -> None:
+    for j in range(q.shape[0]):
+        v_c[j] = intended_velocity(q_ref[j], q[j], qd_ref[j], error_gain)
+        u[j] = v_c[j] / v_s
+
+
+@jit
+def _compensation_into(v_c, tanh_u, qd_ref, viscous, tc_pos, tc_neg, gain, out) -> None:
+    for j in range(v_c.shape[0]):
+        out[j] = compensation_nm(v_c[j], tanh_u[j], qd_ref[j], viscous[j], tc_pos[j],
+                                 tc_neg[j], gain[j])
+
+
 def thermal_gain(temp_c: np.ndarray, params: FrictionCompParams) -> np.ndarray:
     """k(T): the gain table interpolated at each joint's temperature [degC] (n,), clamped."""
-    return np.interp(np.asarray(temp_c, dtype=np.float64), params.temp_points_c,
-                     params.gain_points)
+    t = np.asarray(temp_c, dtype=np.float64)
+    out = np.empty(t.shape)
+    _gain_into(t, params.temp_points_c, params.gain_points, out)
+    return out
 
 
 def friction_compensation(q_ref_rad: np.ndarray, q_rad: np.ndarray, qd_ref_rad_s: np.ndarray,
@@ -106,11 +171,17 @@ def friction_compensation(q_ref_rad: np.ndarray, q_rad: np.ndarray, qd_ref_rad_s
     Arrays (n,): q in rad, qd_ref in rad/s, temperatures in degC. Returns N m (n,).
     """
     p = params
-    qd_ref = np.asarray(qd_ref_rad_s, dtype=np.float64)
-    v_c = qd_ref + p.error_gain_per_s * (np.asarray(q_ref_rad) - np.asarray(q_rad))
-    level = np.where(v_c >= 0.0, p.coulomb_nm[:, 0], p.coulomb_nm[:, 1])
-    tau = p.viscous_nms_rad * qd_ref + level * np.tanh(v_c / p.smoothing_rad_s)
-    return thermal_gain(temp_c, p) * tau
+    f64 = np.float64
+    qd_ref = np.asarray(qd_ref_rad_s, dtype=f64)
+    n = qd_ref.shape[0]
+    v_c, u, out = np.empty(n), np.empty(n), np.empty(n)
+    _velocity_into(np.asarray(q_ref_rad, dtype=f64), np.asarray(q_rad, dtype=f64), qd_ref,
+                   p.error_gain_per_s, p.smoothing_rad_s, v_c, u)
+    np.tanh(u, out=u)   # numpy's tanh: compiled code would call libm's (last-bit differences)
+    _compensation_into(v_c, u, qd_ref, p.viscous_nms_rad, p.coulomb_nm[:, 0], p.coulomb_nm[:, 1],
+                       thermal_gain(temp_c, p), out)
+    return out
 
 
-__all__ = ["FrictionCompParams", "friction_compensation", "thermal_gain"]
+__all__ = ["FrictionCompParams", "compensation_nm", "friction_compensation", "intended_velocity",
+           "table_gain", "thermal_gain"]

@@ -19,8 +19,23 @@ from typing import Any, Callable
 
 import numpy as np
 
+from hil_jit import jit
+
 PUMA560_KP = (100.0, 150.0, 80.0, 40.0, 30.0, 20.0)  # N m/rad, seed 000 section 3.2
 PUMA560_KD = (10.0, 12.0, 8.0, 5.0, 4.0, 3.0)  # N m s/rad, seed 000 section 3.2
+
+
+@jit
+def pd_torque(q: float, qd: float, q_ref: float, qd_ref: float, kp: float, kd: float,
+              g: float) -> float:
+    """One joint's ``Kp (q_ref - q) + Kd (qd_ref - qd) + g``."""
+    return kp * (q_ref - q) + kd * (qd_ref - qd) + g
+
+
+@jit
+def _pd_into(q, qd, q_ref, qd_ref, kp, kd, g, out) -> None:
+    for j in range(q.shape[0]):
+        out[j] = pd_torque(q[j], qd[j], q_ref[j], qd_ref[j], kp[j], kd[j], g[j])
 
 
 def pd_gravity(q_rad: np.ndarray, qd_rad_s: np.ndarray, q_ref_rad: np.ndarray,
@@ -32,9 +47,13 @@ def pd_gravity(q_rad: np.ndarray, qd_rad_s: np.ndarray, q_ref_rad: np.ndarray,
     N m (the holding torque ``gravload(q)``; zeros to switch compensation off). Returns the
     unsaturated torque command in N m.
     """
-    return kp * (q_ref_rad - q_rad) + kd * (qd_ref_rad_s - qd_rad_s) + g_nm
-
-
+    f64 = np.float64
+    q = np.asarray(q_rad, dtype=f64)
+    out = np.empty(q.shape)
+    b = [np.broadcast_to(np.asarray(x, dtype=f64), q.shape)
+         for x in (qd_rad_s, q_ref_rad, qd_ref_rad_s, kp, kd, g_nm)]
+    _pd_into(q, *b, out)
+    return out
 
 
 def hold_fixed_point(q_ref_rad: Any, kp: Any, g_plant: Callable[[np.ndarray], np.ndarray],
@@ -87,4 +106,4 @@ def hold_fixed_point(q_ref_rad: Any, kp: Any, g_plant: Callable[[np.ndarray], np
                      "gravity gradient at this pose")
 
 
-__all__ = ["PUMA560_KD", "PUMA560_KP", "hold_fixed_point", "pd_gravity"]
+__all__ = ["PUMA560_KD", "PUMA560_KP", "hold_fixed_point", "pd_gravity", "pd_torque"]

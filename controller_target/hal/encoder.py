@@ -30,10 +30,14 @@ from typing import Any
 
 import numpy as np
 
+from hil_jit import jit
+
 from controller_target.hal import ParameterError, joint_array, set_frozen
 
 _TWO_32 = 1 << 32
 _TWO_31 = 1 << 31
+_INT32_MIN, _INT32_MAX = -(1 << 31), (1 << 31) - 1
+_INT64_SAFE = float(1 << 62)   # |floor(q cpr)| below this converts to int64 exactly
 
 
 @dataclass(frozen=True, eq=False)
@@ -100,15 +104,60 @@ def wrap_int32(counts: Any) -> np.ndarray:
     return ((c + _TWO_31) % _TWO_32 - _TWO_31).astype(np.int32)
 
 
-_INT32_MIN, _INT32_MAX = -(1 << 31), (1 << 31) - 1
+@jit
+def wrap32(c: int) -> int:
+    """One integer wrapped into a two's complement 32-bit register (:func:`wrap_int32`)."""
+    return (c + _TWO_31) % _TWO_32 - _TWO_31
+
+
+@jit
+def counts_into(q, cpr, off_f, offset, out) -> bool:
+    """``out`` (int32) = the registers at ``q``: ``floor(q cpr) + offset`` in float64 when
+    every joint fits the register unwrapped (the common case), else every joint
+    ``wrap32(offset + int64(floor(q cpr)))``. False (``out`` unspecified) for a joint beyond
+    2^62 counts or not finite: :func:`counter_value` wraps those with numpy."""
+    n = q.shape[0]
+    fits = True
+    for j in range(n):
+        c = np.floor(q[j] * cpr[j]) + off_f[j]
+        if not (c >= _INT32_MIN and c <= _INT32_MAX):
+            fits = False
+    if fits:
+        for j in range(n):
+            out[j] = np.floor(q[j] * cpr[j]) + off_f[j]
+        return True
+    for j in range(n):
+        f = np.floor(q[j] * cpr[j])
+        if not abs(f) < _INT64_SAFE:
+            return False
+    for j in range(n):
+        out[j] = wrap32(offset[j] + np.int64(np.floor(q[j] * cpr[j])))
+    return True
 
 
 def counter_value(q_rad: np.ndarray, params: EncoderParams) -> np.ndarray:
     """The 32-bit hardware counter at joint angle ``q_rad`` (n,): int32(offset + counts(q))."""
-    c = np.floor(np.asarray(q_rad, dtype=np.float64) * params.counts_per_rad) + params._off_f  # type: ignore[attr-defined]
-    if c.min() >= _INT32_MIN and c.max() <= _INT32_MAX:  # no wrap: the common case
-        return c.astype(np.int32)
+    q = np.asarray(q_rad, dtype=np.float64)
+    out = np.empty(params.n, dtype=np.int32)
+    if counts_into(q, params.counts_per_rad, params._off_f, params.offset_counts, out):  # type: ignore[attr-defined]
+        return out
     return wrap_int32(params.offset_counts + joint_to_counts(q_rad, params))
+
+
+@jit
+def unwrap_into(raw, prev, pos, offset, first: bool) -> None:
+    """The reader's update: ``pos`` (int64) += ``int32(raw - prev)`` per joint (the first
+    reading: ``pos = int32(raw - offset)``); ``prev = raw``."""
+    for j in range(raw.shape[0]):
+        r = np.int64(raw[j])
+        if first:
+            pos[j] = wrap32(r - offset[j])
+        else:
+            d = r - prev[j]
+            if d < _INT32_MIN or d > _INT32_MAX:   # the register wrapped
+                d = wrap32(d)
+            pos[j] = pos[j] + d
+        prev[j] = r
 
 
 class EncoderReader:
@@ -122,13 +171,14 @@ class EncoderReader:
 
     def __init__(self, params: EncoderParams) -> None:
         self.params = params
-        self._prev: np.ndarray | None = None
+        self._prev = np.zeros(params.n, dtype=np.int64)   # the last reading (when started)
         self._pos = np.zeros(params.n, dtype=np.int64)
+        self.started = False
 
     def reset(self) -> None:
         """Forget the history: the next reading is referred to ``offset_counts`` again."""
-        self._prev = None
-        self._pos = np.zeros(self.params.n, dtype=np.int64)
+        self.started = False
+        self._pos[:] = 0
 
     @property
     def position_counts(self) -> np.ndarray:
@@ -140,15 +190,10 @@ class EncoderReader:
         raw = np.asarray(raw_counts, dtype=np.int64)
         if raw.shape != (self.params.n,):
             raise ParameterError(f"raw_counts must have shape ({self.params.n},), got {raw.shape}")
-        if self._prev is None:
-            self._pos = wrap_int32(raw - self.params.offset_counts).astype(np.int64)
-        else:
-            delta = raw - self._prev
-            if delta.min() < _INT32_MIN or delta.max() > _INT32_MAX:  # the register wrapped
-                delta = wrap_int32(delta)
-            self._pos = self._pos + delta
-        self._prev = raw
+        unwrap_into(raw, self._prev, self._pos, self.params.offset_counts, not self.started)
+        self.started = True
         return self._pos / self.params.counts_per_rad
 
 
-__all__ = ["EncoderParams", "EncoderReader", "counter_value", "joint_to_counts", "wrap_int32"]
+__all__ = ["EncoderParams", "EncoderReader", "counter_value", "counts_into", "joint_to_counts",
+           "unwrap_into", "wrap32", "wrap_int32"]

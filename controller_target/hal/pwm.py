@@ -30,6 +30,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from hil_jit import jit
+
 from controller_target.hal import ParameterError, joint_array, set_frozen, whole_number
 
 
@@ -113,6 +115,27 @@ class PwmOutput(NamedTuple):
     saturated: np.ndarray
 
 
+@jit
+def timer_count(tau: float, inv_peak: float, n_counts: int, deadband: float) -> float:
+    """One joint's compare value (a whole number as a float, ``|c| <= N``) for the torque
+    ``tau`` (law in the module docstring; the duty is ``c / N``): clip, deadband, round half
+    away from zero."""
+    d_raw = tau * inv_peak
+    # np.minimum(np.maximum(d_raw, -1), 1) (NaN kept)
+    d = d_raw if (d_raw >= -1.0 or d_raw != d_raw) else -1.0
+    d = d if (d <= 1.0 or d != d) else 1.0
+    if deadband > 0.0 and abs(d_raw) < deadband:
+        d = 0.0
+    scaled = d * n_counts
+    return np.trunc(scaled + np.copysign(0.5, scaled))
+
+
+@jit
+def _counts_into(tau, inv_peak, n_counts: int, deadband: float, out) -> None:
+    for j in range(tau.shape[0]):
+        out[j] = timer_count(tau[j], inv_peak[j], n_counts, deadband)
+
+
 def torque_to_duty(tau_nm: Any, params: PwmParams) -> PwmOutput:
     """Map a joint torque command (n,) [N m] to the PWM output (law in the module docstring).
 
@@ -129,13 +152,10 @@ def torque_to_duty(tau_nm: Any, params: PwmParams) -> PwmOutput:
         raise ParameterError(f"tau_nm[{j}] is {float(tau[j])!r}: expected a finite torque command; "
                              "the non_finite safety check should have stopped it")
     saturated = mag > 1.0
-    d = np.minimum(np.maximum(d_raw, -1.0), 1.0)
-    if params.deadband > 0.0:
-        d[mag < params.deadband] = 0.0
     n_counts = params.counts_per_period
     # round half away from zero (an odd mapping): trunc(x + copysign(0.5, x))
-    scaled = d * n_counts
-    c = np.trunc(scaled + np.copysign(0.5, scaled))
+    c = np.empty(params.n)
+    _counts_into(tau, params._inv_peak, n_counts, params.deadband, c)  # type: ignore[attr-defined]
     duty = c / n_counts
     return PwmOutput(duty, c.astype(np.int64), duty * params._i_peak, saturated)  # type: ignore[attr-defined]
 
@@ -150,4 +170,5 @@ def duty_to_current(duty: Any, params: PwmParams) -> np.ndarray:
     return np.asarray(duty, dtype=np.float64) * params.peak_current_a
 
 
-__all__ = ["PwmOutput", "PwmParams", "duty_to_current", "duty_to_torque", "torque_to_duty"]
+__all__ = ["PwmOutput", "PwmParams", "duty_to_current", "duty_to_torque", "timer_count",
+           "torque_to_duty"]

@@ -35,6 +35,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from hil_jit import jit
+
 from controller_target.hal import ParameterError
 
 
@@ -72,6 +74,19 @@ class VelocityState(NamedTuple):
     v_rad_s: np.ndarray
 
 
+@jit
+def filtered_velocity(q: float, q_prev: float, v: float, alpha: float, dt_s: float) -> float:
+    """One joint's estimate after a step: ``v + alpha ((q - q_prev) / dt - v)``."""
+    v_raw = (q - q_prev) / dt_s
+    return v + alpha * (v_raw - v)
+
+
+@jit
+def _velocity_into(q, q_prev, v, alpha: float, dt_s: float, out) -> None:
+    for j in range(q.shape[0]):
+        out[j] = filtered_velocity(q[j], q_prev[j], v[j], alpha, dt_s)
+
+
 def velocity_init(q_rad: Any, v_rad_s: Any = 0.0) -> VelocityState:
     """State for a first position ``q_rad`` (n,), estimate ``v_rad_s`` (0 = at rest)."""
     q = np.array(q_rad, dtype=np.float64)
@@ -84,9 +99,11 @@ def velocity_step(state: VelocityState, q_rad: np.ndarray, params: VelocityParam
     if not dt_s > 0.0:
         raise ParameterError(f"dt_s = {dt_s!r}: expected a period > 0 s")
     q = np.array(q_rad, dtype=np.float64)
-    v_raw = (q - state.q_prev_rad) / dt_s
-    v = state.v_rad_s + params.alpha(dt_s) * (v_raw - state.v_rad_s)
+    v = np.empty(q.shape)
+    _velocity_into(q, np.asarray(state.q_prev_rad, dtype=np.float64),
+                   np.asarray(state.v_rad_s, dtype=np.float64), params.alpha(dt_s), dt_s, v)
     return VelocityState(q, v), v
 
 
-__all__ = ["VelocityParams", "VelocityState", "lag_s", "velocity_init", "velocity_step"]
+__all__ = ["VelocityParams", "VelocityState", "filtered_velocity", "lag_s", "velocity_init",
+           "velocity_step"]

@@ -1,0 +1,223 @@
+"""The firmware tick's arithmetic, compiled: ``Firmware.tick`` runs its stages on these.
+
+A tick of the default law is a few dozen operations on arrays of six; as numpy each one
+costs its call overhead (0.3-2 us), not its arithmetic. Here each stretch between two
+Pinocchio (or numpy tanh) calls is one compiled call:
+
+    sense        counter registers, unwrapping, angle, velocity filter   (hal/)
+    jerk_hold    the position loop's constant-jerk hold of the task loop's sample
+    friction._velocity_into   v_c and v_c / v_s for the compensation     (control/friction.py)
+                 -> np.tanh, model.gravload / rne (Pinocchio)
+    law          feed-forward sum, thermal derating, PD, saturation, safety checks, PWM
+                 (control/, thermal.py, safety.py, hal/pwm.py); ``finish`` the last three
+                 alone after the PID law (numpy, not the default)
+    actuate      the torque the drives apply and the winding estimate   (hal/pwm.py, thermal.py)
+
+The formulas are the components' own scalar functions (``pd_torque``, ``compensation_nm``,
+``table_gain``, ``derating``, ``timer_count``, ``winding_estimate_c``, ``filtered_velocity``,
+``counts_into``, ``unwrap_into``, the checks ``within`` / ``torque_within`` / ``below``),
+which their public array functions (``pd_gravity``, ``friction_compensation``...) call too:
+one definition each. Every kernel performs the numpy code's IEEE operations in its order
+(no fastmath, nothing reassociated): the compiled firmware is bit-identical to the numpy
+one (hil_tests/controller_target/test_kernels.py; the reference traces hold the closed loop
+to it). ``np.tanh`` stays numpy's (compiled code would call libm's, which differs from
+numpy's SIMD one in the last bit), and so do the exponentials, computed once per period
+length (the velocity filter's alpha, the thermal decay).
+
+The kernels work on the firmware's work array ``w`` (ROWS, n): the state carried from tick
+to tick (velocity filter, winding temperatures, the torque sent) and intermediates, on the
+parameter array ``p`` (PARAM_ROWS, n), and on the tick's output arrays, fresh every tick
+(TickOutput's arrays are never written after the tick that made them).
+
+Control flow with events and strings stays Python: ``law`` returns a status word (a check
+failed, the torque is not finite, the duty is all zero) and the firmware builds the fault's
+message with the safety module's check functions only when a bit says so.
+"""
+
+from __future__ import annotations
+
+import math
+
+from hil_jit import compiling_notice, jit, numba
+from controller_target.control.feedforward import coulomb_nm
+from controller_target.control.friction import _velocity_into, compensation_nm, table_gain
+from controller_target.control.pd import pd_torque
+from controller_target.hal.encoder import counts_into, unwrap_into
+from controller_target.hal.pwm import timer_count
+from controller_target.hal.velocity import filtered_velocity
+from controller_target.safety import below, torque_within, within
+from controller_target.thermal import derating, winding_estimate_c
+
+# work array rows
+QPREV, V, TEMP, TAU_SENT, VC, U, TH, FF, LIMIT, TAU_UNSAT, QDD_REF, ZERO = range(12)
+ROWS = 12      # ZERO stays zero: the law's input for a term that is off
+
+# parameter rows
+(CPR, OFF_F, KP, KD, KF, VISCOUS, TC_POS, TC_NEG, TORQUE_LIMIT, ASSERT, SOFT_LO, SOFT_HI,
+ INV_PEAK, I_PEAK, PEAK, HEAT, DECAY) = range(17)
+PARAM_ROWS = 17
+
+# law modes (bits)
+CT, CT_ONLY, GRAVITY, COULOMB, FRICTION, PD = 1, 2, 4, 8, 16, 32
+# law status (bits)
+TORQUE_FAULT, SOFT_LIMIT_FAULT, TEMP_FAULT, NOT_FINITE = 1, 2, 4, 8
+CHECKS = TORQUE_FAULT | SOFT_LIMIT_FAULT | TEMP_FAULT
+
+# the law's constants (the scalars array ``s``)
+KF_THRESHOLD, TEMP_WARN, TEMP_LIMIT, COUNTS, DEADBAND, AMBIENT, ERROR_GAIN, SMOOTHING = range(8)
+CONSTANTS = 8
+
+
+@jit
+def decode(w, p, pos, prev, offset, counts, q, qd, first_read: bool, first_vel: bool,
+           dt: float, alpha: float) -> None:
+    """The counter registers ``counts`` -> the unwrapped position, ``q = pos / cpr`` and the
+    filtered velocity ``qd`` (0 on the first sample); the filter's state in ``w``."""
+    unwrap_into(counts, prev, pos, offset, first_read)
+    for j in range(q.shape[0]):
+        qj = pos[j] / p[CPR, j]
+        q[j] = qj
+        v = 0.0 if first_vel else filtered_velocity(qj, w[QPREV, j], w[V, j], alpha, dt)
+        w[V, j] = v
+        qd[j] = v
+        w[QPREV, j] = qj
+
+
+@jit
+def sense(w, p, q_frame, pos, prev, offset, counts, q, qd, first_read: bool, first_vel: bool,
+          dt: float, alpha: float) -> bool:
+    """The encoder registers at the frame's angles, then :func:`decode`. False (nothing
+    done) for a register numpy must wrap (``counter_value``): the caller decodes those."""
+    if not counts_into(q_frame, p[CPR], p[OFF_F], offset, counts):
+        return False
+    decode(w, p, pos, prev, offset, counts, q, qd, first_read, first_vel, dt, alpha)
+    return True
+
+
+@jit
+def jerk_hold(q_k, qd_k, qdd_k, j_k, h: float, q_ref, qd_ref, qdd_ref) -> None:
+    """The task loop's sample carried ``h`` forward with constant jerk (scheduler.py)."""
+    for j in range(q_k.shape[0]):
+        q_ref[j] = q_k[j] + h * (qd_k[j] + h * (0.5 * qdd_k[j] + h * j_k[j] / 6.0))
+        qd_ref[j] = qd_k[j] + h * (qdd_k[j] + 0.5 * h * j_k[j])
+        qdd_ref[j] = qdd_k[j] + h * j_k[j]
+
+
+@jit
+def clip(x: float, lo: float, hi: float) -> float:
+    """``np.clip(x, lo, hi)`` for one value (numpy's rule: a NaN x or bound wins)."""
+    m = x if (x != x or x > lo) else lo
+    return m if (m != m or m < hi) else hi
+
+
+@jit
+def finish(w, p, s, q, tau_unsat, tau, duty) -> int:
+    """The checks (torque assertion on ``tau_unsat``, soft limits on the measured ``q``,
+    the winding estimate) and the PWM duty of ``tau``; the status bits."""
+    status = 0
+    if not torque_within(tau_unsat, p[ASSERT]):
+        status |= TORQUE_FAULT
+    if not within(q, p[SOFT_LO], p[SOFT_HI]):
+        status |= SOFT_LIMIT_FAULT
+    if not below(w[TEMP], s[TEMP_LIMIT]):
+        status |= TEMP_FAULT
+    n_counts = s[COUNTS]
+    for j in range(tau.shape[0]):
+        if not abs(tau[j] * p[INV_PEAK, j]) < math.inf:   # torque_to_duty's refusal
+            status |= NOT_FINITE
+        duty[j] = timer_count(tau[j], p[INV_PEAK, j], int(n_counts), s[DEADBAND]) / n_counts
+    return status
+
+
+@jit
+def law(w, p, s, tp, gp, q, q_ref, qd_ref, q_fb, qd_fb, ct_ff, g_fb, tau, duty,
+        mode: int) -> int:
+    """Feed-forward ``w[FF]`` (``0 + ct_ff + g_fb + Kf sign(qd_ref) + friction``, the terms
+    of ``mode``), the derated limit ``w[LIMIT]``; with PD the law, its saturation into
+    ``tau`` and :func:`finish` (returns its status), else -1 (the caller runs its law)."""
+    for j in range(q.shape[0]):
+        f = 0.0
+        if mode & CT:
+            f = f + ct_ff[j]
+        if mode & GRAVITY:
+            f = f + g_fb[j]
+        if mode & COULOMB:
+            f = f + coulomb_nm(qd_ref[j], p[KF, j], s[KF_THRESHOLD])
+        if mode & FRICTION:
+            gain = table_gain(w[TEMP, j], tp, gp)
+            f = f + compensation_nm(w[VC, j], w[TH, j], qd_ref[j], p[VISCOUS, j], p[TC_POS, j],
+                                    p[TC_NEG, j], gain)
+        w[FF, j] = f
+        w[LIMIT, j] = p[TORQUE_LIMIT, j] * derating(w[TEMP, j], s[TEMP_WARN], s[TEMP_LIMIT])
+    if not mode & PD:
+        return -1
+    for j in range(q.shape[0]):
+        t = pd_torque(q_fb[j], qd_fb[j], q_ref[j], qd_ref[j], p[KP, j], p[KD, j], w[FF, j])
+        w[TAU_UNSAT, j] = t
+        lim = w[LIMIT, j]
+        tau[j] = clip(t, -lim, lim)
+    return finish(w, p, s, q, w[TAU_UNSAT], tau, duty)
+
+
+@jit
+def any_nonzero(x) -> bool:
+    """``x.any()``."""
+    for j in range(x.shape[0]):
+        if x[j] != 0.0:
+            return True
+    return False
+
+
+@jit
+def actuate(w, p, s, duty, enable: bool) -> None:
+    """The torque the drives apply, ``w[TAU_SENT] = duty peak_torque`` (0 when disabled),
+    and the winding estimate after the period at the current ``|duty| I_peak``."""
+    for j in range(duty.shape[0]):
+        w[TAU_SENT, j] = duty[j] * p[PEAK, j] if enable else 0.0
+        w[TEMP, j] = winding_estimate_c(w[TEMP, j], abs(duty[j]) * p[I_PEAK, j], s[AMBIENT],
+                                        p[HEAT, j], p[DECAY, j])
+
+
+# ----------------------------------------------------------------------------- compiling
+_B, _I, _F = numba.boolean, numba.int64, numba.float64
+_W = numba.float64[:, ::1]
+_A = numba.float64[::1]
+_RA = numba.types.Array(numba.float64, 1, "C", readonly=True)   # frozen parameter arrays
+_L = numba.int64[::1]
+_RL = numba.types.Array(numba.int64, 1, "C", readonly=True)     # EncoderParams.offset_counts
+_C32 = numba.int32[::1]
+SIGNATURES = {
+    sense: [(_W, _W, _RA, _L, _L, _RL, _C32, _A, _A, _B, _B, _F, _F)],   # frames are read-only
+    decode: [(_W, _W, _L, _L, _RL, _C32, _A, _A, _B, _B, _F, _F)],
+    counts_into: [(_A, _RA, _RA, _RL, _C32)],         # counter_value, when sense declines
+    jerk_hold: [(_A, _A, _A, _A, _F, _A, _A, _A)],
+    _velocity_into: [(_A, _A, _A, _F, _F, _A, _A)],     # v_c and v_c / v_s into w rows
+    law: [(_W, _W, _A, _RA, _RA, _A, _A, _A, _A, _A, _A, _A, _A, _A, _I)],
+    finish: [(_W, _W, _A, _A, _A, _A, _A)],
+    any_nonzero: [(_A,)],
+    actuate: [(_W, _W, _A, _A, _B)],
+    # the checks' fast tests, as the fault path calls them (check_soft_limits, check_torque,
+    # check_temperature): compiled now, not on the tick of the first fault
+    within: [(_A, _A, _A)],
+    torque_within: [(_A, _RA)],
+    below: [(_A, _F)],
+}
+COMPILE_S = 4      # a cold compile on 2 loaded vCPUs (a warm load from the cache: ~0.3 s)
+_compiled = False
+
+
+def compile_kernels() -> None:
+    """Compile (or load from the cache) the tick's kernels for the firmware's argument
+    types, once per process: the first tick then runs compiled code, not the compiler."""
+    global _compiled
+    if _compiled:
+        return
+    with compiling_notice("the firmware kernels", COMPILE_S):
+        for fn, sigs in SIGNATURES.items():
+            for sig in sigs:
+                fn.compile(sig)
+    _compiled = True
+
+
+__all__ = ["PARAM_ROWS", "ROWS", "SIGNATURES", "actuate", "any_nonzero", "clip",
+           "compile_kernels", "decode", "finish", "jerk_hold", "law", "sense"]
