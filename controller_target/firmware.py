@@ -57,6 +57,9 @@ log = logging.getLogger("controller")
 
 INIT_FRAMES = 3           # valid frames INIT_CHECK wants before READY
 AUTO_RTT_FRAMES = 20      # round trips whose median sets the 'auto' Smith delay
+# the states the tick tests, as module constants (an Enum member lookup costs ~80 ns)
+_BOOT, _INIT_CHECK, _RUNNING, _HOLD, _ESTOP = (State.BOOT, State.INIT_CHECK, State.RUNNING,
+                                               State.HOLD, State.ESTOP)
 LINK_EVENTS = {"link_lost": Event.LINK_LOST, "stale": Event.STALE_DATA,
                "stalled": Event.LINK_LOST, "refused": Event.LINK_LOST,
                "byte_order": Event.BYTE_ORDER, "non_finite": Event.NON_FINITE}
@@ -148,6 +151,7 @@ class Firmware:
         self.T = c.period_s
         self.rates = RateTable(c.rates, self.T)          # multi-rate tasks (scheduler.py)
         self.T_pos = self.rates["position"].period_s     # the control law's own period
+        self._tasks = (self.rates["trajectory"], self.rates["position"])
         self._clock = time.perf_counter                  # task accounting only
         d = model.drive
         self.enc = EncoderParams.from_config(c.encoder, d)
@@ -242,7 +246,6 @@ class Firmware:
             mode |= K.FRICTION
             p[K.VISCOUS], p[K.TC_POS], p[K.TC_NEG] = (fp.viscous_nms_rad, fp.coulomb_nm[:, 0],
                                                       fp.coulomb_nm[:, 1])
-            s[K.ERROR_GAIN], s[K.SMOOTHING] = fp.error_gain_per_s, fp.smoothing_rad_s
             self._tp, self._gp = fp.temp_points_c, fp.gain_points
         else:
             self._tp = self._gp = np.zeros(1)
@@ -479,7 +482,7 @@ class Firmware:
                                                             self.q_ref, self.qd_ref)
         out.tau_cmd, out.q_fb, out.stale_ticks = self.tau_cmd, self.q_fb, self.stale_ticks
         out.sampled = self.tracking.samples != samples
-        out.done = self.plan_done and out.state is State.HOLD
+        out.done = self.plan_done and out.state is _HOLD
         out.events = tuple(events) if events else ()
         total = sm.refusals.total
         new = total - self._refusals_out
@@ -494,26 +497,27 @@ class Firmware:
         if frame is not None:
             self._sense(frame.q_rad, t_s)
             self.ticks_since_frame = 0
-            if sm.state is State.BOOT:
+            if sm.state is _BOOT:
                 self.handle(Event.LINK_UP, "first state frame received")
         else:
             self.ticks_since_frame += 1
         state = sm.state
         if state in DRIVES_ON:
-            stale = check_stale(self.ticks_since_frame, self.safety_p.stale_ticks, self.T)
+            stale = check_stale(self.ticks_since_frame, self.safety_p.stale_ticks, self.T) \
+                if self.ticks_since_frame > self.safety_p.stale_ticks else None
             if stale is not None:
                 self.stale_ticks += 1
                 self.handle(stale.event, stale.message, stale.value)
             elif frame is not None:
                 self._check_drive_feedback(frame)
-        elif state is State.INIT_CHECK:
+        elif state is _INIT_CHECK:
             if frame is not None:
                 self._init_check()
-            if sm.state is State.INIT_CHECK and \
+            if sm.state is _INIT_CHECK and \
                     sm.ticks_in_state(k) * self.T >= self.cfg.controller.safety.init_timeout_s:
                 self._init_timeout()
         state = sm.state
-        traj, pos = self.rates["trajectory"], self.rates["position"]
+        traj, pos = self._tasks
         if traj.due(k):   # the task loop first: the position loop uses its fresh sample
             c0 = self._clock()
             self._trajectory_task(t_s)
@@ -523,7 +527,7 @@ class Firmware:
             duty = self._control(t_s)
         elif state in DRIVES_ON:
             duty = self.duty                  # the PWM compare registers hold until the next release
-        elif state is State.ESTOP:
+        elif state is _ESTOP:
             duty = estop_duty(self.duty_at_estop, sm.ticks_in_state(k),
                               self.cfg.controller.safety.estop_ramp_ms, self.T)
         else:
@@ -532,11 +536,11 @@ class Firmware:
             pos.account(self._clock() - c0)
         self._driving = state in DRIVES_ON
         on = K.any_nonzero(duty)
-        if sm.state is State.ESTOP and not on:
+        if sm.state is _ESTOP and not on:
             self.handle(Event.DUTY_ZEROED, f"duty is zero {sm.ticks_in_state(k)} tick(s) after ESTOP")
         if sm.state in DRIVES_ON and not on:
             duty = self._keep_driving(duty)
-        enable = sm.state in DRIVES_ON or (sm.state is State.ESTOP and on)
+        enable = sm.state in DRIVES_ON or (sm.state is _ESTOP and on)
         self.duty = duty
         # tau_sent = duty peak_torque (0 when disabled); the winding estimate at |duty| I_peak
         K.actuate(self.w, self.p, self.s, duty, enable)
@@ -562,7 +566,7 @@ class Firmware:
         if self.framed:
             off = not frame.drives_enabled
         else:
-            off = not frame.tau_nm.any() and np.abs(self.tau_sent).max() > self._tau_visible
+            off = not K.any_nonzero(frame.tau_nm) and np.abs(self.tau_sent).max() > self._tau_visible
         self.drives_off_ticks = self.drives_off_ticks + 1 if off else 0
         if self.drives_off_ticks > self._drives_off_limit and \
                 self.sm.ticks_in_state(self.tick_k) > self._drives_off_limit:
@@ -634,7 +638,7 @@ class Firmware:
         sm = self.sm
         n = self.n
         qdd_ref = None
-        if sm.state is State.RUNNING and self.plan is not None:
+        if sm.state is _RUNNING and self.plan is not None:
             tp = t_s - self.plan_t0
             if self._traj is None:
                 self._trajectory_task(t_s)
@@ -670,15 +674,16 @@ class Firmware:
         ct_ff = g_fb = self._zero
         if self._ct and qdd_ref is not None:
             mode |= K.CT
-            ct_ff = rne_nominal(self.model, q_ref, qd_ref, qdd_ref,
+            ct_ff = rne_nominal(self._dyn, q_ref, qd_ref, qdd_ref,   # the nominal model's
                                 include_gravity=not mode & K.GRAVITY)
         if mode & K.GRAVITY:
-            g_fb = self.model.gravload(q_fb)
+            g_fb = self._dyn.gravload(q_fb)
         if self._kf_on:
             mode |= K.COULOMB
         if mode & K.FRICTION:
-            s = self.s
-            _velocity_into(q_ref, q_fb, qd_ref, s[K.ERROR_GAIN], s[K.SMOOTHING], self._vc, self._u)
+            fp = self.friction_p
+            _velocity_into(q_ref, q_fb, qd_ref, fp.error_gain_per_s, fp.smoothing_rad_s, self._vc,
+                           self._u)
             np.tanh(self._u, out=self._th)   # numpy's tanh (kernels.py)
         tau, duty = np.empty(n), np.empty(n)
         status = K.law(self.w, self.p, self.s, self._tp, self._gp, self.q, q_ref, qd_ref, q_fb,

@@ -64,8 +64,8 @@ TORQUE_FAULT, SOFT_LIMIT_FAULT, TEMP_FAULT, NOT_FINITE = 1, 2, 4, 8
 CHECKS = TORQUE_FAULT | SOFT_LIMIT_FAULT | TEMP_FAULT
 
 # the law's constants (the scalars array ``s``)
-KF_THRESHOLD, TEMP_WARN, TEMP_LIMIT, COUNTS, DEADBAND, AMBIENT, ERROR_GAIN, SMOOTHING = range(8)
-CONSTANTS = 8
+KF_THRESHOLD, TEMP_WARN, TEMP_LIMIT, COUNTS, DEADBAND, AMBIENT = range(6)
+CONSTANTS = 6
 
 
 @jit
@@ -194,7 +194,7 @@ SIGNATURES = {
     _velocity_into: [(_A, _A, _A, _F, _F, _A, _A)],     # v_c and v_c / v_s into w rows
     law: [(_W, _W, _A, _RA, _RA, _A, _A, _A, _A, _A, _A, _A, _A, _A, _I)],
     finish: [(_W, _W, _A, _A, _A, _A, _A)],
-    any_nonzero: [(_A,)],
+    any_nonzero: [(_A,), (_RA,)],                      # duties; a frame's torques
     actuate: [(_W, _W, _A, _A, _B)],
     # the checks' fast tests, as the fault path calls them (check_soft_limits, check_torque,
     # check_temperature): compiled now, not on the tick of the first fault

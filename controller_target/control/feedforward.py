@@ -61,7 +61,8 @@ def rne_nominal(model: Any, q_ref_rad: np.ndarray, qd_ref_rad_s: np.ndarray,
     """Computed-torque feed-forward: the nominal model's inverse dynamics of the reference.
 
     ``model`` is the firmware's nominal ``RobotModel`` (``model.rne(q, qd, qdd)``,
-    ``model.gravload(q)``); arrays have shape (n,) (rad, rad/s, rad/s^2). Returns N m (n,);
+    ``model.gravload(q)``), or its ``NominalDynamics`` (the same Pinocchio calls without
+    RobotModel's checks: the firmware's tick); arrays have shape (n,) (rad, rad/s, rad/s^2). Returns N m (n,);
     with ``include_gravity = False``, ``rne(q, qd, qdd) - gravload(q)``.
     """
     tau = model.rne(q_ref_rad, qd_ref_rad_s, qdd_ref_rad_s2)

@@ -121,6 +121,10 @@ def fractional_ticks(delay_s: float, period_s: float) -> float:
 class NominalDynamics:
     """The nominal arm with friction: ``qdd = accel(q, qd, tau - F(qd))`` (module docstring).
 
+    Also the firmware's hot-path Pinocchio calls on the nominal model, ``rne(q, qd, qdd)``
+    and ``gravload(q)`` (as ``RobotModel``'s, without its argument and result checks: the
+    firmware passes float64 (n,) arrays of finite values).
+
     model: a ``RobotModel`` (``accel``, ``n``); viscous_nms_rad: B (n,) [N m s/rad];
     coulomb_nm: (n, 2) Coulomb levels for qd > 0 and qd < 0 [N m] (signs ignored: the
     dataset's Tc- is negative); smoothing_rad_s: v_eps [rad/s] (> 0).
@@ -146,14 +150,20 @@ class NominalDynamics:
         # Hot path: Pinocchio's ABA on the model's own pin_model (payload and armature
         # included) with a private Data, skipping RobotModel.accel's argument checks; a model
         # without pin_model (a test fake) goes through its accel().
+        # The same for the firmware's law: ``rne`` and ``gravload`` (the RobotModel methods'
+        # Pinocchio calls on the same model: the same results, bit for bit).
         pin_model = getattr(model, "pin_model", None)
         if pin_model is not None:
             import pinocchio as pin
 
             data = model.new_data()
             self._accel = lambda q, qd, tau: pin.aba(pin_model, data, q, qd, tau)
+            self.rne = lambda q, qd, qdd: pin.rnea(pin_model, data, q, qd, qdd)
+            self.gravload = lambda q: pin.computeGeneralizedGravity(pin_model, data, q)
         else:
             self._accel = model.accel
+            self.rne = getattr(model, "rne", None)
+            self.gravload = getattr(model, "gravload", None)
 
     @classmethod
     def from_model(cls, model: Any, smoothing_rad_s: float,
