@@ -13,6 +13,9 @@ Pinocchio (or numpy tanh) calls is one compiled call:
                  alone after the PID law (numpy, not the default)
     actuate      the torque the drives apply and the winding estimate   (hal/pwm.py, thermal.py)
 
+and the Smith predictor's (control/smith.py): per model substep np.tanh -> _net_torque_into
+-> pinocchio.aba -> _euler_into, then _predict (history ring, interpolation, drift).
+
 The formulas are the components' own scalar functions (``pd_torque``, ``compensation_nm``,
 ``table_gain``, ``derating``, ``timer_count``, ``winding_estimate_c``, ``filtered_velocity``,
 ``counts_into``, ``unwrap_into``, the checks ``within`` / ``torque_within`` / ``below``),
@@ -42,6 +45,7 @@ from hil_jit import compiling_notice, jit, numba
 from controller_target.control.feedforward import coulomb_nm
 from controller_target.control.friction import _velocity_into, compensation_nm, table_gain
 from controller_target.control.pd import pd_torque
+from controller_target.control.smith import _euler_into, _net_torque_into, _predict
 from controller_target.hal.encoder import counts_into, unwrap_into
 from controller_target.hal.pwm import timer_count
 from controller_target.hal.velocity import filtered_velocity
@@ -196,6 +200,10 @@ SIGNATURES = {
     finish: [(_W, _W, _A, _A, _A, _A, _A)],
     any_nonzero: [(_A,), (_RA,)],                      # duties; a frame's torques
     actuate: [(_W, _W, _A, _A, _B)],
+    # the Smith predictor's (control/smith.py): its model's substep, its bookkeeping
+    _net_torque_into: [(_A, _A, _RA, _A, _A, _A, _A)],
+    _euler_into: [(_A, _A, _A, _F, _F, _A)],
+    _predict: [(_A, _A, _W, _W, _I, _I, _F, _F, _A, _A, _A, _A)],
     # the checks' fast tests, as the fault path calls them (check_soft_limits, check_torque,
     # check_temperature): compiled now, not on the tick of the first fault
     within: [(_A, _A, _A)],

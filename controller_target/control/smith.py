@@ -65,6 +65,8 @@ from typing import Any
 
 import numpy as np
 
+from hil_jit import jit
+
 from controller_target.hal import ParameterError, joint_array, set_frozen, whole_number
 
 AUTO_DELAY_FACTOR = 1.2  # seed 002 section 6.2: model 1.2 x the measured delay
@@ -116,6 +118,63 @@ def fractional_ticks(delay_s: float, period_s: float) -> float:
     (so 10 ms / 1 ms is exactly 10)."""
     ratio = delay_s / period_s
     return int(round(ratio)) if abs(ratio - round(ratio)) < 1e-9 * max(1.0, ratio) else ratio
+
+
+@jit
+def friction_j(qd: float, tanh_u: float, viscous: float, tc_pos: float, tc_neg: float) -> float:
+    """One joint's ``F = B qd + Tc(sign qd) tanh_u``, ``tanh_u = np.tanh(qd / v_eps)``."""
+    level = tc_pos if qd >= 0.0 else tc_neg
+    return viscous * qd + level * tanh_u
+
+
+@jit
+def _friction_into(qd, tanh_u, viscous, tc_pos, tc_neg, out) -> None:
+    for j in range(qd.shape[0]):
+        out[j] = friction_j(qd[j], tanh_u[j], viscous[j], tc_pos[j], tc_neg[j])
+
+
+@jit
+def _net_torque_into(qd, tanh_u, viscous, tc_pos, tc_neg, tau, out) -> None:
+    """``out = tau - F(qd)``, the torque the model's ABA gets."""
+    for j in range(qd.shape[0]):
+        out[j] = tau[j] - friction_j(qd[j], tanh_u[j], viscous[j], tc_pos[j], tc_neg[j])
+
+
+@jit
+def _euler_into(q, qd, a, h: float, inv_eps: float, u) -> None:
+    """``qd += h a; q += h qd``; the next substep's tanh argument ``u = qd / v_eps``."""
+    for j in range(q.shape[0]):
+        qd[j] = qd[j] + h * a[j]
+        q[j] = q[j] + h * qd[j]
+        u[j] = qd[j] * inv_eps
+
+
+@jit
+def _predict(q, qd, hist_q, hist_qd, i: int, whole: int, frac: float, drift: float, q_m, qd_m,
+             q_fb, qd_fb) -> None:
+    """SmithPredictor.update's bookkeeping after the model's step (``q``, ``qd`` its state,
+    the history ring's oldest row ``i``): ``y_model[k - d]`` interpolated, the row written,
+    the fed-back ``y_fb``, then the drift correction of the state and the whole history."""
+    m = whole + 1
+    for j in range(q.shape[0]):
+        if whole == 0:                                        # y_model[k - n]
+            qa, qda = q[j], qd[j]
+        else:
+            qa, qda = hist_q[(i + 1) % m, j], hist_qd[(i + 1) % m, j]
+        qb, qdb = hist_q[i, j], hist_qd[i, j]                 # y_model[k - n - 1]
+        q_old = (1.0 - frac) * qa + frac * qb                 # y_model[k - d]
+        qd_old = (1.0 - frac) * qda + frac * qdb
+        hist_q[i, j], hist_qd[i, j] = q[j], qd[j]             # y_model[k]
+        q_fb[j] = q_m[j] + (q[j] - q_old)
+        qd_fb[j] = qd_m[j] + (qd[j] - qd_old)
+        if drift > 0.0:
+            dq = drift * (q_m[j] - q_old)
+            dqd = drift * (qd_m[j] - qd_old)
+            q[j] = q[j] + dq
+            qd[j] = qd[j] + dqd
+            for r in range(m):
+                hist_q[r, j] += dq
+                hist_qd[r, j] += dqd
 
 
 class NominalDynamics:
@@ -176,8 +235,11 @@ class NominalDynamics:
 
     def friction_nm(self, qd_rad_s: np.ndarray) -> np.ndarray:
         """F(qd) = B qd + Tc(sign qd) tanh(qd / v_eps) [N m] (n,), the torque resisting motion."""
-        level = np.where(qd_rad_s >= 0.0, self.coulomb_pos_nm, self.coulomb_neg_nm)
-        return self.viscous_nms_rad * qd_rad_s + level * np.tanh(qd_rad_s * self._inv_eps)
+        qd = np.asarray(qd_rad_s, dtype=np.float64)
+        out = np.empty(qd.shape)
+        _friction_into(qd, np.tanh(qd * self._inv_eps), self.viscous_nms_rad, self.coulomb_pos_nm,
+                       self.coulomb_neg_nm, out)
+        return out
 
     def advance(self, q_rad: np.ndarray, qd_rad_s: np.ndarray, tau_nm: np.ndarray,
                 dt_s: float, substeps: int) -> tuple[np.ndarray, np.ndarray]:
@@ -189,10 +251,14 @@ class NominalDynamics:
         q = np.array(q_rad, dtype=np.float64)
         qd = np.array(qd_rad_s, dtype=np.float64)
         tau = np.asarray(tau_nm, dtype=np.float64)
-        accel, friction = self._accel, self.friction_nm
+        accel, inv_eps = self._accel, self._inv_eps
+        b, c_pos, c_neg = self.viscous_nms_rad, self.coulomb_pos_nm, self.coulomb_neg_nm
+        u = qd * inv_eps
+        net = np.empty(qd.shape)
         for _ in range(substeps):
-            qd += h * accel(q, qd, tau - friction(qd))
-            q += h * qd
+            np.tanh(u, out=u)        # numpy's tanh (controller_target/kernels.py)
+            _net_torque_into(qd, u, b, c_pos, c_neg, tau, net)
+            _euler_into(q, qd, accel(q, qd, net), h, inv_eps, u)
         return q, qd
 
 
@@ -257,25 +323,11 @@ class SmithPredictor:
                                      "the drives are off)")
             self._q, self._qd = self.dynamics.advance(self._q, self._qd, tau_sent_nm,
                                                       p.period_s, p.substeps)
-        i, m, f = self._i, self._whole + 1, self._frac
-        if self._whole == 0:                                               # y_model[k - n]
-            qa, qda = self._q, self._qd
-        else:
-            qa, qda = self._hist_q[(i + 1) % m], self._hist_qd[(i + 1) % m]
-        qb, qdb = self._hist_q[i], self._hist_qd[i]                        # y_model[k - n - 1]
-        q_old = (1.0 - f) * qa + f * qb                                    # y_model[k - d]
-        qd_old = (1.0 - f) * qda + f * qdb
-        self._hist_q[i], self._hist_qd[i] = self._q, self._qd              # y_model[k]
-        self._i = (i + 1) % m
-        q_fb = q_m + (self._q - q_old)
-        qd_fb = qd_m + (self._qd - qd_old)
-        if p.drift_gain > 0.0:
-            dq = p.drift_gain * (q_m - q_old)
-            dqd = p.drift_gain * (qd_m - qd_old)
-            self._q = self._q + dq
-            self._qd = self._qd + dqd
-            self._hist_q += dq
-            self._hist_qd += dqd
+        # y_model[k - d] from the history ring, y_fb, the drift correction (_predict)
+        q_fb, qd_fb = np.empty(q_m.shape), np.empty(q_m.shape)
+        _predict(self._q, self._qd, self._hist_q, self._hist_qd, self._i, self._whole, self._frac,
+                 float(p.drift_gain), q_m, qd_m, q_fb, qd_fb)
+        self._i = (self._i + 1) % (self._whole + 1)
         return q_fb, qd_fb
 
 

@@ -8,6 +8,8 @@ to the committed reference traces (hil_tests/test_reference_traces.py); the last
 checks that a run compiles nothing on its ticks (a realtime tick must not wait for numba).
 """
 
+import math
+
 import numpy as np
 import pytest
 
@@ -341,8 +343,71 @@ def test_a_run_compiles_nothing_on_its_ticks():
     K.compile_kernels()
     before = {fn: set(fn.signatures) for fn in K.SIGNATURES}
     cfgs = [{}, {"controller": {"law": "pid", "ki": 5.0, "gravity_comp": False,
-                                "friction": {"compensation": "none"}}}]
+                                "friction": {"compensation": "none"},
+                                "smith": {"enabled": True, "delay_s": 0.0025}}}]
     for cfg in cfgs:
         run_lockstep(from_dict(cfg), 0.8)
     added = {fn.__name__: set(fn.signatures) - before[fn] for fn in K.SIGNATURES}
     assert not any(added.values()), added
+
+
+# ------------------------------------------------------------------ Smith predictor
+class OldSmith:
+    """SmithPredictor.update and NominalDynamics.advance as numpy (the former code)."""
+
+    def __init__(self, dyn, params):
+        self.dyn, self.p = dyn, params
+        d = params.delay_ticks
+        self.whole, self.frac = int(math.floor(d)), d - int(math.floor(d))
+        self.hq, self.hqd = np.zeros((self.whole + 1, N)), np.zeros((self.whole + 1, N))
+        self.i, self.started = 0, False
+
+    def friction(self, qd):
+        level = np.where(qd >= 0.0, self.dyn.coulomb_pos_nm, self.dyn.coulomb_neg_nm)
+        return self.dyn.viscous_nms_rad * qd + level * np.tanh(qd * self.dyn._inv_eps)
+
+    def update(self, q_m, qd_m, tau):
+        p = self.p
+        if not self.started:
+            self.q, self.qd = q_m.copy(), qd_m.copy()
+            self.hq[:], self.hqd[:] = q_m, qd_m
+            self.started = True
+        else:
+            h = p.period_s / p.substeps
+            q, qd = self.q.copy(), self.qd.copy()
+            for _ in range(p.substeps):
+                qd += h * self.dyn._accel(q, qd, tau - self.friction(qd))
+                q += h * qd
+            self.q, self.qd = q, qd
+        i, m, f = self.i, self.whole + 1, self.frac
+        qa, qda = (self.q, self.qd) if self.whole == 0 else (self.hq[(i + 1) % m],
+                                                            self.hqd[(i + 1) % m])
+        q_old = (1.0 - f) * qa + f * self.hq[i]
+        qd_old = (1.0 - f) * qda + f * self.hqd[i]
+        self.hq[i], self.hqd[i] = self.q, self.qd
+        self.i = (i + 1) % m
+        q_fb, qd_fb = q_m + (self.q - q_old), qd_m + (self.qd - qd_old)
+        if p.drift_gain > 0.0:
+            dq, dqd = p.drift_gain * (q_m - q_old), p.drift_gain * (qd_m - qd_old)
+            self.q, self.qd = self.q + dq, self.qd + dqd
+            self.hq += dq
+            self.hqd += dqd
+        return q_fb, qd_fb
+
+
+@pytest.mark.parametrize("delay, drift", [(0.15, 0.05), (1, 0.0), (2.5, 0.05), (10, 0.2)])
+def test_the_smith_predictor_is_the_former_numpy_predictor(delay, drift):
+    from controller_target.control.smith import NominalDynamics, SmithParams, SmithPredictor
+    from robot_model import RobotModel
+
+    dyn = NominalDynamics.from_model(RobotModel.puma560(), 0.005)
+    params = SmithParams(delay, 1e-3, substeps=3, drift_gain=drift)
+    new, old = SmithPredictor(dyn, params), OldSmith(dyn, params)
+    q = np.array([0.1, 0.7, -1.4, 0.2, -0.3, 0.4])
+    for k, (dq, tau) in enumerate(zip(samples(400, 1e-3), samples(400, 20.0))):
+        q = q + dq
+        qd = dq / 1e-3
+        a, b = new.update(q, qd, tau), old.update(q, qd, tau)
+        assert same_bits(a[0], b[0]) and same_bits(a[1], b[1]), k
+    for qd in samples(500, 0.01):
+        assert same_bits(dyn.friction_nm(qd), old.friction(qd))
