@@ -76,11 +76,7 @@ class _Series:
         """One row ``(t, a, b)``."""
         if self.len == self.a.shape[0]:
             self.a = np.concatenate((self.a, np.empty_like(self.a)))
-        row = self.a[self.len]
-        m = a.shape[0]
-        row[0] = t
-        row[1:1 + m] = a
-        row[1 + m:] = b
+        K.put_row(self.a, self.len, t, a, b)
         self.len += 1
 
     @property

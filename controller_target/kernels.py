@@ -46,6 +46,7 @@ from controller_target.control.feedforward import coulomb_nm
 from controller_target.control.friction import _velocity_into, compensation_nm, table_gain
 from controller_target.control.pd import pd_torque
 from controller_target.control.smith import _euler_into, _net_torque_into, _predict
+from controller_target.reference import _lerp_into
 from controller_target.hal.encoder import counts_into, unwrap_into
 from controller_target.hal.pwm import timer_count
 from controller_target.hal.velocity import filtered_velocity
@@ -164,6 +165,16 @@ def law(w, p, s, tp, gp, q, q_ref, qd_ref, q_fb, qd_fb, ct_ff, g_fb, tau, duty,
 
 
 @jit
+def put_row(a, i: int, t: float, x, y) -> None:
+    """Row ``i`` of ``a`` = ``(t, x, y)`` (the firmware's per-tick series)."""
+    m = x.shape[0]
+    a[i, 0] = t
+    for j in range(m):
+        a[i, 1 + j] = x[j]
+        a[i, 1 + m + j] = y[j]
+
+
+@jit
 def any_nonzero(x) -> bool:
     """``x.any()``."""
     for j in range(x.shape[0]):
@@ -185,6 +196,7 @@ def actuate(w, p, s, duty, enable: bool) -> None:
 # ----------------------------------------------------------------------------- compiling
 _B, _I, _F = numba.boolean, numba.int64, numba.float64
 _W = numba.float64[:, ::1]
+_W2 = numba.float64[:, :]
 _A = numba.float64[::1]
 _RA = numba.types.Array(numba.float64, 1, "C", readonly=True)   # frozen parameter arrays
 _L = numba.int64[::1]
@@ -198,12 +210,15 @@ SIGNATURES = {
     _velocity_into: [(_A, _A, _A, _F, _F, _A, _A)],     # v_c and v_c / v_s into w rows
     law: [(_W, _W, _A, _RA, _RA, _A, _A, _A, _A, _A, _A, _A, _A, _A, _I)],
     finish: [(_W, _W, _A, _A, _A, _A, _A)],
+    put_row: [(_W, _I, _F, _A, _A)],
     any_nonzero: [(_A,), (_RA,)],                      # duties; a frame's torques
     actuate: [(_W, _W, _A, _A, _B)],
     # the Smith predictor's (control/smith.py): its model's substep, its bookkeeping
     _net_torque_into: [(_A, _A, _RA, _A, _A, _A, _A)],
     _euler_into: [(_A, _A, _A, _F, _F, _A)],
     _predict: [(_A, _A, _W, _W, _I, _I, _F, _F, _A, _A, _A, _A)],
+    # the plan's samples (reference.py), jtraj's (C) and a Cartesian move's (any layout)
+    _lerp_into: [(_W, _W, _W, _I, _F, _A, _A, _A), (_W2, _W2, _W2, _I, _F, _A, _A, _A)],
     # the checks' fast tests, as the fault path calls them (check_soft_limits, check_torque,
     # check_temperature): compiled now, not on the tick of the first fault
     within: [(_A, _A, _A)],

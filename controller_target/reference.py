@@ -36,6 +36,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from hil_jit import jit
+
 from controller_target.hal import ParameterError, joint_array
 
 
@@ -52,6 +54,15 @@ class CartesianTarget:
                                  f"shape {T.shape}")
         T.flags.writeable = False
         object.__setattr__(self, "T", T)
+
+
+@jit
+def _lerp_into(Q, QD, QDD, k: int, w: float, q, qd, qdd) -> None:
+    """Rows ``k`` and ``k + 1`` of the samples, interpolated: ``a[k] + w (a[k + 1] - a[k])``."""
+    for j in range(q.shape[0]):
+        q[j] = Q[k, j] + w * (Q[k + 1, j] - Q[k, j])
+        qd[j] = QD[k, j] + w * (QD[k + 1, j] - QD[k, j])
+        qdd[j] = QDD[k, j] + w * (QDD[k + 1, j] - QDD[k, j])
 
 
 @dataclass(frozen=True, eq=False)
@@ -182,10 +193,11 @@ class ReferencePlan:
         tau = t_s - seg.t0_s
         h = seg.t_s[1]  # uniform grid
         k = min(int(tau / h), len(seg.t_s) - 2)
-        w = (tau - seg.t_s[k]) / h
-        def lerp(a: np.ndarray) -> np.ndarray:
-            return a[k] + w * (a[k + 1] - a[k])
-        return lerp(seg.q), lerp(seg.qd), lerp(seg.qdd)
+        w = float((tau - seg.t_s[k]) / h)
+        n = self.q_start_rad.shape[0]
+        q, qd, qdd = np.empty(n), np.empty(n), np.empty(n)
+        _lerp_into(seg.q, seg.qd, seg.qdd, k, w, q, qd, qdd)
+        return q, qd, qdd
 
     def remaining_from(self, index: int, q_start_rad: Any,
                        start_delay_s: float = 0.0) -> "ReferencePlan":

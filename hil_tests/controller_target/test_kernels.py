@@ -411,3 +411,28 @@ def test_the_smith_predictor_is_the_former_numpy_predictor(delay, drift):
         assert same_bits(a[0], b[0]) and same_bits(a[1], b[1]), k
     for qd in samples(500, 0.01):
         assert same_bits(dyn.friction_nm(qd), old.friction(qd))
+
+
+def test_the_plan_samples_are_the_numpy_interpolation():
+    from controller_target.reference import CartesianTarget, ReferencePlan
+    from robot_model import RobotModel
+
+    model = RobotModel.puma560()
+    q0 = np.array([0.0, 0.785, -1.571, 0.0, 0.3, 0.0])
+    line = CartesianTarget(model.fkine(np.array([0.5, 0.35, -1.25, 0.35, -0.5, 0.45])))
+    plan = ReferencePlan(q0, [np.array([0.6, 0.3, -1.2, 0.4, -0.6, 0.5]), line], 0.7, 0.2,
+                         0.1, sample_period_s=1e-3, model=model)
+    times = np.concatenate([rng.uniform(-0.1, plan.total_s + 0.1, 3000),
+                            np.arange(0.0, plan.total_s, 1e-3)[::7]])
+    for t in times:
+        q, qd, qdd = plan.sample(t)
+        seg = plan.segments[plan.segment_index(t)]
+        if seg.kind == "hold" or t <= 0.0 or t >= plan.total_s:
+            continue
+        tau = t - seg.t0_s
+        h = seg.t_s[1]
+        k = min(int(tau / h), len(seg.t_s) - 2)
+        w = (tau - seg.t_s[k]) / h
+        for got, a in ((q, seg.q), (qd, seg.qd), (qdd, seg.qdd)):
+            assert same_bits(got, a[k] + w * (a[k + 1] - a[k])), (t, seg.kind)
+    assert {s.kind for s in plan.segments} == {"hold", "move", "line"}
