@@ -137,7 +137,14 @@ class TickOutput:
 
 
 class Firmware:
-    """The controller as it would run on the MCU. ``model`` is the NOMINAL robot."""
+    """The controller as it would run on the MCU. ``model`` is the NOMINAL robot.
+
+    The tick's arithmetic runs on the compiled kernels (kernels.py) over ``w`` (the state
+    carried between ticks and the intermediates), ``p`` (per-joint parameters; the gains
+    ``kp``, ``kd``, ``kf`` are written there when set) and ``s`` (the law's constants).
+    ``temp_c`` and ``tau_sent`` are rows of ``w``, updated in place every tick: copy one to
+    keep its value (``snapshot`` does). What a tick hands out (TickOutput) is fresh.
+    """
 
     def __init__(self, cfg: Config, model: RobotModel, *, keep_history: bool = False) -> None:
         c = cfg.controller

@@ -225,7 +225,7 @@ SIGNATURES = {
     torque_within: [(_A, _RA)],
     below: [(_A, _F)],
 }
-COMPILE_S = 4      # a cold compile on 2 loaded vCPUs (a warm load from the cache: ~0.3 s)
+COMPILE_S = 10     # a cold compile: 13.8 s on 2 vCPUs at load average 5.6 (a warm load from the cache: 0.55 s)
 _compiled = False
 
 
