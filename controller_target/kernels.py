@@ -63,7 +63,7 @@ ROWS = 12      # ZERO stays zero: the law's input for a term that is off
 PARAM_ROWS = 17
 
 # law modes (bits)
-CT, CT_ONLY, GRAVITY, COULOMB, FRICTION, PD = 1, 2, 4, 8, 16, 32
+CT, GRAVITY, COULOMB, FRICTION, PD = 1, 4, 8, 16, 32
 # law status (bits)
 TORQUE_FAULT, SOFT_LIMIT_FAULT, TEMP_FAULT, NOT_FINITE = 1, 2, 4, 8
 CHECKS = TORQUE_FAULT | SOFT_LIMIT_FAULT | TEMP_FAULT
@@ -225,7 +225,7 @@ SIGNATURES = {
     torque_within: [(_A, _RA)],
     below: [(_A, _F)],
 }
-COMPILE_S = 10     # a cold compile: 13.8 s on 2 vCPUs at load average 5.6 (a warm load from the cache: 0.55 s)
+COMPILE_S = 10     # cold: 13.8 s on 2 vCPUs at load 5.6; from the cache: 0.2-0.3 s (after the plant's)
 _compiled = False
 
 
