@@ -281,7 +281,7 @@ class Firmware:
         n = self.n
         self.reader.reset()
         self._vel_on = False                 # the velocity filter has a first sample
-        self._alpha_dt = (math.nan, math.nan)  # (dt, alpha) of the last sample
+        self._alphas: dict[float, float] = {}  # the velocity filter's alpha by sample interval
         self.t_sample = 0.0
         self.q = np.zeros(n)
         self.qd = np.zeros(n)
@@ -591,10 +591,11 @@ class Firmware:
             # the time since the last sample, not the nominal period: after missed ticks or
             # stale frames (realtime) dividing by T would inflate the velocity (and Kd qd)
             dt = max(self.T, t_s - self.t_sample)
-            last_dt, alpha = self._alpha_dt
-            if dt != last_dt:
-                alpha = self.vel_p.alpha(dt)
-                self._alpha_dt = (dt, alpha)
+            alpha = self._alphas.get(dt)
+            if alpha is None:   # (lockstep: T and T + 1 ulp, as k T - (k - 1) T rounds)
+                if len(self._alphas) > 64:
+                    self._alphas.clear()
+                alpha = self._alphas[dt] = self.vel_p.alpha(dt)
         r = self.reader
         if not K.sense(self.w, self.p, q_frame, r._pos, r._prev, self.enc.offset_counts, counts,
                        q, qd, not r.started, first, dt, alpha):
