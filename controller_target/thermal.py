@@ -150,7 +150,9 @@ def thermal_step(temp_c: np.ndarray, current_a: Any, params: ThermalEstimatePara
     """Advance the winding temperatures (n,) [degC] by ``dt_s`` at ``current_a`` (n,) [A]."""
     decay = decay_factor(params, dt_s)
     out = np.empty(params.n)
-    _thermal_into(np.asarray(temp_c, dtype=np.float64), np.asarray(current_a, dtype=np.float64),
+    f64, shape = np.float64, (params.n,)
+    _thermal_into(np.broadcast_to(np.asarray(temp_c, dtype=f64), shape),
+                  np.broadcast_to(np.asarray(current_a, dtype=f64), shape),
                   params.ambient_c, params._heat, decay, out)  # type: ignore[attr-defined]
     return out
 
@@ -159,7 +161,7 @@ def derating_factor(temp_c: Any, params: ThermalEstimateParams) -> np.ndarray:
     """Torque-limit factor k(T) in [0, 1] (n,), linear from temp_warn_c to temp_limit_c."""
     t = np.asarray(temp_c, dtype=np.float64)
     out = np.empty(t.shape)
-    _derating_into(t, params.temp_warn_c, params.temp_limit_c, out)
+    _derating_into(t.reshape(-1), params.temp_warn_c, params.temp_limit_c, out.reshape(-1))
     return out
 
 

@@ -160,7 +160,7 @@ def thermal_gain(temp_c: np.ndarray, params: FrictionCompParams) -> np.ndarray:
     """k(T): the gain table interpolated at each joint's temperature [degC] (n,), clamped."""
     t = np.asarray(temp_c, dtype=np.float64)
     out = np.empty(t.shape)
-    _gain_into(t, params.temp_points_c, params.gain_points, out)
+    _gain_into(t.reshape(-1), params.temp_points_c, params.gain_points, out.reshape(-1))
     return out
 
 
@@ -179,7 +179,7 @@ def friction_compensation(q_ref_rad: np.ndarray, q_rad: np.ndarray, qd_ref_rad_s
                    p.error_gain_per_s, p.smoothing_rad_s, v_c, u)
     np.tanh(u, out=u)   # numpy's tanh: compiled code would call libm's (last-bit differences)
     _compensation_into(v_c, u, qd_ref, p.viscous_nms_rad, p.coulomb_nm[:, 0], p.coulomb_nm[:, 1],
-                       thermal_gain(temp_c, p), out)
+                       np.broadcast_to(thermal_gain(temp_c, p), (n,)), out)
     return out
 
 
