@@ -12,9 +12,11 @@ Pinocchio (or numpy tanh) calls is one compiled call:
                  (control/, thermal.py, safety.py, hal/pwm.py); ``finish`` the last three
                  alone after the PID law (numpy, not the default)
     actuate      the torque the drives apply and the winding estimate   (hal/pwm.py, thermal.py)
+    put_row      the per-tick series row (keep_history)
 
 and the Smith predictor's (control/smith.py): per model substep np.tanh -> _net_torque_into
--> pinocchio.aba -> _euler_into, then _predict (history ring, interpolation, drift).
+-> pinocchio.aba -> _euler_into, then _predict (history ring, interpolation, drift); the
+task loop's plan samples (reference.py ``_lerp_into``, 100 Hz).
 
 The formulas are the components' own scalar functions (``pd_torque``, ``compensation_nm``,
 ``table_gain``, ``derating``, ``timer_count``, ``winding_estimate_c``, ``filtered_velocity``,
@@ -32,9 +34,10 @@ to tick (velocity filter, winding temperatures, the torque sent) and intermediat
 parameter array ``p`` (PARAM_ROWS, n), and on the tick's output arrays, fresh every tick
 (TickOutput's arrays are never written after the tick that made them).
 
-Control flow with events and strings stays Python: ``law`` returns a status word (a check
-failed, the torque is not finite, the duty is all zero) and the firmware builds the fault's
-message with the safety module's check functions only when a bit says so.
+Control flow with events and strings stays Python: ``law`` returns a status word (a check's
+fast test failed, the torque is not finite) and the firmware builds the fault's message with
+the safety module's check functions only when a bit says so (and lets ``torque_to_duty``
+raise for a non-finite torque, as before).
 """
 
 from __future__ import annotations
@@ -63,7 +66,7 @@ ROWS = 12      # ZERO stays zero: the law's input for a term that is off
 PARAM_ROWS = 17
 
 # law modes (bits)
-CT, GRAVITY, COULOMB, FRICTION, PD = 1, 4, 8, 16, 32
+CT, GRAVITY, COULOMB, FRICTION, PD = 1, 2, 4, 8, 16
 # law status (bits)
 TORQUE_FAULT, SOFT_LIMIT_FAULT, TEMP_FAULT, NOT_FINITE = 1, 2, 4, 8
 CHECKS = TORQUE_FAULT | SOFT_LIMIT_FAULT | TEMP_FAULT
