@@ -79,10 +79,14 @@ def config_from_args(args: argparse.Namespace):
 
 
 def preload() -> None:
-    """What every start costs before the arguments matter: the program's imports (and, with
-    them, any compiled kernels the firmware loads at import). ``hil up`` runs this while the
-    plant starts (hil/runners/preload.py), ``main`` after it."""
+    """What every start costs before the arguments matter: the program's imports and the
+    firmware's kernels (compiled, or loaded from the cache). ``hil up`` runs this while the
+    plant starts (hil/runners/preload.py), ``main`` after it (the firmware then finds them
+    compiled)."""
     import controller_target.program  # noqa: F401
+    from controller_target.kernels import compile_kernels
+
+    compile_kernels()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -18,7 +18,9 @@ import numpy as np
 
 from robot_model import RobotModel
 
-from controller_target.control.pd import PUMA560_KD, PUMA560_KP
+# here, not in control/pd.py: hil up's parent reads the defaults without importing numba
+PUMA560_KP = (100.0, 150.0, 80.0, 40.0, 30.0, 20.0)  # N m/rad, seed 000 section 3.2
+PUMA560_KD = (10.0, 12.0, 8.0, 5.0, 4.0, 3.0)  # N m s/rad, seed 000 section 3.2
 
 AUTO_BANDWIDTH_HZ = 3.0
 AUTO_DAMPING = 0.7

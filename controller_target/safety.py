@@ -40,7 +40,6 @@ Joints are numbered from 1 in messages, as in the seeds and the config overrides
 
 from __future__ import annotations
 
-import enum
 import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -51,42 +50,7 @@ from hil_jit import jit
 from hil_timing.stats import BoundedLog
 
 from controller_target.hal import ParameterError, joint_array, set_frozen, whole_number
-
-
-class State(str, enum.Enum):
-    """Safety states; the value is the name used in logs and the admin endpoint."""
-
-    BOOT = "BOOT"
-    INIT_CHECK = "INIT_CHECK"
-    READY = "READY"
-    RUNNING = "RUNNING"
-    HOLD = "HOLD"
-    ESTOP = "ESTOP"
-    SAFE_STOP = "SAFE_STOP"
-
-
-class Event(str, enum.Enum):
-    """Events the executive, the link, the checks and the admin endpoint feed the machine."""
-
-    FRAMES_OK = "frames_ok"              # INIT_CHECK passed: frames valid, q in limits, temp ok
-    INIT_FAILED = "init_failed"          # INIT_CHECK failed
-    START = "start"                      # start / resume the trajectory
-    STOP = "stop"                        # stop and hold
-    TRAJECTORY_DONE = "trajectory_done"  # the reference has ended
-    ESTOP_REQUEST = "estop_request"      # operator e-stop (admin, hil estop)
-    STALE_DATA = "stale_data"            # no new state frame for more than stale_ticks
-    SOFT_LIMIT = "soft_limit"            # q outside the soft limits
-    TORQUE_ASSERT = "torque_assert"      # |law output| above its assertion limit
-    NON_FINITE = "non_finite"            # NaN / inf in a frame or in the law
-    OVER_TEMPERATURE = "over_temperature"  # winding estimate at or above temp_limit_c
-    BYTE_ORDER = "byte_order"            # the plant speaks big-endian
-    PROTOCOL_ERROR = "protocol_error"    # any other frame the decoder rejects
-    LINK_LOST = "link_lost"              # the TCP link to the plant closed
-    DRIVES_OFF = "drives_off"            # the plant stopped applying the commands (its drives
-                                         # are off: drive watchdog, rejected commands)
-    LINK_UP = "link_up"                  # the link is (re)connected / the first frame came
-    RESET = "reset"                      # operator reset after a fault
-    DUTY_ZEROED = "duty_zeroed"          # the e-stop ramp has reached zero duty
+from controller_target.states import Event, State
 
 
 FAULTS = frozenset({Event.ESTOP_REQUEST, Event.STALE_DATA, Event.SOFT_LIMIT,

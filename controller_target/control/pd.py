@@ -21,8 +21,7 @@ import numpy as np
 
 from hil_jit import jit
 
-PUMA560_KP = (100.0, 150.0, 80.0, 40.0, 30.0, 20.0)  # N m/rad, seed 000 section 3.2
-PUMA560_KD = (10.0, 12.0, 8.0, 5.0, 4.0, 3.0)  # N m s/rad, seed 000 section 3.2
+from controller_target.gains import PUMA560_KD, PUMA560_KP  # the seed's (there: no numba)
 
 
 @jit

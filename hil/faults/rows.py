@@ -22,7 +22,7 @@ from typing import Callable
 
 import numpy as np
 
-from controller_target.safety import Event, State
+from controller_target.states import Event, State
 from protocol import errors as codes
 
 from hil.faults.rig import Rig, lockstep_baseline, running_rig

@@ -48,35 +48,11 @@ from hil_timing.ticks import nearest_ticks, to_ticks
 from protocol.errors import RemoteProtocolError
 
 from hil.errors import UserError
+from hil.faults.config import CLOSING, fault_set
 from hil.runners.inprocess import Cores, make_cores
 
-CLOSING = ("reset_peer", "limit_data", "slow_close")
 EPS_S = 1e-9   # simulated times closer than this are the same instant
 IDLE_END_S = 2.0  # duration 0: a run stuck this long in SAFE_STOP or INIT_CHECK ends
-
-
-def fault_set(cfg: Config, *, allow_closing: bool = False):
-    """The FaultSet of ``cfg.link.faults`` (spec strings), or UserError naming the bad one
-    (``allow_closing``: the TCP programs reconnect, in-process runs cannot)."""
-    from hil.faults.spec import FaultError, FaultSet, parse_fault_spec
-
-    faults = FaultSet()
-    for i, text in enumerate(cfg.link.faults):
-        try:
-            spec = parse_fault_spec(text)
-        except FaultError as exc:
-            raise UserError(f"link.faults[{i + 1}] = {text!r}: {exc}") from None
-        if not allow_closing and (spec.type in CLOSING or
-                                  (spec.type == "stall" and spec.attributes.get("close"))):
-            raise UserError(f"link.faults[{i + 1}] = {text!r}: a fault that closes the "
-                            "connection is about TCP's close handshake, which in-process runs "
-                            "do not have; use the TCP programs (hil up --via-proxy, hil fault "
-                            "add)")
-        try:
-            faults.add(spec, 0.0)
-        except FaultError as exc:
-            raise UserError(f"link.faults[{i + 1}] = {text!r}: {exc}") from None
-    return faults
 
 
 @dataclass

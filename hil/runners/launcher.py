@@ -422,7 +422,7 @@ def proxy_args_of(cfg) -> dict | None:
     if not cfg.link.via_proxy:
         return None
     host = cfg.link.host
-    from hil.runners.inprocess_rt import fault_set
+    from hil.faults.config import fault_set
     fault_set(cfg, allow_closing=True)   # a bad spec: one message now, not a proxy that fails to start
     args = dict(listen=(host, cfg.link.proxy_port), control=(host, cfg.link.proxy_control_port),
                 n=_joints(cfg), wire=cfg.link.wire, seed=cfg.plant.seed,

@@ -134,7 +134,7 @@ def check_grid_values(p: Plan, grid: list[str]) -> None:
 def _check_link_faults(tasks: list[RunTask]) -> None:
     """A bad ``link.faults`` spec is one message before anything runs, not a failed run each
     (only that key is checked here: another bad swept value fails just its own runs)."""
-    from hil.runners.inprocess_rt import fault_set
+    from hil.faults.config import fault_set
     seen: set = set()
     for t in tasks:
         faults = t.overrides.get("link.faults", t.base.get("link", {}).get("faults"))

@@ -35,7 +35,7 @@ from typing import Callable
 from hil.errors import UserError
 from hil.sweep.run import RunResult, RunTask, describe, execute, worker_info
 
-PRELOAD = ["hil.sweep.run", "hil.runners.inprocess", "hil.scenarios.assemble"]
+PRELOAD = ["hil.sweep.run", "hil.runners.inprocess", "hil.scenarios.assemble", "hil.sweep.warm"]
 POLL_S = 0.2
 INSTALL_HINT = ("pip install 'hil-workbench[cluster]' (in a checkout: pip install '.[cluster]')")
 

@@ -146,14 +146,16 @@ def test_a_command_builds_only_its_own_parser_and_it_is_the_same_one(capsys):
 ], ids=["default", "rk4", "lugre", "lag"])
 def test_a_session_compiles_nothing_after_the_plant_is_ready(overrides):
     """Every kernel signature a session calls is compiled (or loaded) before the plant says
-    ready: a kernel compiled at the first command stalls a cold realtime plant for seconds
+    ready (and the firmware's before its first tick): a kernel compiled at the first command stalls a cold realtime plant for seconds
     (its controller drops the link for silence and reconnects, over and over)."""
     import hil_jit
     from hil.runners.inprocess import run_lockstep
     from hil_config.schema import from_dict
+    from controller_target import kernels as firmware_kernels
     from plant_server import kernels
 
     kernels.compile_kernels(numpy_path=True)
+    firmware_kernels.compile_kernels()
     before = {id(d): list(d.signatures) for d in hil_jit._dispatchers}
     run_lockstep(from_dict({"scenario": {"duration_s": 1.5}, **overrides}))   # reaches a stop
     late = {d.py_func.__qualname__: [s for s in d.signatures if s not in before.get(id(d), [])]
