@@ -138,3 +138,15 @@ class LockstepStepper:
         cmd = command_frame(self.seq, c.duty, ack=c.ack, sim_time_s=c.sim_time_s, enable=c.enable)
         self.seq += 1
         return cmd
+
+
+def pytest_sessionstart(session):
+    """Both programs' kernels compiled (or loaded) into the kernel cache before the first
+    test: on a fresh machine the programs the tests start then load them in tenths of a
+    second instead of each compiling for seconds inside a test's time bound (the cold
+    start itself is tested with a cache of its own: hil_tests/hil/test_startup.py)."""
+    from controller_target.kernels import compile_kernels as compile_firmware
+    from plant_server.kernels import compile_kernels as compile_plant
+
+    compile_plant(numpy_path=True)
+    compile_firmware()
