@@ -1,9 +1,10 @@
 """The session record's layout: entities, timelines, blocks and the blueprint.
 
-A session is one rerun recording (application ``hil``, one recording id) written as one
-``.rrd`` part per process -- ``s.plant.rrd``, ``s.controller.rrd`` (and ``s.proxy.rrd`` for
-the fault proxy) for the session path ``s.rrd`` -- merged into ``s.rrd`` by ``hil up``
-(:func:`merge_parts`). Everything about the layout lives in this module; the reader
+A session is one rerun recording (application ``hil``, one recording id). While it runs
+each process writes a raw log (:mod:`hil_recording.rawlog`) -- ``s.plant.raw``,
+``s.controller.raw`` (and ``s.proxy.raw`` for the fault proxy) for the session path
+``s.rrd`` -- which ``hil up`` converts (:mod:`hil_recording.convert`) and merges into
+``s.rrd`` (:func:`merge_parts`). Everything about the layout lives in this module; the reader
 (:mod:`hil_recording.reader`), ``hil replay``, the blueprint and docs/recording.md use
 the names defined here. rerun is imported lazily: nothing here costs anything unless a
 recording is open.
@@ -34,10 +35,11 @@ and the reader splits them back into ``series["plant/q"]`` etc.; see the Block t
     events/<role>          TextLog + kind, json, at, row                        kept
     session/<role>/config | info | robot_urdf | end     static (end = clean close)
 
-"telemetry" rows may be decimated when the writer falls behind (the drop is counted and
+"telemetry" rows may be dropped when the writer falls far behind (the drop is counted and
 recorded as a ``drops`` event); "kept" rows are never dropped. The control loop never
-calls rerun: it appends a tuple to a deque (a few microseconds); a writer thread turns the
-queue into ``send_columns`` batches every ``record.flush_interval_s`` and flushes the file.
+calls rerun: it packs a record into a preallocated block (a few microseconds); a writer
+thread writes the blocks every ``record.flush_interval_s``; rerun's ``send_columns``
+batches are made from the raw log after the session.
 """
 
 
@@ -63,16 +65,47 @@ HIL = "hil"
 ROLES = (PLANT, CONTROLLER, PROXY)
 
 
-def part_path(session_path: str | Path, role: str) -> Path:
-    """``s.rrd`` -> ``s.<role>.rrd``: the file one process writes for the session ``s.rrd``."""
+RAW_SUFFIX = ".raw"
+
+
+def _stem(session_path: str | Path) -> tuple[Path, str]:
     p = Path(session_path)
-    stem = p.name[:-4] if p.name.endswith(".rrd") else p.name
+    return p, (p.name[:-4] if p.name.endswith(".rrd") else p.name)
+
+
+def part_path(session_path: str | Path, role: str) -> Path:
+    """``s.rrd`` -> ``s.<role>.raw``: the raw log one process writes for the session
+    ``s.rrd`` (:mod:`hil_recording.rawlog`)."""
+    p, stem = _stem(session_path)
+    return p.with_name(f"{stem}.{role}{RAW_SUFFIX}")
+
+
+def rrd_part_path(session_path: str | Path, role: str) -> Path:
+    """``s.rrd`` -> ``s.<role>.rrd``: a part as a rerun file (what builds before the raw log
+    wrote; still read and merged)."""
+    p, stem = _stem(session_path)
     return p.with_name(f"{stem}.{role}.rrd")
 
 
 def existing_parts(session_path: str | Path) -> list[Path]:
-    """The part files of a session that exist on disk, in ROLES order."""
-    return [pp for role in ROLES if (pp := part_path(session_path, role)).exists()]
+    """The part files of a session that exist on disk, in ROLES order (a role's raw log,
+    else its rerun part)."""
+    out = []
+    for role in ROLES:
+        for pp in (part_path(session_path, role), rrd_part_path(session_path, role)):
+            if pp.exists():
+                out.append(pp)
+                break
+    return out
+
+
+def sessions_in(directory: str | Path) -> list[Path]:
+    """The session paths (``d/s.rrd``) whose raw parts lie in ``directory``."""
+    found = set()
+    for role in ROLES:
+        for f in Path(directory).glob(f"*.{role}{RAW_SUFFIX}"):
+            found.add(f.with_name(f.name[:-len(f".{role}{RAW_SUFFIX}")] + ".rrd"))
+    return sorted(found)
 
 
 def recording_id_for(path: str | Path) -> str:

@@ -1,13 +1,17 @@
 """Reading a session record back: numpy arrays per stream, events, static data, and whether
 the recording was cut short (a process killed before it closed its part) and when.
 
-    rec = read_session("s.rrd")          # the merged file, or its parts s.plant.rrd, ...
+    rec = read_session("s.rrd")          # the merged file, or its parts s.plant.raw, ...
     rec.series["plant/q"].values         # (N, n)
     rec.wire[WIRE_COMMAND_SENT].frames   # list of bytes, byte-exact
     rec.cut_short, rec.last_time_s("controller")
 
 The layout (entity names, columns) is :mod:`hil_recording.writer`'s; nothing else is assumed.
-A part file without its footer (SIGKILL) still reads, up to its last complete message.
+A raw part (:mod:`hil_recording.rawlog`, what the programs write) is converted to rerun
+first (into a temporary file) and read like any part; one without its end record (SIGKILL)
+reads up to its last complete record, and a record cut off at its end is counted
+(``truncated_records``). A rerun part without its footer still reads, up to its last
+complete message.
 """
 
 from __future__ import annotations
@@ -86,7 +90,8 @@ class SessionRecording:
     columns: dict = field(default_factory=dict)        # entity -> Columns
     events: list = field(default_factory=list)         # RecordedEvent, per role in recorded order
     no_footer: list = field(default_factory=list)      # files without a footer (killed)
-    truncated: list = field(default_factory=list)      # files cut mid-message
+    truncated: list = field(default_factory=list)      # files cut mid-message (mid-record)
+    truncated_records: dict = field(default_factory=dict)   # raw part -> records cut off
 
     @property
     def roles(self) -> list[str]:
@@ -163,7 +168,7 @@ class SessionRecording:
 # ---------------------------------------------------------------- public API
 def session_files(path: str | Path) -> list[Path]:
     """The files that make up the session at ``path``: the file itself (merged) or, when it
-    does not exist, its part files (``s.plant.rrd``, ``s.controller.rrd``, ...)."""
+    does not exist, its part files (``s.plant.raw``, ``s.controller.raw``, ...)."""
     path = Path(path)
     if path.is_dir():
         raise RecordError(f"{path} is a directory; give the session .rrd file")
@@ -185,9 +190,10 @@ def read_session(path_or_paths: str | Path | list) -> SessionRecording:
         files = session_files(path_or_paths)
     out = SessionRecording(paths=files, recording_id="")
     grouped: dict[str, list] = {}
-    for f in files:
-        for chunk in _chunks(f, out):
-            grouped.setdefault(chunk[0], []).append(chunk[1:])
+    with tempfile.TemporaryDirectory(prefix="hil-raw-") as tmp:
+        for i, f in enumerate(files):
+            for chunk in _file_chunks(f, out, Path(tmp) / f"part{i}.rrd"):
+                grouped.setdefault(chunk[0], []).append(chunk[1:])
     for entity, items in grouped.items():
         _ingest(out, entity, items)
     out.events.sort(key=lambda e: (R.ROLES.index(e.role) if e.role in R.ROLES else 9, e.row))
@@ -198,6 +204,40 @@ def read_session(path_or_paths: str | Path | list) -> SessionRecording:
 
 
 # ---------------------------------------------------------------- internals
+def _file_chunks(path: Path, out: SessionRecording, tmp: Path):
+    """The chunks of a rerun file, or of a raw part converted into ``tmp``."""
+    from hil_recording import rawlog as RAW
+    from hil_recording.convert import convert_to_rrd
+
+    if not path.exists() or not RAW.is_raw_log(path):
+        yield from _chunks(path, out)
+        return
+    try:
+        info = convert_to_rrd(path, tmp)
+    except RAW.RawLogError as exc:
+        raise RecordError(str(exc)) from None
+    if info["end"] is None:
+        out.no_footer.append(path)
+    if info["truncated_records"]:
+        out.truncated.append(path)
+        out.truncated_records[path] = info["truncated_records"]
+    # the batches are read now: the temporary file goes when read_session returns
+    yield from list(_read_copy(tmp, path, out))
+
+
+def _read_copy(tmp: Path | str, path: Path, out: SessionRecording):
+    """The batches of ``tmp``, a readable rerun copy of ``path`` (converted or cut)."""
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        reader = RrdReader(tmp)
+        stores = reader.recordings()
+        for store in stores:
+            out.recording_id = out.recording_id or store.recording_id
+        yield from _batches(_stream(reader, stores, path))
+
+
 def _chunks(path: Path, out: SessionRecording):
     """(entity, is_static, record batch) of every chunk of one file."""
     from rerun.chunk import RrdReader
@@ -261,13 +301,7 @@ def _truncated(path: Path, out: SessionRecording):
         out.truncated.append(path)
         if path not in out.no_footer:
             out.no_footer.append(path)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            reader = RrdReader(tmp)
-            stores = reader.recordings()
-            for store in stores:
-                out.recording_id = out.recording_id or store.recording_id
-            yield from _batches(_stream(reader, stores, path))
+        yield from _read_copy(tmp, path, out)
     except RuntimeError as exc:
         raise RecordError(f"{path} is damaged beyond its last complete message: "
                           f"{_first_line(exc)}") from None

@@ -175,44 +175,74 @@ def test_events_static_and_end_markers_round_trip(recorded):
 
 
 def test_raw_batch_encoding_equals_the_codec():
+    """Received frames are recorded by their fields and encoded by the conversion: the
+    batch encoding is the codec's, frame for frame (raw and framed)."""
+    from hil_recording.convert import encoded_frames
     rng = np.random.default_rng(1)
     frames = [StateFrame(rng.normal(size=6), rng.normal(size=6) * 1e-39) for _ in range(20)]
-    frames += [StateFrame(rng.normal(size=6), rng.normal(size=6))]
-    assert W._encoded(frames, [None] * len(frames), "raw") == [encode(f) for f in frames]
-    cmds = [CommandFrame(rng.uniform(-1, 1, 6)) for _ in range(5)]
-    got = W._encoded(cmds, [None, b"x", None, None, None], "framed")
-    assert got[1] == b"x" and got[0] == encode(cmds[0], "framed")
+    frames += [StateFrame(rng.normal(size=6), rng.normal(size=6), seq=7, ack=3,
+                          sim_time_s=0.25, flags=1)]
+    values = np.array([np.hstack((f.q_rad, f.tau_nm)) for f in frames])
+    hdr = np.array([(f.seq, f.ack, f.sim_time_s, f.flags) for f in frames],
+                   dtype=[("seq", "<i8"), ("ack", "<i8"), ("sim_time_s", "<f8"), ("flags", "<i8")])
+    assert encoded_frames("state", values, hdr, "raw") == [encode(f) for f in frames]
+    assert encoded_frames("state", values, hdr, "framed") == [encode(f, "framed") for f in frames]
+    cmds = [CommandFrame(rng.uniform(-1, 1, 6), seq=i, ack=i, sim_time_s=i * 1e-3) for i in range(5)]
+    hdr = np.array([(c.seq, c.ack, c.sim_time_s, c.flags) for c in cmds], dtype=hdr.dtype)
+    duty = np.array([c.duty for c in cmds])
+    assert encoded_frames("command", duty, hdr, "framed") == [encode(c, "framed") for c in cmds]
+    assert encoded_frames("command", duty, hdr, "raw") == [encode(c) for c in cmds]
 
 
-def test_a_writer_that_falls_behind_decimates_telemetry_only(tmp_path, monkeypatch):
-    monkeypatch.setattr(W, "MAX_BATCH_TELEMETRY", 100)
+def test_a_writer_that_falls_behind_drops_telemetry_only(tmp_path, monkeypatch):
+    """A writer that cannot write (here: never before close) and has a backlog of
+    MAX_PENDING_BLOCKS blocks: the ticks' telemetry is dropped, counted and recorded as a
+    drops event; the tick rows (duty, enable, frame) are all kept."""
+    from hil_recording import rawlog as RAW
+    monkeypatch.setattr(RAW, "BLOCK_BYTES", 4096)
+    monkeypatch.setattr(RAW, "MAX_PENDING_BLOCKS", 2)
     s = run_lockstep(Config(), 0, max_steps=3)
     fw = s.firmware
-    crec = R.ControllerRecorder(path=tmp_path / "c.rrd", recording_id="d", n=6,
+    crec = R.ControllerRecorder(path=tmp_path / "c.raw", recording_id="d", n=6,
                                 flush_interval_s=3600.0)   # nothing written until close
     crec.attach(fw)
     out = fw.tick(3, 3e-3, None)        # one tick's output, recorded as 1000 rows
+    duties = []
     for k in range(1000):
         out.k, out.t_s = k, k * 1e-3
+        out.duty = out.duty + 1e-4
+        duties.append(out.duty)
         crec.tick(out, 0.0, 0.0, 0.0)
     crec.close()
-    rec = read_session([tmp_path / "c.rrd"])
+    rec = read_session([tmp_path / "c.raw"])
     assert len(rec.ticks) == 1000                       # kept: every tick
-    assert len(rec.series["controller/q"].tick) < 1000  # decimated
-    assert rec.end["controller"]["telemetry_dropped"] == 1000 - len(rec.series["controller/q"].tick)
+    np.testing.assert_array_equal(rec.ticks.tick, np.arange(1000))
+    np.testing.assert_array_equal(rec.ticks["duty"], duties)
+    kept = len(rec.series["controller/q"].tick)
+    assert 0 < kept < 1000                              # dropped
+    assert rec.end["controller"]["telemetry_overflow"] == 1000 - kept
     drops = rec.role_events("controller", "drops")
-    assert drops and drops[-1].data["dropped"] == rec.end["controller"]["telemetry_dropped"]
+    assert drops and drops[-1].data["overflow"] == 1000 - kept
 
 
-def test_a_file_cut_mid_message_reads_up_to_its_last_complete_message(recorded, tmp_path):
+@pytest.mark.parametrize("kind", ["raw", "rrd"])
+def test_a_file_cut_mid_message_reads_up_to_its_last_complete_message(recorded, tmp_path, kind):
+    """A part cut off by a kill: a raw log in the middle of a record (the record is ignored
+    and counted), a rerun part (of an older build) in the middle of a message."""
+    from hil_recording.convert import convert_to_rrd
     _, path, _, _, _, _ = recorded
     part = R.part_path(path, "controller")
+    if kind == "rrd":
+        part = convert_to_rrd(part, tmp_path / "whole.controller.rrd") and (
+            tmp_path / "whole.controller.rrd")
     data = part.read_bytes()
-    cut = tmp_path / "cut.controller.rrd"
-    cut.write_bytes(data[: len(data) * 2 // 3])
+    cut = tmp_path / f"cut.controller.{kind}"
+    cut.write_bytes(data[: (len(data) * 2 // 3) // 8 * 8 + 5])   # records are 8-byte aligned
     rec = read_session([cut])
     assert rec.cut_short and cut in rec.no_footer and rec.cut_short_roles == ["controller"]
     assert cut in rec.truncated
+    if kind == "raw":
+        assert rec.truncated_records == {cut: 1}
     assert 0 < len(rec.ticks) <= TICKS               # a prefix of the session
     np.testing.assert_array_equal(rec.ticks.tick, np.arange(len(rec.ticks)))
     assert rec.last_time_s("controller") >= rec.ticks["t_s"][-1]
@@ -231,7 +261,7 @@ def test_a_file_that_is_not_a_recording_is_one_clear_error(tmp_path, content, me
 
 def test_a_missing_session_names_the_parts_it_looked_for(tmp_path):
     with pytest.raises(R.RecordError, match=r"no such recording \(and no part files "
-                                            r"s\.plant\.rrd, s\.controller\.rrd"):
+                                            r"s\.plant\.raw, s\.controller\.raw"):
         read_session(tmp_path / "s.rrd")
 
 
@@ -247,8 +277,9 @@ def test_a_rerun_file_of_another_application_is_refused(tmp_path):
 
 
 def test_part_paths_and_viewer_values():
-    assert R.part_path("/x/s.rrd", "plant") == Path("/x/s.plant.rrd")
-    assert R.part_path("run", "controller") == Path("run.controller.rrd")
+    assert R.part_path("/x/s.rrd", "plant") == Path("/x/s.plant.raw")
+    assert R.part_path("run", "controller") == Path("run.controller.raw")
+    assert R.rrd_part_path("/x/s.rrd", "plant") == Path("/x/s.plant.rrd")
     cfg = Config()
     assert with_overrides(cfg, {"record.viewer": "rerun+http://127.0.0.1:1/proxy"}).record.viewer
     with pytest.raises(ConfigError, match="record.viewer = 'foo': expected one of 'none', "
@@ -415,15 +446,16 @@ ENOSPC_TEXT = "No space left on device (ENOSPC)"
 
 
 def failing_flush(recorder, after: int, exc: BaseException):
-    """Make the recorder's rerun flush raise ``exc`` from its ``after``-th call on."""
-    real, calls = recorder.rec.flush, {"n": 0}
+    """Make the recorder's writes to its raw log raise ``exc`` from the ``after``-th write
+    after the header on."""
+    real, calls = recorder.log.write_bytes, {"n": 0}
 
-    def flush(*a, **kw):
+    def write_bytes(fd, data):
         calls["n"] += 1
         if calls["n"] > after:
             raise exc
-        return real(*a, **kw)
-    recorder.rec.flush = flush
+        return real(fd, data)
+    recorder.log.write_bytes = write_bytes
     return calls
 
 
@@ -459,7 +491,7 @@ def test_a_write_error_stops_the_recording_not_the_session(tmp_path, caplog, exc
     assert lines[0].endswith(f"; {todo[exc.errno]} (--record PATH)")
     # nothing is queued any more (a long session does not grow memory), hooks still work
     crec.event("late", "after the error")
-    assert len(crec._q) == 0
+    assert crec.pending_bytes == 0
     rec = read_session(part)                          # what reached the file reads back
     assert rec.last_time_s(R.CONTROLLER) >= st["stopped_at_s"] - 1e-6
 
@@ -467,7 +499,7 @@ def test_a_write_error_stops_the_recording_not_the_session(tmp_path, caplog, exc
 def test_rerun_s_own_writer_error_is_named_by_a_probe_write(tmp_path, caplog, monkeypatch):
     """rerun reports a dead file writer as RuntimeError without an errno: the recorder names
     the errno a probe write next to the file gets (here a full disk)."""
-    part = tmp_path / "p.plant.rrd"
+    part = tmp_path / "p.plant.raw"
     prec = R.PlantRecorder(path=part, recording_id="t", n=6)
     monkeypatch.setattr(W, "_probe_write", lambda d: OSError(errno.ENOSPC, "No space left"))
     failing_flush(prec, after=0, exc=RuntimeError("File-writer thread shut down prematurely"))
@@ -484,15 +516,15 @@ def test_rerun_s_own_writer_error_is_named_by_a_probe_write(tmp_path, caplog, mo
 
 def test_the_status_of_a_clean_close_is_ok_and_ends_at_the_last_sample(recorded):
     _, path, _, s, _, rec = recorded
-    prec = R.PlantRecorder(path=path.with_name("x.plant.rrd"), recording_id="t", n=6,
+    prec = R.PlantRecorder(path=path.with_name("x.plant.raw"), recording_id="t", n=6,
                            flush_interval_s=3600.0)   # no batch before close
-    assert prec.status() == {"ok": True, "path": str(path.with_name("x.plant.rrd")),
+    assert prec.status() == {"ok": True, "path": str(path.with_name("x.plant.raw")),
                              "stopped_at_s": None, "stopped_at_tick": None, "error": None,
                              "closed": False}
     for k in range(3):
         prec.plant_state(k, s.plant.state)
     prec.close()
-    assert prec.status() == {"ok": True, "path": str(path.with_name("x.plant.rrd")),
+    assert prec.status() == {"ok": True, "path": str(path.with_name("x.plant.raw")),
                              "stopped_at_s": round(s.plant.state.t_s, 6), "stopped_at_tick": 2,
                              "error": None, "closed": True}
 
@@ -518,7 +550,7 @@ def test_a_failed_merge_keeps_the_parts_and_leaves_no_merging_file(recorded, tmp
         f"merging the parts into {session} failed: {ENOSPC_TEXT}; the parts are kept: "
         f"{parts[0]}, {parts[1]} (hil replay {session} reads them); free space on the disk "
         f"holding {tmp_path}, or record to another disk (--record PATH)")
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.controller.rrd", "m.plant.rrd"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.controller.raw", "m.plant.raw"]
 
 
 @pytest.fixture
@@ -564,7 +596,7 @@ def test_a_full_disk_stops_the_recording_and_hil_up_reports_it(small_disk):
     assert (f"MB free on that disk; the parts are kept: {R.part_path(session, 'plant')}, "
             f"{R.part_path(session, 'controller')}") in r.stderr
     assert "Traceback" not in r.stderr
-    assert sorted(p.name for p in small_disk.iterdir()) == ["s.controller.rrd", "s.plant.rrd"]
+    assert sorted(p.name for p in small_disk.iterdir()) == ["s.controller.raw", "s.plant.raw"]
     rec = read_session(session)   # the parts, up to where each stopped
     for role, st in stopped.items():
         assert rec.last_time_s(role) >= st["stopped_at_s"] - 1e-6   # rerun keeps ns
