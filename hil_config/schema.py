@@ -376,12 +376,12 @@ class ScenarioConfig:
 class RecordConfig:
     """Session recording (rerun)."""
 
-    path: str = _opt("", "write the session to this .rrd file (each program writes its part "
-                     "PATH.plant.rrd / PATH.controller.rrd; hil up merges them); empty = no "
-                     "recording")
-    flush_interval_s: float = _opt(0.05, "longest time recorded data stays unwritten (a killed "
-                                   "process loses at most about twice this)", unit="s", gt=0.0,
-                                   le=1.0)
+    path: str = _opt("", "write the session to this .rrd file (each program writes its raw "
+                     "log PATH.plant.raw / PATH.controller.raw; hil up converts and merges "
+                     "them); empty = no recording")
+    flush_interval_s: float = _opt(0.01, "longest time recorded data stays unwritten (a killed "
+                                   "process loses about this, plus the time the OS did not run "
+                                   "its writer)", unit="s", gt=0.0, le=1.0)
     recording_id: str = _opt("", "rerun recording id shared by the parts of a session; empty = "
                              "derived from path (hil up sets a fresh one)")
     viewer: str = _opt("none", "live viewer: 'none', 'spawn' (native viewer), 'web' (web viewer "

@@ -24,6 +24,7 @@ record, and every vector inside it, is 8-byte aligned. A record cut off by a kil
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import struct
@@ -58,7 +59,7 @@ class Layout:
     fields: tuple
     tail: str | None = None
 
-    @property
+    @functools.cached_property
     def fixed_bytes(self) -> int:
         return 8 * sum(count for _, _, count, _ in self.fields)
 
@@ -67,6 +68,7 @@ class Layout:
         return np.dtype([(name, dt, (count,)) if count > 1 else (name, dt)
                          for name, dt, count, _ in self.fields])
 
+    @functools.cache
     def scalar_struct(self) -> struct.Struct:
         """The record header and the leading scalar fields (vectors follow them)."""
         fmt = "<HHI"
@@ -80,6 +82,7 @@ class Layout:
         """Bytes on disk of one record (header, payload, padding)."""
         return REC_HEADER.size + _pad8(self.fixed_bytes + tail_bytes)
 
+    @functools.cache
     def packer(self) -> "Packer":
         """What a producer needs to pack one record of this layout (fixed part)."""
         st = self.scalar_struct()
@@ -177,11 +180,13 @@ class RawLogWriter:
         self.marked = None            # mark() of the last block known to be written
         self.bytes_written = 0
         self.failed = False
+        self.behind = False           # MAX_PENDING_BLOCKS blocks wait: drop telemetry
         self.pending_blocks = 0       # full blocks waiting for the writer
         self._full: list = []
         self._spare: list = []
         self.buf, self.f64 = self._block()
         self.off = 0
+        self.cap = len(self.buf)      # (producers: ``off + size > cap`` -> :meth:`room`)
         self.fd: int | None = None
         self._stop = threading.Event()
         if path is not None:
@@ -203,32 +208,31 @@ class RawLogWriter:
     def room(self, size: int) -> int:
         """(Lock held.) The offset where a record of ``size`` bytes goes: :attr:`off`, or 0
         in a fresh block when this one is full (the full one waits for the writer)."""
-        if self.off + size <= len(self.buf):
+        if self.off + size <= self.cap:
             return self.off
         if self.off:
             self._full.append((self.buf, self.f64, self.off))
             self.pending_blocks = len(self._full)
+            self.behind = self.pending_blocks >= MAX_PENDING_BLOCKS
         self.buf, self.f64 = self._spare.pop() if self._spare else self._block()
         if size > len(self.buf):   # a huge event: a block of its own
             self.buf = bytearray(_pad8(size))
             self.f64 = np.frombuffer(self.buf, dtype=np.float64)
         self.off = 0
+        self.cap = len(self.buf)
         return 0
-
-    @property
-    def behind(self) -> bool:
-        """The writer is this many blocks behind: telemetry should be dropped."""
-        return self.pending_blocks >= MAX_PENDING_BLOCKS
 
     def append_tail(self, layout: Layout, fixed: tuple, tail: bytes) -> None:
         """Append a record of ``layout`` (scalar fields only) with a variable tail."""
-        st = layout.scalar_struct()
+        st = layout.packer().st
         length = layout.fixed_bytes + len(tail)
-        size = REC_HEADER.size + _pad8(length)
+        size = 8 + ((length + 7) & ~7)
         with self.lock:
             if self.failed:
                 return
-            off = self.room(size)
+            off = self.off
+            if off + size > self.cap:
+                off = self.room(size)
             st.pack_into(self.buf, off, layout.kind, 0, length, *fixed)
             start = off + st.size
             self.buf[start:start + len(tail)] = tail
@@ -255,8 +259,10 @@ class RawLogWriter:
                 blocks.append((self.buf, self.f64, self.off))
                 self.buf, self.f64 = self._spare.pop() if self._spare else self._block()
                 self.off = 0
+                self.cap = len(self.buf)
             self._full = []
             self.pending_blocks = 0
+            self.behind = False
             mark = self._mark()
         return blocks, mark
 
@@ -311,7 +317,7 @@ class RawLogWriter:
             return
         self.failed = True
         with self.lock:
-            self._full, self.pending_blocks = [], 0
+            self._full, self.pending_blocks, self.behind = [], 0, False
             self.off = 0
         self._stop.set()
         self._on_error(what, exc)

@@ -301,7 +301,9 @@ class PlantRecorder(RecordWriter):
                 self.telemetry_overflow += 1
                 return
             p = self._state
-            off = w.room(p.size)
+            off = w.off
+            if off + p.size > w.cap:
+                off = w.room(p.size)
             p.st.pack_into(w.buf, off, RAW.STATE, 0, p.size - 8, tick, state.t_s, wall,
                            1 if state.drives_enabled else 0, 1 if state.braked else 0)
             i = (off >> 3) + p.vec
@@ -328,7 +330,9 @@ class PlantRecorder(RecordWriter):
             if w.failed:
                 return
             p = self._got
-            off = w.room(p.size)
+            off = w.off
+            if off + p.size > w.cap:
+                off = w.room(p.size)
             p.st.pack_into(w.buf, off, RAW.COMMAND_RECEIVED, 0, p.size - 8, tick, t_s, wall,
                            frame.seq, frame.ack, frame.sim_time_s, frame.flags)
             i = (off >> 3) + p.vec
@@ -421,7 +425,9 @@ class ControllerRecorder(RecordWriter):
                 return
             full = not w.behind
             p = self._tick if full else self._duty   # (the same scalars)
-            off = w.room(p.size)
+            off = w.off
+            if off + p.size > w.cap:
+                off = w.room(p.size)
             p.st.pack_into(w.buf, off, p.kind, 0, p.size - 8, out.k, out.t_s, wall, frame_row,
                            1 if out.enable else 0, 1 if out.sampled else 0, out.stale_ticks,
                            lateness_s, compute_s, rtt_s)
@@ -454,7 +460,9 @@ class ControllerRecorder(RecordWriter):
             if w.failed:
                 return
             p = self._rx
-            off = w.room(p.size)
+            off = w.off
+            if off + p.size > w.cap:
+                off = w.room(p.size)
             p.st.pack_into(w.buf, off, RAW.STATE_RECEIVED, 0, p.size - 8, self.ticks_recorded,
                            wall, frame.seq, frame.ack, frame.sim_time_s, frame.flags)
             i = (off >> 3) + p.vec

@@ -19,7 +19,10 @@ Modes (one at a time):
 * ``--export csv|npz --out FILE``: the time series, for analysis elsewhere.
 
 The session is ``SESSION.rrd`` (merged by ``hil up``) or, when that file does not exist,
-its parts ``SESSION.plant.rrd`` and ``SESSION.controller.rrd``.
+its raw parts ``SESSION.plant.raw`` and ``SESSION.controller.raw`` (a session whose ``hil
+up`` was killed, or programs started by hand), which are converted into ``SESSION.rrd``
+first (one line says so; the raw parts are kept), or a directory holding one session's raw
+parts. Rerun parts of older builds (``SESSION.plant.rrd``, ...) are read as they are.
 """
 
 from __future__ import annotations
@@ -90,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--speed {args.speed!r}: expected a positive factor, e.g. 2 (twice as fast)")
     if not 0 <= args.port <= 65535:
         raise UserError(f"--port {args.port}: expected a TCP port 0..65535 (0 = any free port)")
-    rec = _read(args.session)
+    rec = _read(args.session, to_file=args.view)
     if args.view:
         return view(rec, web=args.web, web_port=args.web_port, grpc_port=args.grpc_port)
     if args.check:
@@ -108,11 +111,43 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _read(path: str) -> SessionRecording:
+def _read(path: str, to_file: bool = False) -> SessionRecording:
     try:
-        return read_session(path)
+        return read_session(_session_path(Path(path), to_file))
     except RecordError as exc:
         raise UserError(str(exc), exit_code=2) from None
+
+
+def _session_path(path: Path, to_file: bool) -> Path:
+    """The session to read: ``path`` (a directory: the one session whose raw parts it
+    holds). A session of raw parts only is converted on the way, with one line saying so;
+    into ``path`` itself when ``to_file`` (the viewer needs a rerun file; the raw parts are
+    kept), else in memory."""
+    from hil_recording import RAW_SUFFIX, convert_session, existing_parts, sessions_in
+
+    if path.is_dir():
+        found = sessions_in(path)
+        if len(found) != 1:
+            raise RecordError(f"{path} is a directory; give the session .rrd file" + (
+                f" (it holds the raw parts of {len(found)} sessions: "
+                f"{', '.join(p.name for p in found)})" if found else ""))
+        path = found[0]
+    if path.exists():
+        return path
+    raws = [p for p in existing_parts(path) if p.name.endswith(RAW_SUFFIX)]
+    if not raws:
+        return path
+    print(f"hil replay: converting the raw parts {', '.join(p.name for p in raws)} (the session "
+          f"was not merged: its hil up was killed, or the programs ran alone)"
+          + (f" into {path}; the raw parts are kept" if to_file else ""),
+          file=sys.stderr, flush=True)
+    if to_file:
+        try:
+            convert_session(path, on_note=lambda line: print(f"hil replay: {line}",
+                                                             file=sys.stderr))
+        except RecordError as exc:   # (a read-only directory, a full disk)
+            print(f"hil replay: {exc}", file=sys.stderr)
+    return path
 
 
 def _parse_set(items: list[str] | None) -> dict:

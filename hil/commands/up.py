@@ -47,9 +47,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workdir", metavar="DIR", help="keep the session files (effective config, "
                    "reports) in DIR instead of a temporary directory")
     p.add_argument("--record", metavar="PATH",
-                   help="record the session (rerun) to PATH (.rrd): each program writes its part "
-                        "(PATH.plant.rrd, PATH.controller.rrd), merged into PATH at the end; "
-                        "look at it with hil replay PATH")
+                   help="record the session (rerun) to PATH (.rrd): each program writes its raw "
+                        "log (PATH.plant.raw, PATH.controller.raw), converted and merged into PATH "
+                        "at the end; look at it with hil replay PATH")
     p.add_argument("--viewer", metavar="MODE",
                    help="live viewer: none (default), spawn (native viewer window), web (serve "
                         "the web viewer on localhost and print its address; it keeps serving "

@@ -15,7 +15,7 @@ def need_controller(rec: SessionRecording, what: str) -> None:
     if REC.CONTROLLER not in rec.roles or rec.ticks is None or not len(rec.ticks):
         have = ", ".join(rec.roles) or "nothing"
         raise UserError(f"{rec.paths[0]} has no controller data (it holds: {have}); {what} needs "
-                        "the controller's part of the session (the .controller.rrd written by "
+                        "the controller's part of the session (the .controller.raw written by "
                         "controller_target --record)", exit_code=2)
 
 

@@ -517,7 +517,8 @@ def merge_recording(cfg, *, scenario: str, exit_reason: str | None) -> Path | No
     n = RobotModel.from_config(type(cfg.robot)(model=cfg.robot.model)).n
     try:
         return merge_parts(path, n=n, recording_id=cfg.record.recording_id,
-                           extra={"scenario": scenario, "exit_reason": exit_reason})
+                           extra={"scenario": scenario, "exit_reason": exit_reason},
+                           on_note=lambda line: print(f"hil up: {line}", file=sys.stderr))
     except RecordError as exc:   # names the cause and the parts, which are kept
         print(f"hil up: warning: {exc}", file=sys.stderr)
         return None
