@@ -174,6 +174,25 @@ def test_events_static_and_end_markers_round_trip(recorded):
     assert rec.end["controller"]["telemetry_dropped"] == 0
 
 
+def test_the_raw_path_reads_back_what_the_rerun_writer_did(tmp_path):
+    """The same in-process lockstep session (300 ticks, a gain change), recorded through the
+    raw log, reads back bit for bit as it did through the rerun writer the raw log replaced
+    (commit 818be75): every series (float64 values, ticks, simulated times), wire frame,
+    event and static entry, read from the raw parts and from the merged file (digests in
+    hil_tests/fixtures/recording_old_path.json; wall times, pids and versions left out)."""
+    import json
+    from hil_tests.fixtures.make_recording_digests import TICKS as N, digests
+    want = json.loads((Path(__file__).parents[1] / "fixtures" / "recording_old_path.json")
+                      .read_text())
+    _, path, _, _, _ = recorded_session(tmp_path, ticks=N)
+    for source in ("raw parts", "merged"):
+        if source == "merged":
+            R.merge_parts(path, n=6, recording_id="test-session")
+        got = digests(read_session(path))
+        assert sorted(got) == sorted(want), source
+        assert [k for k in sorted(want) if got[k] != want[k]] == [], source
+
+
 def test_raw_batch_encoding_equals_the_codec():
     """Received frames are recorded by their fields and encoded by the conversion: the
     batch encoding is the codec's, frame for frame (raw and framed)."""
