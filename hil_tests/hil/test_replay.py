@@ -18,7 +18,7 @@ from hil.runners.inprocess import run_lockstep
 from hil_tests.programs import REPO, plant, program
 from protocol import encode
 import hil_recording as R
-from hil_config.schema import with_overrides
+from hil_config.schema import Config, with_overrides
 from hil_recording.reader import read_session
 
 
@@ -219,7 +219,7 @@ def test_export_npz_and_csv(session, tmp_path):
 def test_a_killed_controller_leaves_a_readable_recording_that_says_when(tmp_path):
     """Both programs by hand (no hil up, so no merge: replay reads the parts); SIGKILL the
     controller mid-session; the summary says cut short and when, and the recording reaches
-    to within about 100 ms of the kill."""
+    to within 20 ms plus one flush interval (10 ms) of the kill (docs/recording.md)."""
     session = tmp_path / "k.rrd"
     with plant("--record", str(session)) as p:
         with program("controller_target", "--connect", f"127.0.0.1:{p.port}", "--no-admin",
@@ -239,7 +239,9 @@ def test_a_killed_controller_leaves_a_readable_recording_that_says_when(tmp_path
     assert info["cut_short"] and info["cut_short_roles"] == ["controller"]
     assert len(info["files"]) == 2
     gap = killed_at - info["last_wall_time_s"]["controller"]
-    assert 0 <= gap <= 0.1, f"the recording ends {gap * 1e3:.0f} ms before the kill"
+    print(f"the controller's part ends {gap * 1e3:.1f} ms before the kill")
+    assert 0 <= gap <= 0.020 + Config().record.flush_interval_s, (
+        f"the recording ends {gap * 1e3:.0f} ms before the kill")
     assert rep["exit"].startswith("cut short: the controller's recording ends at t = ")
     assert rep["timing"]["ticks"] > 500 and rep["joints"][0]["rmse_rad"] > 0
     text = hil("replay", str(session)).stdout

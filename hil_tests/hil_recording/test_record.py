@@ -400,18 +400,30 @@ def test_merge_joins_every_part_with_the_blueprint_and_a_proxy_part(recorded, tm
 
 
 # ---------------------------------------------------------------- a killed process
-KILL_LOSS_BOUND_S = 0.100   # docs/recording.md: a SIGKILLed part reaches within 100 ms
+# docs/recording.md: a SIGKILLed program's raw log reaches within 20 ms plus one flush
+# interval (record.flush_interval_s, 10 ms) of the kill
+KILL_LOSS_BOUND_S = 0.020 + Config().record.flush_interval_s
+
+
+def raw_last_wall_s(part: Path) -> tuple[float, int]:
+    """(wall time of the last timed record, records cut off) of a raw log, read directly."""
+    from hil_recording import rawlog as RAW
+    log = RAW.open_raw(part)
+    last = -np.inf
+    for chunk in RAW.read_chunks(log):
+        for arr in chunk.fixed.values():
+            if "wall_s" in (arr.dtype.names or ()) and len(arr):
+                last = max(last, float(arr["wall_s"].max()))
+    return last, log.truncated_records
 
 
 @pytest.mark.timeout(90)
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
-def test_a_killed_plant_loses_at_most_100_ms_of_its_part(tmp_path, mode):
+def test_a_killed_plant_loses_at_most_30_ms_of_its_part(tmp_path, mode):
     """SIGKILL a recording plant mid-session, a client reading every state frame and
     answering each with a zero command (so the plant steps until the kill in both pacings):
-    its part, read back, reaches to within KILL_LOSS_BOUND_S (wall clock) of the last state
-    frame the plant sent before the kill. (Measured against the kill itself the gap also
-    holds the time the OS did not run the plant at all: up to 177 ms on the loaded 2-vCPU
-    VM, with nothing sent in that time either; docs/recording.md.)"""
+    its raw log's last record is within KILL_LOSS_BOUND_S (wall clock) of the kill, and
+    the log converts: hil replay reads it, cut short."""
     import threading
 
     session = tmp_path / "k.rrd"
@@ -446,18 +458,19 @@ def test_a_killed_plant_loses_at_most_100_ms_of_its_part(tmp_path, mode):
         p.proc.wait(5)
         sock.close()
         reader.join(5)
-    rec = read_session(session)
-    assert R.PLANT in rec.cut_short_roles
-    last_sample_s = float(rec.series["plant/q"].wall_time_s.max())
-    gap_s = killed_at - last_sample_s
-    # what the plant had produced: the client's last frame (a plant the OS did not run in
-    # its last moments produced nothing more to lose)
-    lost_s = frames["last_wall_s"] - last_sample_s
-    print(f"{mode}: the plant's part ends {gap_s * 1e3:.1f} ms before the kill, "
-          f"{lost_s * 1e3:.1f} ms before the last frame the client received")
-    assert 0 <= gap_s and lost_s <= KILL_LOSS_BOUND_S, (
-        f"the plant's part ends {gap_s * 1e3:.0f} ms before the kill and {lost_s * 1e3:.0f} ms "
-        "before the last state frame it sent")
+    part = R.part_path(session, R.PLANT)
+    last_s, cut = raw_last_wall_s(part)
+    gap_s = killed_at - last_s
+    lost_s = frames["last_wall_s"] - last_s   # against the last frame the client received
+    print(f"{mode}: the plant's raw log ends {gap_s * 1e3:.1f} ms before the kill, "
+          f"{lost_s * 1e3:.1f} ms before the last frame the client received; {cut} record(s) "
+          "cut off")
+    assert 0 <= gap_s <= KILL_LOSS_BOUND_S, (
+        f"the plant's raw log ends {gap_s * 1e3:.0f} ms before the kill ({lost_s * 1e3:.0f} ms "
+        "before the last state frame it sent)")
+    rec = read_session(session)                 # converted on the way
+    assert R.PLANT in rec.cut_short_roles and part in rec.no_footer
+    assert rec.last_wall_s(R.PLANT) == pytest.approx(last_s, abs=1e-6)   # every record read
 
 
 # ---------------------------------------------------------------- write errors
