@@ -76,6 +76,7 @@ class PartConverter:
         self.period_s = float(header["period_s"])
         self.stride = stride
         self._rows: dict[str, int] = {}
+        self._seen: dict[str, int] = {}   # rows met so far per stream (for the stride)
         self._drive_state = None
         self._safety_state = None
         self._tick_k = array("q")
@@ -159,11 +160,11 @@ class PartConverter:
                   for e, b in zip(enabled.tolist(), braked.tolist())]
         self._drive_state = self._state_changes(PLANT_DRIVE_STATE, self._drive_state, ticks,
                                                 sim, wall, labels)
-        m = self.stride
-        values = np.concatenate((r["values"].reshape(len(r), -1)[::m],
-                                 np.column_stack((enabled[::m], braked[::m])).astype(np.float64)),
+        m = self._pick(PLANT_STATE, len(r))
+        values = np.concatenate((r["values"].reshape(len(r), -1)[m],
+                                 np.column_stack((enabled[m], braked[m])).astype(np.float64)),
                                 axis=1)
-        self._scalars(PLANT_STATE, self._idx(ticks[::m], sim[::m], wall[::m]), values)
+        self._scalars(PLANT_STATE, self._idx(ticks[m], sim[m], wall[m]), values)
 
     def _arm(self, r: np.ndarray) -> None:
         rr = self.rr
@@ -196,21 +197,22 @@ class PartConverter:
         ks, ts, wall = cols["k"], cols["t_s"], cols["wall_s"]
         self._tick_k.extend(ks.tolist())
         self._tick_t.extend(ts.tolist())
-        m = self.stride
+        m = self._pick(CONTROLLER_TICK, len(ks))
         io = np.column_stack([ts] + [cols[c].astype(np.float64) for c in (
             "frame_row", "enable", "sampled", "stale_ticks", "lateness", "compute", "rtt")]
             + [duty])
-        self._scalars(CONTROLLER_TICK, self._idx(ks[::m], ts[::m], wall[::m]), io[::m])
+        self._scalars(CONTROLLER_TICK, self._idx(ks[m], ts[m], wall[m]), io[m])
         full = [p for p in parts if p[3]]
         if not full:
             return
         r = full[0][1]
-        vec = r["vec"].reshape(len(r), -1)[::m]          # (N, 8n): duty, counts, q, ...
+        m = self._pick(CONTROLLER_SIGNALS, len(r))
+        vec = r["vec"].reshape(len(r), -1)[m]            # (N, 8n): duty, counts, q, ...
         blk = {f"controller/{a}": vec[:, j * n:(j + 1) * n] for j, a in enumerate(CONTROLLER_ATTRS)}
         blk["controller/error"] = blk["controller/q_ref"] - blk["controller/q"]
         signals = np.concatenate([blk[b.name] for b in CONTROLLER_BLOCKS], axis=1)
-        self._scalars(CONTROLLER_SIGNALS, self._idx(r["k"][::m], r["t_s"][::m],
-                                                    r["wall_s"][::m]), signals)
+        self._scalars(CONTROLLER_SIGNALS, self._idx(r["k"][m], r["t_s"][m], r["wall_s"][m]),
+                      signals)
 
     def _at(self, ordinal: int) -> tuple[int, float]:
         """(k, t_s) of tick row ``ordinal`` (past the last: extrapolated by whole periods)."""
@@ -248,6 +250,12 @@ class PartConverter:
                 [r[7]["state"] for r in moves])
 
     # ------------------------------------------------------------------ common
+    def _pick(self, stream: str, count: int) -> slice:
+        """The rows of a batch of ``count`` to keep: every stride-th row of the stream."""
+        seen = self._seen.get(stream, 0)
+        self._seen[stream] = seen + count
+        return slice((-seen) % self.stride, count, self.stride)
+
     @staticmethod
     def _event_row(e: dict, k: int | None = None, t: float | None = None) -> tuple:
         """``(_, kind, text, tick, t_s, at, wall, data, level)``; a missing tick or time is
@@ -364,7 +372,8 @@ class LiveFeed:
     back and converted (every :data:`LIVE_STRIDE`-th telemetry row, no wire frames), sent
     to ``url`` at most every :data:`LIVE_PERIOD_S`. Runs in the writer thread."""
 
-    def __init__(self, header: dict, url: str, on_error: Callable[[str, BaseException], None]):
+    def __init__(self, header: dict, url: str, on_error: Callable[[str, BaseException], None],
+                 sink: Any = None):
         import rerun as rr
 
         self.rr = rr
@@ -375,7 +384,7 @@ class LiveFeed:
         self._last = 0.0
         self.failed = False
         try:
-            self.rec.set_sinks(rr.GrpcSink(url))
+            self.rec.set_sinks(sink if sink is not None else rr.GrpcSink(url))
             self.rec.send_blueprint(blueprint(int(header["n"])), make_active=False,
                                     make_default=True)
             self.conv = PartConverter(header, self.rec, stride=LIVE_STRIDE)

@@ -375,6 +375,44 @@ def test_viewer_web_serves_the_web_viewer_on_localhost(tmp_path):
     assert read_session(tmp_path / "w.rrd").roles == ["plant"]
 
 
+def test_a_live_viewer_gets_every_tenth_row_and_every_event(tmp_path, monkeypatch):
+    """--viewer: the writer thread converts what it wrote for the viewer (here a file sink in
+    place of the viewer's gRPC one): every LIVE_STRIDE-th telemetry and tick row, every
+    event and state change, no wire frames; the raw log itself is complete."""
+    import rerun as rr
+    from hil_recording import convert as CV
+    real = CV.LiveFeed.__init__
+    sinks = {}
+
+    def init(self, header, url, on_error, sink=None):
+        sinks[header["role"]] = tmp_path / f"live.{header['role']}.rrd"
+        real(self, header, url, on_error, sink=rr.FileSink(str(sinks[header["role"]])))
+    monkeypatch.setattr(CV.LiveFeed, "__init__", init)
+    monkeypatch.setattr(CV, "LIVE_PERIOD_S", 0.0)
+    cfg = Config()
+    session = tmp_path / "s.rrd"
+    kw = dict(recording_id="live", n=6, config_text=dumps(cfg), flush_interval_s=0.01,
+              viewer_url="rerun+http://127.0.0.1:9/proxy")
+    prec = R.PlantRecorder(path=R.part_path(session, "plant"), **kw)
+    crec = R.ControllerRecorder(path=R.part_path(session, "controller"), **kw)
+    run_lockstep(cfg, 0, max_steps=TICKS, recorders=(prec, crec))
+    crec.link_event("shutdown", "test ends")
+    for r in (crec, prec):
+        r.close()
+    assert prec.error is None and crec.error is None
+    live = read_session([sinks["plant"], sinks["controller"]])
+    full = read_session(session)
+    assert len(full.ticks) == TICKS
+    assert len(live.ticks) == len(range(0, TICKS, CV.LIVE_STRIDE))
+    np.testing.assert_array_equal(live.series["controller/q"].values,
+                                  full.series["controller/q"].values[::CV.LIVE_STRIDE])
+    np.testing.assert_array_equal(live.series["plant/q"].tick,
+                                  full.series["plant/q"].tick[::CV.LIVE_STRIDE])
+    assert [e.data for e in live.events] == [e.data for e in full.events]
+    assert live.columns[R.CONTROLLER_STATE]["state"] == full.columns[R.CONTROLLER_STATE]["state"]
+    assert not live.wire and len(full.wire) == 4
+
+
 def test_merge_joins_every_part_with_the_blueprint_and_a_proxy_part(recorded, tmp_path):
     """hil up merges the parts into one file; the fault proxy's part (events only) joins."""
     import shutil
