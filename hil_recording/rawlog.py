@@ -68,7 +68,6 @@ class Layout:
         return np.dtype([(name, dt, (count,)) if count > 1 else (name, dt)
                          for name, dt, count, _ in self.fields])
 
-    @functools.cache
     def scalar_struct(self) -> struct.Struct:
         """The record header and the leading scalar fields (vectors follow them)."""
         fmt = "<HHI"
@@ -82,7 +81,7 @@ class Layout:
         """Bytes on disk of one record (header, payload, padding)."""
         return REC_HEADER.size + _pad8(self.fixed_bytes + tail_bytes)
 
-    @functools.cache
+    @functools.cached_property
     def packer(self) -> "Packer":
         """What a producer needs to pack one record of this layout (fixed part)."""
         st = self.scalar_struct()
@@ -224,7 +223,7 @@ class RawLogWriter:
 
     def append_tail(self, layout: Layout, fixed: tuple, tail: bytes) -> None:
         """Append a record of ``layout`` (scalar fields only) with a variable tail."""
-        st = layout.packer().st
+        st = layout.packer.st
         length = layout.fixed_bytes + len(tail)
         size = 8 + ((length + 7) & ~7)
         with self.lock:

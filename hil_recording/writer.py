@@ -20,8 +20,6 @@ from typing import Any
 
 import numpy as np
 
-from hil_timing.clock import set_switch_interval
-
 from hil_recording import rawlog as RAW
 from hil_recording.layout import APP_ID, CONTROLLER, PLANT, PROXY, part_path, recording_id_for
 
@@ -142,14 +140,14 @@ class RecordWriter:
         if viewer_url:
             from hil_recording.convert import LiveFeed
 
-            self.live = LiveFeed(self.header, viewer_url, self._fail)
+            self.live = LiveFeed(self.header, viewer_url, self._live_failed)
         self.log = RAW.RawLogWriter(self.path, self.header, flush_interval_s=flush_interval_s,
                                     on_error=self._fail, mark=self._mark,
                                     on_written=self.live.feed if self.live else None,
                                     before_take=self._before_take, name=f"record-{self.role}")
-        # the control thread must not wait 5 ms (CPython's default) for the GIL when it
-        # wakes up while the writer holds it: the programs' switch interval (100 us) applies
-        set_switch_interval()
+        # (no GIL switch interval of its own: the writer holds the GIL for microseconds --
+        # a block swap; os.write releases it -- so a control thread never waits behind it,
+        # and a process keeps the interval its program chose)
 
     # ------------------------------------------------------------------ hooks
     def event(self, kind: str, text: str, t_s: float | None = None, *, tick: int | None = None,
@@ -199,6 +197,14 @@ class RecordWriter:
         log.error("recording stopped: %s; the session goes on without it (the part holds it up "
                   "to %s); %s", self.error,
                   f"t = {t:.3f} s simulated" if t is not None else "its start", todo)
+
+    def _live_failed(self, what: str, exc: BaseException) -> None:
+        """The live viewer's stream failed: with a file, the recording goes on without it."""
+        if self.path is None:
+            self._fail(what, exc)
+            return
+        log.warning("live viewer stopped: %s to %s failed (%s); the recording to %s goes on",
+                    what, self.viewer_url, exc, self.path)
 
     def status(self) -> dict:
         """Where this part stands, for the program's report: ``ok`` (no write error),
@@ -273,7 +279,7 @@ class PlantRecorder(RecordWriter):
         self._samples = 0
         super().__init__(**kw)
         lays = self.layouts
-        self._state, self._got, self._arm = (lays[k].packer() for k in (
+        self._state, self._got, self._arm = (lays[k].packer for k in (
             RAW.STATE, RAW.COMMAND_RECEIVED, RAW.ARM))
         self._sent = lays[RAW.STATE_SENT]
         self._n6 = 6 * self.n
@@ -389,7 +395,7 @@ class ControllerRecorder(RecordWriter):
         self._t = 0.0
         super().__init__(**kw)
         lays = self.layouts
-        self._tick, self._duty, self._rx = (lays[k].packer() for k in (
+        self._tick, self._duty, self._rx = (lays[k].packer for k in (
             RAW.TICK, RAW.TICK_DUTY, RAW.STATE_RECEIVED))
         self._tx = lays[RAW.COMMAND_SENT]
         self._n8 = 8 * self.n
