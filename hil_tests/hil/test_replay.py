@@ -234,7 +234,10 @@ def test_a_killed_controller_leaves_a_readable_recording_that_says_when(tmp_path
         assert p.stop(signal.SIGINT) == 0
     r = hil("replay", str(session), "--json")
     assert r.returncode == 0, r.stderr
+    assert "hil replay: converting the raw parts k.plant.raw, k.controller.raw (the session " \
+           "was not merged" in r.stderr
     rep = json.loads(r.stdout)
+    assert json.loads(hil("replay", str(tmp_path), "--json").stdout) == rep   # the directory
     info = rep["recording"]
     assert info["cut_short"] and info["cut_short_roles"] == ["controller"]
     assert len(info["files"]) == 2

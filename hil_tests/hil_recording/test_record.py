@@ -267,6 +267,25 @@ def test_a_file_cut_mid_message_reads_up_to_its_last_complete_message(recorded, 
     assert rec.last_time_s("controller") >= rec.ticks["t_s"][-1]
 
 
+def test_the_merge_converts_a_killed_part_and_says_so_in_one_line(recorded, tmp_path):
+    """hil up's merge meets a raw part without its end record (its program was SIGKILLed,
+    cut mid-record): it converts what is there, names the part, where it ends and the
+    record it ignored, in one line; the merged session reads back cut short."""
+    import shutil
+    _, path, _, _, _, _ = recorded
+    session = tmp_path / "m.rrd"
+    shutil.copy(R.part_path(path, "plant"), R.part_path(session, "plant"))
+    data = R.part_path(path, "controller").read_bytes()
+    R.part_path(session, "controller").write_bytes(data[: (len(data) // 2) // 8 * 8 + 4])
+    notes = []
+    R.merge_parts(session, n=6, recording_id="test-session", on_note=notes.append)
+    rec = read_session(session)
+    assert rec.cut_short_roles == ["controller"] and 0 < len(rec.ticks) < TICKS
+    assert notes == [f"the controller's raw log {R.part_path(session, 'controller')} has no end "
+                     f"record (the program was killed?): converted up to t = "
+                     f"{rec.ticks['t_s'][-1]:.3f} s simulated; 1 record cut off at the end ignored"]
+
+
 @pytest.mark.parametrize("content,message", [
     (b"hello", "is not a readable rerun recording"),
     (b"RRF2" + bytes(64), "is not a readable rerun recording"),
