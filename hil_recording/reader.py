@@ -285,8 +285,6 @@ def _batches(stream):
 def _truncated(path: Path, out: SessionRecording):
     """A file cut in the middle of a message (killed while writing): read a copy of it up
     to the last complete message."""
-    from rerun.chunk import RrdReader
-
     data = path.read_bytes()
     pos = _FILE_HEADER_BYTES
     while pos + _MSG_HEADER.size <= len(data):
