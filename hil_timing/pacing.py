@@ -7,7 +7,9 @@ to go next. Three policies:
   accumulates drift); an overrun (an iteration that ends after the next deadline) is
   handled as ros2_control does: the missed cycles are counted (``overruns``), the deadline
   skips forward to the next one in the future, and a warning is logged at most once per
-  ``warn_interval_s`` (default 1 s).
+  ``warn_interval_s`` (default 1 s). With ``gc`` (``hil_timing.realtime.GcBetweenDeadlines``,
+  automatic collection off) the young generation is collected before the sleep to a
+  release when the slack allows.
 * :class:`SimulatedRealtime`: the same deadlines on a :class:`~hil_timing.clock.SimClock`
   (the in-process fault runs): release ``k`` is at exactly ``k T``, computing takes no
   time, so there are no overruns; deterministic.
@@ -39,8 +41,11 @@ class Periodic:
     """Absolute deadlines ``t0 + k T`` on ``clock`` (RealClock or SimClock)."""
 
     def __init__(self, clock, period_s: float, *, warn_interval_s: float = 1.0,
-                 logger: logging.Logger | None = None) -> None:
+                 logger: logging.Logger | None = None, gc=None) -> None:
         self.clock = clock
+        # hil_timing.realtime.GcBetweenDeadlines (automatic collection off): collects the
+        # young generation before the sleep to a release, when the slack allows
+        self.gc = gc
         self.period_s = period_s
         self.warn_interval_s = warn_interval_s
         self.log = logger or log
@@ -59,6 +64,8 @@ class Periodic:
     def release(self, k: int) -> Release:
         """Sleep to iteration ``k``'s deadline; its release."""
         deadline = self.t0 + k * self.period_s
+        if self.gc is not None:
+            self.gc.maybe_collect(deadline - self.clock.now())
         now = self.clock.sleep_until(deadline)
         return Release(now, now - self.t0, now - deadline)
 

@@ -1,0 +1,179 @@
+"""Real-time settings (hil_timing/realtime.py): which CPU each time-critical thread gets, the
+config keys' messages, SCHED_FIFO's refusal line, the collector between deadlines."""
+
+from __future__ import annotations
+
+import gc
+import logging
+import os
+import sys
+import threading
+
+import pytest
+
+from hil_config.schema import ConfigError, loads
+from hil_timing import realtime as R
+from hil_timing.clock import SimClock
+from hil_timing.pacing import Periodic
+
+linux_2cpus = pytest.mark.skipif(not sys.platform.startswith("linux") or len(R.usable_cpus()) < 2,
+                                 reason="per-thread affinity needs Linux and 2 CPUs")
+
+
+@pytest.fixture
+def gc_off():
+    """Automatic collection off for the test (what the plan does), back on after it."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
+def test_auto_gives_the_two_programs_different_cpus_and_the_side_threads_the_rest():
+    two, four = [0, 1], [0, 1, 2, 3]
+    assert R.critical_cpu("auto", "controller", two) == 1
+    assert R.critical_cpu("auto", "plant", two) == 0
+    c = R.plan("controller", "auto", 0, "python", other_cpu="auto", cpus=two)
+    assert (c.cpu, set(c.side_cpus)) == (1, {0})        # 2 CPUs: off its own only
+    c = R.plan("controller", "auto", 0, "python", other_cpu="auto", cpus=four)
+    p = R.plan("plant", "auto", 0, "python", other_cpu="auto", cpus=four)
+    assert (c.cpu, p.cpu) == (3, 2)
+    assert set(c.side_cpus) == set(p.side_cpus) == {0, 1}   # off both time-critical CPUs
+    assert R.plan("plant", 3, 0, "python", other_cpu=3, cpus=four).side_cpus == {0, 1, 2}
+
+
+def test_one_cpu_or_none_pins_nothing():
+    assert R.critical_cpu("auto", "controller", [0]) is None
+    assert R.critical_cpu("none", "plant", [0, 1]) is None
+    p = R.plan("plant", "none", 0, "python", cpus=[0, 1])
+    assert p.cpu is None and not p.side_cpus
+
+
+def test_a_cpu_the_process_may_not_use_is_refused_with_the_key_and_the_usable_cpus():
+    with pytest.raises(ValueError, match=r"controller\.cpu = 7: this process may run on CPU\(s\) "
+                                         r"0, 1 only"):
+        R.plan("controller", 7, 0, "python", cpus=[0, 1])
+
+
+@pytest.mark.parametrize("text, why", [
+    ("[controller]\ncpu = -1", r"controller\.cpu = -1: expected 'auto', 'none' or a CPU number"),
+    ("[plant]\ncpu = 'any'", r"plant\.cpu = 'any': expected 'auto', 'none' or a CPU number"),
+    ("[plant]\ncpu = true", r"plant\.cpu = True: expected"),
+    ("[controller]\nrt_priority = 100", r"controller\.rt_priority = 100: expected a value <= 99"),
+    ("[plant]\ngc = 'off'", r"plant\.gc = 'off': expected one of 'between_deadlines', 'python'"),
+])
+def test_the_keys_are_validated_with_clear_messages(text, why):
+    with pytest.raises(ConfigError, match=why):
+        loads(text)
+
+
+def test_the_keys_default_to_auto_fifo_10_and_the_collector_between_deadlines():
+    cfg = loads("[controller]\ncpu = 1\n[plant]\ncpu = 'none'\nrt_priority = 0")
+    assert (cfg.controller.cpu, cfg.plant.cpu, cfg.plant.rt_priority) == (1, "none", 0)
+    d = loads("")
+    assert (d.controller.cpu, d.controller.rt_priority, d.controller.gc) == \
+        ("auto", 10, "between_deadlines")
+    assert (d.plant.cpu, d.plant.rt_priority, d.plant.gc) == ("auto", 10, "between_deadlines")
+
+
+def test_fifo_refused_says_so_once_and_the_thread_keeps_normal_scheduling(monkeypatch, caplog):
+    def refuse(*_):
+        raise PermissionError(1, "Operation not permitted")
+    monkeypatch.setattr(R.os, "sched_setscheduler", refuse, raising=False)
+    p = R.plan("plant", "none", 20, "python", cpus=[0, 1])
+    with caplog.at_level(logging.WARNING, logger="realtime"):
+        p.enter_critical()
+    assert not p.fifo
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 1 and "SCHED_FIFO 20 not permitted (Operation not permitted)" in lines[0]
+    assert "plant.rt_priority = 0" in lines[0]
+    assert p.spin_cap(1e-3, 200e-6) == 1e-3     # no FIFO: the busy-wait as configured
+
+
+def test_under_fifo_the_busy_wait_leaves_most_of_the_period_asleep():
+    p = R.Plan("plant", fifo=True)
+    assert p.spin_cap(1e-3, 200e-6) == pytest.approx(R.FIFO_MAX_SPIN_FRACTION * 200e-6)
+    assert p.spin_cap(1e-4, 1e-3) == 1e-4      # already short enough
+
+
+@linux_2cpus
+def test_enter_pins_the_thread_moves_the_others_off_and_leave_undoes_it():
+    cpus = R.usable_cpus()
+    p = R.plan("controller", "auto", 0, "between_deadlines", other_cpu="auto")
+    side_ready, stop = threading.Event(), threading.Event()
+    side = threading.Thread(target=lambda: (side_ready.set(), stop.wait(10)), name="side")
+    side.start()
+    side_ready.wait(5)
+    seen = {}
+
+    def critical():
+        p.enter_critical()
+        seen["mine"] = os.sched_getaffinity(0)
+        seen["side"] = os.sched_getaffinity(side.native_id)
+        seen["gc"] = gc.isenabled()
+        p.leave_critical()
+        seen["mine_after"] = os.sched_getaffinity(0)
+        seen["side_after"] = os.sched_getaffinity(side.native_id)
+
+    was = gc.isenabled()
+    try:
+        t = threading.Thread(target=critical)
+        t.start()
+        t.join(10)
+    finally:
+        stop.set()
+        side.join(5)
+    assert seen["mine"] == {cpus[-1]} and cpus[-1] not in seen["side"]
+    assert seen["gc"] is False and gc.isenabled() is was
+    assert seen["mine_after"] == seen["side_after"] == set(cpus)
+    assert "cpu %d" % cpus[-1] in p.describe()
+
+
+def test_the_young_generation_is_collected_only_with_slack_for_it(gc_off):
+    g = R.GcBetweenDeadlines(threshold=100)
+    gc.collect()
+    assert not g.maybe_collect(1.0)                 # nothing due
+    junk = [[] for _ in range(200)]                 # 200 new containers: due
+    assert not g.maybe_collect(g.longest_s)         # not enough slack: the deadline first
+    assert g.maybe_collect(g.longest_s + g.margin_s + 1e-3)
+    assert g.collections == 1 and gc.get_count()[0] < 100
+    del junk
+
+
+def test_without_slack_a_collection_is_forced_once_far_behind(gc_off):
+    g = R.GcBetweenDeadlines(threshold=10, force_factor=5)
+    gc.collect()
+    junk = [[] for _ in range(60)]
+    assert g.maybe_collect(0.0) and g.forced == 1
+    del junk
+
+
+def test_every_gen1_every_th_collection_is_of_generation_1(gc_off, monkeypatch):
+    gens = []
+    monkeypatch.setattr(R.gc, "collect", lambda gen=2: gens.append(gen) or 0)
+    monkeypatch.setattr(R.gc, "get_count", lambda: (1000, 0, 0))
+    g = R.GcBetweenDeadlines(gen1_every=3)
+    for _ in range(8):
+        g.maybe_collect(1.0)
+    assert gens == [0, 0, 0, 1, 0, 0, 0, 1]
+
+
+def test_periodic_collects_before_the_sleep_to_a_release(gc_off):
+    class Collector:
+        def __init__(self):
+            self.slacks = []
+
+        def maybe_collect(self, slack_s):
+            self.slacks.append(slack_s)
+            return False
+
+    clock, col = SimClock(), Collector()
+    p = Periodic(clock, 1e-3, gc=col)
+    p.start()
+    p.release(0)
+    clock.advance(0.3e-3)
+    p.release(1)
+    assert col.slacks == [pytest.approx(0.0), pytest.approx(0.7e-3)]

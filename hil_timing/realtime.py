@@ -1,0 +1,295 @@
+"""Real-time settings of a process and its threads: the garbage collector out of the loop,
+CPU pinning and SCHED_FIFO for the one time-critical thread of each program.
+
+A realtime session runs two time-critical threads: the controller's tick thread and the
+plant's physics thread. Each program builds a :class:`Plan` from its config keys at start-up
+(``controller.cpu`` / ``plant.cpu``, ``controller.rt_priority`` / ``plant.rt_priority``,
+``controller.gc`` / ``plant.gc``; :func:`plan` validates them against the machine) and its
+time-critical thread calls :meth:`Plan.enter_critical` once, as it starts:
+
+* **CPU pinning** (``cpu``: "auto" | a CPU number | "none"). "auto": with >= 2 CPUs in the
+  process's affinity mask, the controller's tick thread gets the last one and the plant's
+  physics thread the one before (both programs apply the same rule, so they never share a
+  core); with one CPU nothing is pinned. Every other thread of the process (the admin
+  server, the recorder's writer, the plant's asyncio loop) is moved off the time-critical
+  CPUs (off both programs' if that leaves one, else off its own program's), and so is any
+  thread created later by them (threads inherit their creator's mask).
+* **SCHED_FIFO** (``rt_priority``: 1-99; 0 = normal scheduling) for the time-critical
+  thread where the OS permits it (Linux as root or with CAP_SYS_NICE); one log line says
+  when it does not. A SCHED_FIFO thread must sleep every cycle: a thread that spins
+  without sleeping is throttled by the kernel (``sched_rt_runtime_us``: 50 ms of every
+  second) and starves everything else on its core, so :meth:`Plan.spin_cap` bounds the
+  busy-wait of the clock to :data:`FIFO_MAX_SPIN_FRACTION` of the period under it.
+* **The garbage collector** (``gc``: "between_deadlines" | "python"). "between_deadlines":
+  at :meth:`Plan.enter_critical` everything allocated so far (modules, the model, the JIT's
+  objects) is collected once and frozen (``gc.freeze``: never scanned again), automatic
+  collection is disabled, and the time-critical loop collects the young generation itself,
+  between deadlines, when there is slack for it (:class:`GcBetweenDeadlines`). "python":
+  CPython's automatic collector, which runs whenever allocations cross its threshold, i.e.
+  in the middle of a tick.
+
+Everything here is best effort outside Linux (no affinity, no SCHED_FIFO: the plan says so
+and the program runs as before).
+"""
+
+from __future__ import annotations
+
+import gc
+import logging
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+
+log = logging.getLogger("realtime")
+
+CPU_CHOICES = ("auto", "none")
+GC_MODES = ("between_deadlines", "python")
+ROLES = ("controller", "plant")
+# "auto": the time-critical thread of each role on this CPU of the sorted usable ones
+_AUTO_INDEX = {"controller": -1, "plant": -2}
+
+FIFO_MAX_SPIN_FRACTION = 0.5
+"""Under SCHED_FIFO the clock busy-waits at most this fraction of the period before a
+release: the thread then sleeps the rest of every period (no RT throttling, the core's other
+threads run)."""
+
+
+def usable_cpus() -> list[int]:
+    """The CPUs this process may run on (sorted; the calling thread's mask, so ask before
+    pinning); [] where the OS does not say."""
+    try:
+        return sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):   # pragma: no cover - not Linux
+        return []
+
+
+def critical_cpu(setting, role: str, cpus: list[int] | None = None) -> int | None:
+    """The CPU ``role``'s time-critical thread is pinned to, for the config value
+    ``setting`` ("auto", "none" or a CPU number), or None (not pinned). ValueError, with
+    the key and the usable CPUs, for a CPU this process may not run on."""
+    cpus = usable_cpus() if cpus is None else cpus
+    if setting == "none" or not cpus:
+        return None
+    if setting == "auto":
+        return cpus[_AUTO_INDEX[role]] if len(cpus) >= 2 else None
+    if setting not in cpus:
+        raise ValueError(f"{role}.cpu = {setting!r}: this process may run on CPU(s) "
+                         f"{', '.join(map(str, cpus))} only (its affinity mask); give one of "
+                         "them, 'auto' or 'none'")
+    return int(setting)
+
+
+class GcBetweenDeadlines:
+    """Young-generation collections, run by the time-critical loop between deadlines.
+
+    With automatic collection disabled the loop calls :meth:`maybe_collect` with the time
+    left before its next deadline; a collection runs when the young generation holds
+    ``threshold`` new objects (CPython's own default, 700) and the slack exceeds the
+    longest collection seen so far plus ``margin_s``: a collection never makes a deadline
+    late. Generation 1 is collected instead of 0 every ``gen1_every`` collections (as
+    CPython does); the old generation never (what start-up made is frozen; what the
+    running session leaves as cyclic garbage is young). If there is never slack (an
+    overloaded machine), a collection runs anyway once ``force_factor`` x ``threshold``
+    objects wait, so that memory stays bounded.
+    """
+
+    __slots__ = ("threshold", "gen1_every", "margin_s", "force_at", "collections",
+                 "forced", "longest_s", "_young", "_perf")
+
+    def __init__(self, threshold: int = 700, gen1_every: int = 10, margin_s: float = 50e-6,
+                 force_factor: int = 100) -> None:
+        self.threshold = threshold
+        self.gen1_every = gen1_every
+        self.margin_s = margin_s
+        self.force_at = threshold * force_factor
+        self.collections = 0
+        self.forced = 0
+        self.longest_s = 100e-6      # until measured: a young collection takes ~10-100 us
+        self._young = 0
+        self._perf = time.perf_counter
+
+    def maybe_collect(self, slack_s: float) -> bool:
+        """Collect if due and ``slack_s`` (time to the next deadline) allows; True if it did."""
+        pending = gc.get_count()[0]
+        if pending < self.threshold:
+            return False
+        if slack_s < self.longest_s + self.margin_s:
+            if pending < self.force_at:
+                return False
+            self.forced += 1
+        gen = 1 if self._young >= self.gen1_every else 0
+        self._young = 0 if gen else self._young + 1
+        t = self._perf()
+        gc.collect(gen)
+        took = self._perf() - t
+        if took > self.longest_s:
+            self.longest_s = took
+        self.collections += 1
+        return True
+
+
+@dataclass
+class Plan:
+    """One program's real-time settings, resolved; :meth:`enter_critical` applies them."""
+
+    role: str
+    cpu: int | None = None                 # the time-critical thread's CPU (None: not pinned)
+    side_cpus: frozenset = frozenset()     # every other thread's CPUs (empty: not pinned)
+    rt_priority: int = 0                   # SCHED_FIFO priority (0: normal scheduling)
+    gc_mode: str = "python"
+    all_cpus: frozenset = frozenset()      # the process's affinity mask before the plan
+    fifo: bool = False                     # SCHED_FIFO in force (after enter_critical)
+    pinned: bool = False                   # the critical thread is pinned (after enter_critical)
+    gc: GcBetweenDeadlines | None = None   # "between_deadlines": the loop's collector
+    notes: list = field(default_factory=list)   # what could not be applied, and why
+    _moved: list = field(default_factory=list)  # native ids whose affinity was changed
+    _gc_was_enabled: bool = False
+
+    def enter_critical(self) -> "Plan":
+        """Called by the time-critical thread itself, once: pin it (and move the process's
+        other threads off its CPU), SCHED_FIFO, the collector out of the loop."""
+        tid = threading.get_native_id()
+        if self.cpu is not None:
+            self.pinned = _set_affinity(tid, {self.cpu}, self.notes, "the time-critical thread")
+            if self.pinned:
+                self._moved.append(tid)
+            if self.pinned and self.side_cpus:
+                for native in _other_threads(tid):
+                    if _set_affinity(native, self.side_cpus, None, ""):
+                        self._moved.append(native)
+        if self.rt_priority > 0:
+            self.fifo = _set_fifo(tid, self.rt_priority, self.notes, self.role)
+        if self.gc_mode == "between_deadlines":
+            self._gc_was_enabled = gc.isenabled()
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+            self.gc = GcBetweenDeadlines()
+        log.debug("%s", self.describe())
+        return self
+
+    def leave_critical(self) -> None:
+        """Called by the time-critical thread when its loop has ended (a process that goes
+        on, e.g. an in-process bench): normal scheduling, every thread moved back to all
+        usable CPUs, automatic collection as it was."""
+        if self.fifo:
+            try:
+                os.sched_setscheduler(threading.get_native_id(), os.SCHED_OTHER, os.sched_param(0))
+            except OSError:   # pragma: no cover - we could set it, so we can reset it
+                pass
+            self.fifo = False
+        cpus = set(self.all_cpus)
+        for native in self._moved:
+            try:
+                os.sched_setaffinity(native, cpus)
+            except OSError:   # the thread has ended
+                pass
+        self._moved.clear()
+        if self.gc is not None:
+            g = self.gc
+            log.debug("%s: %d young collections between deadlines (%d forced, longest %.0f us), "
+                     "%d objects waiting", self.role, g.collections, g.forced, g.longest_s * 1e6,
+                     gc.get_count()[0])
+            gc.unfreeze()
+            if self._gc_was_enabled:
+                gc.enable()
+            self.gc = None
+
+    def spin_cap(self, spin_s: float, period_s: float) -> float:
+        """The clock's busy-wait for a loop of ``period_s``: ``spin_s``, bounded under
+        SCHED_FIFO to :data:`FIFO_MAX_SPIN_FRACTION` of the period (module docstring)."""
+        return min(spin_s, FIFO_MAX_SPIN_FRACTION * period_s) if self.fifo else spin_s
+
+    def describe(self) -> str:
+        cpu = f"cpu {self.cpu}" if self.pinned else "not pinned"
+        side = (f", other threads on {','.join(map(str, sorted(self.side_cpus)))}"
+                if self.pinned and self.side_cpus else "")
+        sched = f"SCHED_FIFO {self.rt_priority}" if self.fifo else "normal scheduling"
+        gcm = "gc frozen, young generation between deadlines" if self.gc is not None else "gc automatic"
+        return f"{self.role} time-critical thread: {cpu}{side}, {sched}, {gcm}"
+
+    def as_dict(self) -> dict:
+        return {"cpu": self.cpu if self.pinned else None, "fifo_priority": self.rt_priority
+                if self.fifo else 0, "gc": self.gc_mode,
+                "gc_collections": self.gc.collections if self.gc is not None else None,
+                "notes": list(self.notes)}
+
+
+def plan(role: str, cpu, rt_priority: int, gc_mode: str, *, other_cpu=None,
+         cpus: list[int] | None = None) -> Plan:
+    """The plan for ``role`` ("controller" or "plant") from its keys; ``other_cpu``: the
+    other program's ``cpu`` setting (the side threads keep off its CPU too if that leaves
+    one). ValueError for a CPU the process may not use or an unknown gc mode."""
+    if role not in ROLES:
+        raise ValueError(f"role {role!r}: expected one of {', '.join(ROLES)}")
+    if gc_mode not in GC_MODES:
+        raise ValueError(f"{role}.gc = {gc_mode!r}: expected one of "
+                         + ", ".join(repr(m) for m in GC_MODES))
+    cpus = usable_cpus() if cpus is None else cpus
+    mine = critical_cpu(cpu, role, cpus)
+    side: frozenset = frozenset()
+    if mine is not None:
+        other = _other_cpu(other_cpu, role, cpus)
+        side = frozenset(cpus) - {mine, other}
+        if not side:
+            side = frozenset(cpus) - {mine}
+    return Plan(role, mine, side, int(rt_priority), gc_mode, frozenset(cpus))
+
+
+def plan_for(role: str, own, other) -> Plan:
+    """:func:`plan` from config sections: ``own`` (``cfg.controller`` or ``cfg.plant``: its
+    ``cpu``, ``rt_priority``, ``gc``) and ``other`` (the other program's section)."""
+    return plan(role, own.cpu, own.rt_priority, own.gc, other_cpu=other.cpu)
+
+
+def _other_cpu(setting, role: str, cpus: list[int]) -> int | None:
+    other = ROLES[1 - ROLES.index(role)]
+    try:
+        return critical_cpu(setting, other, cpus) if setting is not None else None
+    except ValueError:
+        return None   # the other program says so itself
+
+
+def _other_threads(tid: int) -> list[int]:
+    """The native ids of the process's other threads: every task of the process on Linux
+    (also those Python did not start: a library's worker threads), else Python's."""
+    try:
+        ids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        ids = [t.native_id for t in threading.enumerate() if t.native_id is not None]
+    return [t for t in ids if t != tid]
+
+
+def _set_affinity(tid: int, cpus: set | frozenset, notes: list | None, what: str) -> bool:
+    try:
+        os.sched_setaffinity(tid, cpus)
+        return True
+    except (AttributeError, OSError) as exc:   # (a thread that ended meanwhile: ESRCH)
+        if notes is not None:
+            notes.append(f"{what} not pinned to CPU(s) {sorted(cpus)}: {_why(exc)}")
+            log.warning("%s", notes[-1])
+        return False
+
+
+def _set_fifo(tid: int, priority: int, notes: list, role: str) -> bool:
+    try:
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (AttributeError, OSError) as exc:
+        text = (f"{role}: SCHED_FIFO {priority} not permitted ({_why(exc)}); the time-critical "
+                f"thread keeps normal scheduling (run as root or with CAP_SYS_NICE, or set "
+                f"{role}.rt_priority = 0 to silence this)")
+        notes.append(text)
+        log.warning("%s", text)
+        return False
+
+
+def _why(exc: BaseException) -> str:
+    if isinstance(exc, AttributeError):
+        return "not supported on this OS"
+    return getattr(exc, "strerror", None) or str(exc)
+
+
+__all__ = ["CPU_CHOICES", "FIFO_MAX_SPIN_FRACTION", "GC_MODES", "GcBetweenDeadlines", "Plan",
+           "critical_cpu", "plan", "plan_for", "usable_cpus"]
