@@ -27,6 +27,7 @@ from __future__ import annotations
 from hil_config.schema import Config
 from hil_timing.clock import RealClock, SimClock, reduce_timer_slack
 from hil_timing.pacing import Lockstep, Periodic, SimulatedRealtime
+from hil_timing.realtime import Plan
 
 from controller_target.driver import LockstepDriver, RealtimeDriver
 from controller_target.link import PlantLink
@@ -37,8 +38,11 @@ __all__ = ["Executive", "TickStats"]
 
 class Executive(ControllerLoop):
     def __init__(self, cfg: Config, firmware, link: PlantLink, admin=None, recorder=None,
-                 trace=None, **kw) -> None:
+                 trace=None, *, rt_plan: Plan | None = None, **kw) -> None:
         super().__init__(cfg, firmware, link, admin, recorder, trace, **kw)
+        # realtime on the wall clock: the tick thread's CPU, SCHED_FIFO and garbage
+        # collection (hil_timing/realtime.py), applied when the loop starts
+        self.rt_plan = rt_plan
 
     # ------------------------------------------------------------------ lockstep
     def run_lockstep(self, duration_s: float) -> str:
@@ -60,14 +64,23 @@ class Executive(ControllerLoop):
             return self.run_realtime_body(self._pacing(), RealtimeDriver(self.cfg), duration_s)
         finally:
             self.stats.wall_s = self.clock.now() - t_start
+            if self.rt_plan is not None:
+                self.rt_plan.leave_critical()
 
     def _pacing(self):
         if isinstance(self.clock, SimClock):
             return SimulatedRealtime(self.clock, self.period_s)
         reduce_timer_slack()
+        spin_s = self.cfg.controller.wake_spin_s
+        gc = None
+        if self.rt_plan is not None:
+            # this (the tick) thread: pinned, SCHED_FIFO, the collector out of the loop;
+            # under SCHED_FIFO the busy-wait is bounded (the thread sleeps every period)
+            plan = self.rt_plan.enter_critical()
+            spin_s, gc = plan.spin_cap(spin_s, self.period_s), plan.gc
         # On a VM an idle vCPU halts; waking it costs hundreds of microseconds of lateness
         # (sometimes ms) and makes the next tick 2-3x slower; controller.wake_spin_s >=
         # the period keeps the core awake (docs/benchmarks.md). The spin yields the core
         # to anything runnable until 50 us before the release.
-        self.clock = RealClock(spin_s=self.cfg.controller.wake_spin_s, yield_until_s=50e-6)
-        return Periodic(self.clock, self.period_s)
+        self.clock = RealClock(spin_s=spin_s, yield_until_s=50e-6)
+        return Periodic(self.clock, self.period_s, gc=gc)

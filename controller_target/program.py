@@ -9,6 +9,7 @@ from protocol import describe_sizes
 from hil_config.schema import Config, dumps
 from hil_recording import ControllerRecorder, destination, open_recorder
 from hil_timing.clock import set_switch_interval
+from hil_timing.realtime import plan_for
 from robot_model import RobotModel
 
 from controller_target import token as session_token
@@ -36,6 +37,10 @@ def nominal_model(cfg: Config) -> RobotModel:
 class Program:
     def __init__(self, cfg: Config, *, admin: bool = True) -> None:
         self.cfg = cfg
+        # realtime: the tick thread's CPU, scheduling and collector (checked here: a CPU
+        # this process may not use is an error at start-up, ValueError)
+        self.rt_plan = (plan_for("controller", cfg.controller, cfg.plant)
+                        if cfg.link.mode == "realtime" else None)
         self.model = nominal_model(cfg)
         self.firmware = Firmware(cfg, self.model)
         lc = cfg.link
@@ -69,7 +74,7 @@ class Program:
                 self.close_recording({"exit": "admin port unavailable"})
                 raise
         self.executive = Executive(cfg, self.firmware, self.link, self.admin, self.recorder,
-                                   trace=self.trace)
+                                   trace=self.trace, rt_plan=self.rt_plan)
 
     def ready_line(self) -> str:
         lc = self.cfg.link

@@ -55,6 +55,25 @@ def _section(cls: type) -> Any:
     return field(default_factory=cls, metadata=dict(doc=cls.__doc__ or "", kind="section"))
 
 
+# the real-time keys of the two programs' time-critical threads (hil_timing/realtime.py)
+def _cpu_opt(thread: str, auto: str) -> Any:
+    return _opt("auto", f"realtime: the CPU the {thread} is pinned to; 'auto' = with >= 2 "
+                f"CPUs {auto}; 'none' = not pinned; a number = that CPU", kind="cpu")
+
+
+def _rt_priority_opt(thread: str) -> Any:
+    return _opt(10, f"realtime: SCHED_FIFO priority of the {thread} where the OS permits it "
+                "(root or CAP_SYS_NICE; one log line when not); 0 = normal scheduling",
+                ge=0, le=99)
+
+
+def _gc_opt(thread: str) -> Any:
+    return _opt("between_deadlines", "realtime: 'between_deadlines' = the objects of start-up "
+                "frozen, automatic garbage collection off, the young generation collected by "
+                f"the {thread} when there is slack before its next deadline; 'python' = "
+                "CPython's automatic collector", choices=("between_deadlines", "python"))
+
+
 # ---------------------------------------------------------------- sections
 @dataclass(frozen=True)
 class RobotConfig:
@@ -118,6 +137,10 @@ class PlantConfig:
                               "keeps its core (a sleeping thread on a VM wakes 2-10 ms late "
                               "several times a second, see docs/benchmarks.md)", unit="s",
                               ge=0.0)
+    cpu: Any = _cpu_opt("physics thread", "the one before the controller's (the last but "
+                        "one), the plant's other threads kept off it")
+    rt_priority: int = _rt_priority_opt("physics thread")
+    gc: str = _gc_opt("physics thread")
     integrator: str = _opt("semi_implicit_euler", "integration scheme",
                            choices=("semi_implicit_euler", "rk4"))
     friction: str = _opt("viscous_coulomb", "friction model",
@@ -284,6 +307,11 @@ class ControllerConfig:
                               "instead of sleeping; >= period_s keeps the core as firmware owns "
                               "its MCU (lateness p99 ~15 us here, but on 2 cores it starves "
                               "the plant, see docs/benchmarks.md)", unit="s", ge=0.0)
+    cpu: Any = _cpu_opt("tick thread", "the last one (the plant's physics thread takes the "
+                        "one before), the controller's other threads (admin, recorder) kept off "
+                        "it")
+    rt_priority: int = _rt_priority_opt("tick thread")
+    gc: str = _gc_opt("tick thread")
     law: str = _opt("pd", "feedback law", choices=("pd", "pid"))
     kp: Any = _opt(None, "proportional gain (PUMA560 default: seed 000)", unit="N m/rad",
                    kind="joints", ge=0.0)
@@ -464,6 +492,13 @@ def _convert(key: str, value: Any, default: Any, meta: dict) -> Any:
             raise ConfigError(f"{key} = {value!r}: expected one of "
                               + ", ".join(repr(m) for m in VIEWER_MODES)
                               + " or a viewer URL like rerun+http://127.0.0.1:9876/proxy")
+        return value
+    if kind == "cpu":
+        if value in ("auto", "none"):
+            return value
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise ConfigError(f"{key} = {value!r}: expected 'auto', 'none' or a CPU number "
+                              "(an integer >= 0)")
         return value
     if kind == "auto_float":
         if value == "auto":

@@ -50,15 +50,18 @@ class Realtime:
     every ``per_frame``-th substep publishes a state frame. More than
     ``STALL_SUBSTEPS`` behind (a VM stall), whole frame periods of deadlines are skipped
     (counted as overruns) and caught up in simulated time, the drive rules applied at every
-    substep. The clock busy-waits ``spin_s`` only while a controller is connected."""
+    substep. The clock busy-waits ``spin_s`` only while a controller is connected. With
+    ``gc`` (``hil_timing.realtime.GcBetweenDeadlines``, automatic collection off) the young
+    generation is collected before the sleep to a deadline when the slack allows."""
 
     def __init__(self, clock, h_s: float, per_frame: int, spin_s: float = 0.0,
-                 idle_spin_s: float = IDLE_SPIN_S) -> None:
+                 idle_spin_s: float = IDLE_SPIN_S, gc=None) -> None:
         self.clock = clock
         self.h_s = h_s
         self.per_frame = per_frame
         self.spin_s = spin_s
         self.idle_spin_s = min(spin_s, idle_spin_s)
+        self.gc = gc
 
     def run(self, body: "PlantLoop", stop) -> None:
         """Until ``stop()`` or the simulation fails."""
@@ -66,8 +69,11 @@ class Realtime:
         t0 = clock.now()
         k = 0
         lat = body.stats.physics_lateness
+        gc = self.gc
         while not stop():
             deadline = t0 + k * h
+            if gc is not None:
+                gc.maybe_collect(deadline - clock.now())
             clock.spin_s = self.spin_s if body.stream is not None else self.idle_spin_s
             now = clock.sleep_until(deadline)
             lat.add(now - deadline)

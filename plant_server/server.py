@@ -44,6 +44,7 @@ from protocol import (CLOSED, NEED_DATA, CommandFrame, Decoder, FrameKind, Hello
                       RefuseFrame, RemoteProtocolError, Role, Wire, check_hello, encode)
 from hil_timing.clock import RealClock, reduce_timer_slack, set_switch_interval, yield_cpu
 from hil_config.schema import Config
+from hil_timing.realtime import plan_for
 from hil_timing.stats import LatencyStats
 
 from plant_server.core import Plant
@@ -347,6 +348,10 @@ class PlantServer:
                               send_timeout_s=cfg.plant.step_timeout_s)
         self._physics: threading.Thread | None = None
         self._physics_stop = threading.Event()
+        # realtime: the physics thread's CPU, scheduling and collector (hil_timing/realtime.py;
+        # a CPU this process may not use is an error here, ValueError)
+        self.rt_plan = (plan_for("plant", cfg.plant, cfg.controller)
+                        if self.mode is Mode.REALTIME and clock is None else None)
         self.failure: str | None = None
         self.bound_port = port
         # called on the loop thread when a controller's stream starts (after the hellos)
@@ -505,9 +510,20 @@ class PlantServer:
 
     def _physics_thread(self) -> None:
         reduce_timer_slack()
+        h = 1.0 / self.plant.p.physics_rate_hz
         per_frame = max(1, int(round(self.plant.p.physics_rate_hz / self.cfg.plant.state_rate_hz)))
-        Realtime(self.clock, 1.0 / self.plant.p.physics_rate_hz, per_frame,
-                 spin_s=self.cfg.plant.wake_spin_s).run(self.data, self._physics_stop.is_set)
+        spin_s, gc = self.cfg.plant.wake_spin_s, None
+        if self.rt_plan is not None:
+            # this thread pinned (the loop thread moved off its CPU), SCHED_FIFO, the
+            # collector out of the loop; under SCHED_FIFO the busy-wait is bounded
+            plan = self.rt_plan.enter_critical()
+            spin_s, gc = plan.spin_cap(spin_s, h), plan.gc
+        try:
+            Realtime(self.clock, h, per_frame, spin_s=spin_s, gc=gc).run(
+                self.data, self._physics_stop.is_set)
+        finally:
+            if self.rt_plan is not None:
+                self.rt_plan.leave_critical()
 
     # the data path's shell (loop.py), called from its thread --------------------------
     def close_stream(self, rt: "_RealtimeStream", reason: str) -> None:
