@@ -194,7 +194,7 @@ def _stop(proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
 
 
 def run_session(seconds: float, workdir: Path, *, record: Path | None, hold: bool,
-                gain_every_s: float) -> tuple[dict, Operator, dict]:
+                gain_every_s: float, sets: list[str] = ()) -> tuple[dict, Operator, dict]:
     """``hil up --mode realtime`` for ``seconds`` with an operator on its admin port; returns
     (hil up's JSON report, the operator, the session's perf_counter span)."""
     session = workdir / "session"
@@ -203,6 +203,8 @@ def run_session(seconds: float, workdir: Path, *, record: Path | None, hold: boo
            "--json", "--workdir", str(session), "--port", "0", "--admin-port", "0"]
     if record is not None:
         cmd += ["--record", str(record)]
+    for kv in sets:
+        cmd += ["--set", kv]
     # files, not pipes: hil up prints its report at the end, and a report larger than a pipe
     # buffer would block it while this process is still polling
     out_path, err_path = workdir / "hil_up.json", workdir / "hil_up.err"
@@ -294,9 +296,9 @@ def run_soak(minutes: float, *, record: str | None = None,
              floor_separately: bool = True, floor_minutes: float | None = None,
              hold: bool = False,
              gain_every_s: float = GAIN_EVERY_S, workdir: Path | None = None,
-             log=lambda text: None) -> dict:
+             sets: list[str] = (), log=lambda text: None) -> dict:
     """The soak; returns the result (see :func:`render`). ``record``: a path, or "" for one
-    in the work directory."""
+    in the work directory; ``sets``: config overrides of the session (``KEY=VALUE``)."""
     seconds = minutes * 60.0
     tmp = None
     if workdir is None:
@@ -314,7 +316,7 @@ def run_soak(minutes: float, *, record: str | None = None,
         log(f"realtime session for {seconds:g} s ...")
         try:
             rep, op, span = run_session(seconds, workdir, record=rec_path, hold=hold,
-                                        gain_every_s=gain_every_s)
+                                        gain_every_s=gain_every_s, sets=sets)
         finally:
             if probe is not None:
                 probes.append(probe.result())
@@ -331,6 +333,7 @@ def run_soak(minutes: float, *, record: str | None = None,
         elif rec_path is not None:
             result["recorded"]["kept"] = True
         result["workdir"] = None if tmp is not None else str(workdir)
+        result["sets"] = list(sets)
         return result
     finally:
         if tmp is not None:

@@ -118,6 +118,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"change joint {GAIN_JOINT}'s kp by x{GAIN_FACTOR:g} every S s, and back "
                         f"S s later (default {GAIN_EVERY_S:g})")
     p.add_argument("--workdir", metavar="DIR", help="keep the session files in DIR")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
+                   help="override a config key of the session (passed to hil up), e.g. "
+                        "--set controller.rt_priority=0 (repeatable; A/B runs)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -132,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
         lambda text: print(f"hil bench soak: {text}", file=sys.stderr, flush=True))
     result = run_soak(args.minutes, record=args.record, floor_separately=not args.floor_during,
                       floor_minutes=args.floor_minutes,
-                      hold=args.hold, gain_every_s=args.gain_every,
+                      hold=args.hold, gain_every_s=args.gain_every, sets=args.set,
                       workdir=Path(args.workdir) if args.workdir else None, log=say)
     from hil.bench import machine
     result["machine"] = machine()
