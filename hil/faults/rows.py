@@ -25,7 +25,7 @@ import numpy as np
 from controller_target.safety import Event, State
 from protocol import errors as codes
 
-from hil.faults.rig import Rig, lockstep_baseline, running_rig
+from hil.faults.rig import Rig, RowFailed, lockstep_baseline, running_rig
 from hil.faults.spec import FaultSpec
 
 # Rows where staleness is not the subject tolerate VM stalls of this many ticks.
@@ -169,6 +169,38 @@ def row_latency(workdir: Path, cache: dict) -> RowResult:
 
 
 
+def _past_reset(rig: Rig, t_reset: float, timeout_s: float = 5.0) -> None:
+    """Wait until the reset has been worked through: READY, or a state the controller went
+    to after it (out of INIT_CHECK: a trip after READY that a poll every 50 ms missed READY
+    before). Whether READY was reached is the report's transitions' to say, not a poll's."""
+    last: dict = {}
+
+    def done() -> bool:
+        last.update(rig.status())
+        moved = (last.get("last_transition") or {}).get("t_s", -math.inf) >= t_reset
+        return last.get("state") == "READY" or (moved and last.get("state") != "INIT_CHECK")
+
+    if not rig.wait_until(done, timeout_s):
+        raise RowFailed(f"controller did not get past the reset within {timeout_s:g} s (last "
+                        f"state {last.get('state')}, t = {last.get('t_s')}); {rig.log_tails()}")
+
+
+FLOOR_PROBE_S = 2.0   # after a trip nobody injected: the machine's floor for this long
+
+
+def _trip_after(report: dict, t: float) -> dict | None:
+    """The first fault transition (ESTOP, not the shutdown's) after ``t``: a trip of the
+    session's own, reported with the machine's floor right after the row."""
+    trip = _transition(report, "ESTOP", after_t=t)
+    if trip is None:
+        return None
+    from hil.bench import floor
+    probe = floor.summarize(floor.measure(FLOOR_PROBE_S))
+    return {"t_s": trip["t_s"], "event": trip["event"], "value": trip.get("value"),
+            "floor_after": {"covered_s": probe["covered_s"], "over_ms": probe["over_ms"],
+                            "max_ms": probe["max_ms"]}}
+
+
 def _stale_row(name: str, spec: FaultSpec, workdir: Path, expect_event: str,
                limit_ms: float) -> RowResult:
     rig, spurious = running_rig(workdir, mode="realtime", overrides={"scenario.duration_s": 30.0})
@@ -179,7 +211,7 @@ def _stale_row(name: str, spec: FaultSpec, workdir: Path, expect_event: str,
         time.sleep(0.2)
         t_reset = rig.status()["t_s"]
         rig.command("reset")
-        rig.wait_state("READY", timeout_s=5.0)
+        _past_reset(rig, t_reset)
         report, stats = rig.stop()
     estop = _transition(report, "ESTOP", after_t=t_fault - 0.01)
     safe = _transition(report, "SAFE_STOP", after_t=t_fault - 0.01)
@@ -196,9 +228,17 @@ def _stale_row(name: str, spec: FaultSpec, workdir: Path, expect_event: str,
     outcome = (f"{estop['event']} after {detection:.1f} ms, duty zero {duty_zero_ms:.0f} ms later, "
                f"SAFE_STOP; reset -> INIT_CHECK -> READY in {recovery:.0f} ms"
                if ok else f"states: {[ (s['state'], s['event']) for s in report.get('states', [])]}")
+    # READY reached after the reset, then left by a trip of the session's own
+    later = None if ready_tr is None else _trip_after(report, ready_tr["t_s"])
+    if ok and later is not None:
+        fl = later["floor_after"]
+        outcome += (f"; then a trip of its own ({later['event']} at t = {later['t_s']:.3f} s; "
+                    f"the floor after it: {fl['over_ms']['5']} stall(s) > 5 ms in "
+                    f"{fl['covered_s']:g} s, longest {fl['max_ms']:g} ms)")
     figures = {"watchdog_trips": (stats or {}).get("watchdog_trips"),
                "spurious_trips_before_fault": spurious,
-               "estop_event": None if estop is None else estop["event"]}
+               "estop_event": None if estop is None else estop["event"],
+               "trip_after_ready": later}
     return _result(name, outcome, bool(ok), detection, recovery, figures)
 
 
