@@ -137,6 +137,12 @@ class PlantConfig:
                               "keeps its core (a sleeping thread on a VM wakes 2-10 ms late "
                               "several times a second, see docs/benchmarks.md)", unit="s",
                               ge=0.0)
+    physics_pacing: str = _opt("on_demand", "realtime: 'on_demand' = the physics thread "
+                               "sleeps until a command arrives or a state frame is due and "
+                               "integrates the substeps due by then (two wake-ups per control "
+                               "period); 'substeps' = it wakes at every substep's deadline "
+                               "(physics_rate_hz times a second)",
+                               choices=("on_demand", "substeps"))
     cpu: Any = _cpu_opt("physics thread", "the one before the controller's (the last but "
                         "one), the plant's other threads kept off it")
     rt_priority: int = _rt_priority_opt("physics thread")

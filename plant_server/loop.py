@@ -26,6 +26,7 @@ lockstep step-timeout diagnosis, which the controller's policies have no use for
 from __future__ import annotations
 
 import logging
+import math
 import threading
 
 from protocol import CommandFrame, StateFrame, encode
@@ -81,14 +82,113 @@ class Realtime:
                                          deadline):
                 return
             k += 1
-            behind = clock.now() - (t0 + k * h)
-            if behind > STALL_SUBSTEPS * h:
-                # whole frame periods, so that state frames stay on the 1/state_rate grid
-                skipped = -(-int(behind / h) // per_frame) * per_frame
-                body.stats.physics_overruns += skipped
-                if not body.catch_up(h, min(skipped, CATCH_UP_FRAMES * per_frame)):
+            skipped = _skip_stall(body, clock.now() - (t0 + k * h), h, per_frame)
+            if skipped is None:
+                return
+            k += skipped
+
+
+class OnDemand:
+    """Pacing: the physics integrated on demand, on the same substep grid as
+    :class:`Realtime` (substep ``k`` due at ``t0 + k h``, a state frame after every
+    ``per_frame``-th): the thread sleeps until a command arrives or the substeps before the
+    next frame are due.
+
+    * a command arrives (the stream's ``wait`` says so): the substeps already due (deadline
+      before now) are integrated with the command held so far, then the command is taken; it
+      applies from the next substep, as :class:`Realtime` applies it at the first substep
+      after its arrival;
+    * the last substep before a frame is due: the substeps up to it are integrated (the
+      commands that came with it taken first), then the clock busy-waits to the frame's
+      deadline (at most one substep: ``spin_s`` <= ``h_s``), where the frame's substep
+      is integrated and the frame sent, as soon after its deadline as :class:`Realtime`
+      sends it. These frame-rate wake-ups are also the timer that applies the drive rules
+      when no command comes: the watchdog, applied at each substep in simulated time, fires
+      at its substep at most one frame period late in wall-clock time.
+
+    So the thread wakes about twice per control period (the frame, the command) instead of
+    at every substep, and sleeps in between. Stalls as :class:`Realtime`: more than
+    ``STALL_SUBSTEPS`` behind after a frame, whole frame periods are skipped (counted as
+    ``physics_overruns``) and caught up in simulated time. ``physics_lateness`` is the
+    lateness of each frame deadline's release (one sample per frame, not per substep)."""
+
+    def __init__(self, clock, h_s: float, per_frame: int, spin_s: float = 0.0,
+                 idle_spin_s: float = IDLE_SPIN_S, gc=None) -> None:
+        self.clock = clock
+        self.h_s = h_s
+        self.per_frame = per_frame
+        self.spin_s = min(spin_s, h_s)
+        self.idle_spin_s = min(self.spin_s, idle_spin_s)
+        self.gc = gc
+        self.wakes = 0          # command wake-ups
+
+    def run(self, body: "PlantLoop", stop) -> None:
+        """Until ``stop()`` or the simulation fails."""
+        clock, h, per_frame = self.clock, self.h_s, self.per_frame
+        t0 = clock.now()
+        k = 0                   # the next substep to integrate
+        lat = body.stats.physics_lateness
+        gc = self.gc
+        while not stop():
+            kf = -(-k // per_frame) * per_frame      # the next frame's substep
+            frame = k == kf                          # else: the substeps before it first
+            target = t0 + (kf if frame else kf - 1) * h
+            rt = body.stream
+            spin = (self.spin_s if rt is not None else self.idle_spin_s) if frame else 0.0
+            if gc is not None:
+                gc.maybe_collect(target - clock.now() - spin)
+            wait_s = target - clock.now() - spin
+            if rt is not None and wait_s > 0 and _readable(rt, wait_s):
+                self.wakes += 1
+                # the substeps due before now, with the command held so far; then the command
+                due = min(kf, int(math.ceil((clock.now() - t0) / h)))
+                if due > k:
+                    if not body.substeps(h, due - k):
+                        return
+                    k = due
+                body.serve()
+                continue
+            clock.spin_s = spin
+            now = clock.sleep_until(target)
+            if not frame:
+                # substeps k .. kf - 1: the last one's deadline is now, the others' are past
+                if kf - 1 > k and not body.substeps(h, kf - 1 - k):
                     return
-                k += skipped
+                if not body.realtime_substep(h, None, target):
+                    return
+                k = kf
+                continue
+            lat.add(now - target)
+            if not body.realtime_substep(h, kf // per_frame, target):
+                return
+            k = kf + 1
+            skipped = _skip_stall(body, clock.now() - (t0 + k * h), h, per_frame)
+            if skipped is None:
+                return
+            k += skipped
+
+
+def _skip_stall(body: "PlantLoop", behind_s: float, h: float, per_frame: int) -> int | None:
+    """``behind_s`` behind the next substep's deadline: more than ``STALL_SUBSTEPS`` (a VM
+    stall) skips whole frame periods of deadlines, so that state frames stay on the
+    1/state_rate grid, counted as overruns and caught up in simulated time. The substeps
+    skipped (0: not behind), None if the plant failed."""
+    if behind_s <= STALL_SUBSTEPS * h:
+        return 0
+    skipped = -(-int(behind_s / h) // per_frame) * per_frame
+    body.stats.physics_overruns += skipped
+    if not body.catch_up(h, min(skipped, CATCH_UP_FRAMES * per_frame)):
+        return None
+    return skipped
+
+
+def _readable(rt, timeout_s: float) -> bool:
+    """The stream has bytes within ``timeout_s`` (False if the shell closed it meanwhile:
+    its socket is closed on the loop thread, the next iteration sees ``rt.closed``)."""
+    try:
+        return bool(rt.wait(timeout_s, 0.0))
+    except (OSError, ValueError):
+        return False
 
 
 class Lockstep:
@@ -267,6 +367,22 @@ class PlantLoop:
         if frame_index is not None and self.recorder is not None:
             self.recorder.plant_state(frame_index, state)
         return True
+
+    def substeps(self, h_s: float, n: int) -> bool:
+        """On demand: ``n`` substeps due already, the drive rules at every one, no commands
+        taken (they arrived after these substeps' deadlines) and no frame. False if the
+        plant failed."""
+        if not self.catch_up(h_s, n):
+            return False
+        self.stats.steps += n
+        return True
+
+    def serve(self) -> None:
+        """On demand: take the commands that arrived (they apply from the next substep)."""
+        rt = self.stream
+        with self.lock:
+            if rt is not None and not rt.closed:
+                self._serve_realtime(rt)
 
     def catch_up(self, h_s: float, substeps: int) -> bool:
         """After a stall: ``substeps`` in simulated time, the drive rules at every one."""

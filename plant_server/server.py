@@ -9,8 +9,10 @@ Pacing
   current state; each command advances one control period and is answered by the next
   state. No command within ``plant.step_timeout_s`` ends the connection with a diagnosis;
   the plant keeps its state and resumes with the next controller.
-* realtime: a physics thread integrates on the wall clock with absolute deadlines and
-  publishes a state frame every ``1/state_rate_hz``; the last valid command is held; state
+* realtime: a physics thread integrates on the wall clock, on a grid of absolute substep
+  deadlines, and publishes a state frame every ``1/state_rate_hz``: by default on demand
+  (it sleeps until a command arrives or a frame is due, then integrates the substeps due;
+  ``plant.physics_pacing``), else waking at every substep; the last valid command is held; state
   frames are latest-value (dropped and counted when the client reads too slowly). The drive
   watchdog disables the drives after ``plant.cmd_timeout_s`` without a valid command.
 
@@ -49,7 +51,7 @@ from hil_timing.stats import LatencyStats
 
 from plant_server.core import Plant
 from plant_server.endpoint import PlantEndpoint
-from plant_server.loop import LOCKSTEP_SPIN_S, Lockstep, PlantLoop, Realtime
+from plant_server.loop import LOCKSTEP_SPIN_S, Lockstep, OnDemand, PlantLoop, Realtime
 
 log = logging.getLogger("plant")
 
@@ -518,8 +520,9 @@ class PlantServer:
             # collector out of the loop; under SCHED_FIFO the busy-wait is bounded
             plan = self.rt_plan.enter_critical()
             spin_s, gc = plan.spin_cap(spin_s, h), plan.gc
+        pacing = OnDemand if self.cfg.plant.physics_pacing == "on_demand" else Realtime
         try:
-            Realtime(self.clock, h, per_frame, spin_s=spin_s, gc=gc).run(
+            pacing(self.clock, h, per_frame, spin_s=spin_s, gc=gc).run(
                 self.data, self._physics_stop.is_set)
         finally:
             if self.rt_plan is not None:
