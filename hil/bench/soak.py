@@ -224,7 +224,7 @@ def run_session(seconds: float, workdir: Path, *, record: Path | None, hold: boo
             while proc.poll() is None and time.perf_counter() < give_up:
                 op.poll()
                 next_poll = max(next_poll + POLL_S, time.perf_counter())
-                time.sleep(next_poll - time.perf_counter())
+                time.sleep(max(0.0, next_poll - time.perf_counter()))
         except KeyboardInterrupt:
             op.restore_gain()
     finally:
