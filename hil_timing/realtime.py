@@ -19,7 +19,11 @@ time-critical thread calls :meth:`Plan.enter_critical` once, as it starts:
   when it does not. A SCHED_FIFO thread must sleep every cycle: a thread that spins
   without sleeping is throttled by the kernel (``sched_rt_runtime_us``: 50 ms of every
   second) and starves everything else on its core, so :meth:`Plan.spin_cap` bounds the
-  busy-wait of the clock to :data:`FIFO_MAX_SPIN_FRACTION` of the period under it.
+  busy-wait of the clock to :data:`FIFO_MAX_SPIN_FRACTION` of the period under it. The
+  process's other Python threads (the admin server, the recorder's writer, the plant's
+  asyncio loop; they all block between events, none spins) get SCHED_FIFO 1, below it: the
+  GIL has no priority inheritance, and one of them preempted by an ordinary process while
+  it holds the GIL would hold the time-critical thread up for a time slice (milliseconds).
 * **The garbage collector** (``gc``: "between_deadlines" | "python"). "between_deadlines":
   at :meth:`Plan.enter_critical` everything allocated so far (modules, the model, the JIT's
   objects) is collected once and frozen (``gc.freeze``: never scanned again), automatic
@@ -143,7 +147,9 @@ class Plan:
     pinned: bool = False                   # the critical thread is pinned (after enter_critical)
     gc: GcBetweenDeadlines | None = None   # "between_deadlines": the loop's collector
     notes: list = field(default_factory=list)   # what could not be applied, and why
+    side_priority: int = 1                 # the other Python threads' SCHED_FIFO (0: none)
     _moved: list = field(default_factory=list)  # native ids whose affinity was changed
+    _side_fifo: list = field(default_factory=list)   # native ids given side_priority
     _gc_was_enabled: bool = False
 
     def enter_critical(self) -> "Plan":
@@ -160,6 +166,13 @@ class Plan:
                         self._moved.append(native)
         if self.rt_priority > 0:
             self.fifo = _set_fifo(tid, self.rt_priority, self.notes, self.role)
+        if self.fifo and self.side_priority > 0:
+            # the GIL has no priority inheritance: a thread of ours holding it must not be
+            # preempted by an ordinary process while the time-critical one waits for it
+            for t in threading.enumerate():
+                if t.native_id not in (None, tid) and t.is_alive() and _fifo(
+                        t.native_id, min(self.side_priority, self.rt_priority - 1)):
+                    self._side_fifo.append(t.native_id)
         if self.gc_mode == "between_deadlines":
             self._gc_was_enabled = gc.isenabled()
             gc.collect()
@@ -174,10 +187,12 @@ class Plan:
         on, e.g. an in-process bench): normal scheduling, every thread moved back to all
         usable CPUs, automatic collection as it was."""
         if self.fifo:
-            try:
-                os.sched_setscheduler(threading.get_native_id(), os.SCHED_OTHER, os.sched_param(0))
-            except OSError:   # pragma: no cover - we could set it, so we can reset it
-                pass
+            for native in [threading.get_native_id()] + self._side_fifo:
+                try:
+                    os.sched_setscheduler(native, os.SCHED_OTHER, os.sched_param(0))
+                except OSError:   # the thread has ended
+                    pass
+            self._side_fifo.clear()
             self.fifo = False
         cpus = set(self.all_cpus)
         for native in self._moved:
@@ -269,6 +284,14 @@ def _set_affinity(tid: int, cpus: set | frozenset, notes: list | None, what: str
         if notes is not None:
             notes.append(f"{what} not pinned to CPU(s) {sorted(cpus)}: {_why(exc)}")
             log.warning("%s", notes[-1])
+        return False
+
+
+def _fifo(tid: int, priority: int) -> bool:
+    try:
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (AttributeError, OSError, ValueError):   # (priority 0: the critical one is at 1)
         return False
 
 

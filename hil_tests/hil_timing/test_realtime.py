@@ -177,3 +177,43 @@ def test_periodic_collects_before_the_sleep_to_a_release(gc_off):
     clock.advance(0.3e-3)
     p.release(1)
     assert col.slacks == [pytest.approx(0.0), pytest.approx(0.7e-3)]
+
+
+def _fifo_permitted() -> bool:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except (AttributeError, OSError):
+        return False
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return True
+
+
+@pytest.mark.skipif(not _fifo_permitted(), reason="SCHED_FIFO not permitted here")
+def test_fifo_puts_the_other_python_threads_just_below_and_leave_restores_both():
+    p = R.plan("plant", "none", 10, "python")
+    stop = threading.Event()
+    side = threading.Thread(target=stop.wait, args=(10,), name="side")
+    side.start()
+    seen = {}
+
+    def critical():
+        me = threading.get_native_id()
+        p.enter_critical()
+        seen["mine"] = (os.sched_getscheduler(me), os.sched_getparam(me).sched_priority)
+        seen["side"] = (os.sched_getscheduler(side.native_id),
+                        os.sched_getparam(side.native_id).sched_priority)
+        # the busy-wait under it is bounded: the thread sleeps every period
+        seen["spin"] = p.spin_cap(1e-3, 200e-6)
+        p.leave_critical()
+        seen["after"] = (os.sched_getscheduler(me), os.sched_getscheduler(side.native_id))
+
+    try:
+        t = threading.Thread(target=critical)
+        t.start()
+        t.join(10)
+    finally:
+        stop.set()
+        side.join(5)
+    assert seen["mine"] == (os.SCHED_FIFO, 10) and seen["side"] == (os.SCHED_FIFO, 1)
+    assert seen["spin"] == pytest.approx(100e-6)
+    assert seen["after"] == (os.SCHED_OTHER, os.SCHED_OTHER)
