@@ -99,17 +99,28 @@ def test_under_fifo_the_busy_wait_leaves_most_of_the_period_asleep():
     assert p.spin_cap(1e-4, 1e-3) == 1e-4      # already short enough
 
 
-@linux_2cpus
-def test_enter_pins_the_thread_moves_the_others_off_and_leave_undoes_it():
-    cpus = R.usable_cpus()
-    p = R.plan("controller", "auto", 0, "between_deadlines", other_cpu="auto")
+def beside_a_side_thread(critical) -> None:
+    """Run ``critical(side)`` in a thread of its own while another thread (``side``) waits."""
     side_ready, stop = threading.Event(), threading.Event()
     side = threading.Thread(target=lambda: (side_ready.set(), stop.wait(10)), name="side")
     side.start()
     side_ready.wait(5)
+    try:
+        t = threading.Thread(target=critical, args=(side,))
+        t.start()
+        t.join(10)
+    finally:
+        stop.set()
+        side.join(5)
+
+
+@linux_2cpus
+def test_enter_pins_the_thread_moves_the_others_off_and_leave_undoes_it():
+    cpus = R.usable_cpus()
+    p = R.plan("controller", "auto", 0, "between_deadlines", other_cpu="auto")
     seen = {}
 
-    def critical():
+    def critical(side):
         p.enter_critical()
         seen["mine"] = os.sched_getaffinity(0)
         seen["side"] = os.sched_getaffinity(side.native_id)
@@ -119,13 +130,7 @@ def test_enter_pins_the_thread_moves_the_others_off_and_leave_undoes_it():
         seen["side_after"] = os.sched_getaffinity(side.native_id)
 
     was = gc.isenabled()
-    try:
-        t = threading.Thread(target=critical)
-        t.start()
-        t.join(10)
-    finally:
-        stop.set()
-        side.join(5)
+    beside_a_side_thread(critical)
     assert seen["mine"] == {cpus[-1]} and cpus[-1] not in seen["side"]
     assert seen["gc"] is False and gc.isenabled() is was
     assert seen["mine_after"] == seen["side_after"] == set(cpus)
@@ -191,12 +196,9 @@ def _fifo_permitted() -> bool:
 @pytest.mark.skipif(not _fifo_permitted(), reason="SCHED_FIFO not permitted here")
 def test_fifo_puts_the_other_python_threads_just_below_and_leave_restores_both():
     p = R.plan("plant", "none", 10, "python")
-    stop = threading.Event()
-    side = threading.Thread(target=stop.wait, args=(10,), name="side")
-    side.start()
     seen = {}
 
-    def critical():
+    def critical(side):
         me = threading.get_native_id()
         p.enter_critical()
         seen["mine"] = (os.sched_getscheduler(me), os.sched_getparam(me).sched_priority)
@@ -207,13 +209,7 @@ def test_fifo_puts_the_other_python_threads_just_below_and_leave_restores_both()
         p.leave_critical()
         seen["after"] = (os.sched_getscheduler(me), os.sched_getscheduler(side.native_id))
 
-    try:
-        t = threading.Thread(target=critical)
-        t.start()
-        t.join(10)
-    finally:
-        stop.set()
-        side.join(5)
+    beside_a_side_thread(critical)
     assert seen["mine"] == (os.SCHED_FIFO, 10) and seen["side"] == (os.SCHED_FIFO, 1)
     assert seen["spin"] == pytest.approx(100e-6)
     assert seen["after"] == (os.SCHED_OTHER, os.SCHED_OTHER)
