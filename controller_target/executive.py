@@ -24,16 +24,53 @@ reconnects with backoff; a reconnect counts as the reset that SAFE_STOP needs.
 
 from __future__ import annotations
 
+import logging
+
+import numpy as np
+
 from hil_config.schema import Config
+from protocol import StateFrame
 from hil_timing.clock import RealClock, SimClock, reduce_timer_slack
 from hil_timing.pacing import Lockstep, Periodic, SimulatedRealtime
 from hil_timing.realtime import Plan
+from hil_timing.ticks import to_ticks
 
 from controller_target.driver import LockstepDriver, RealtimeDriver
 from controller_target.link import PlantLink
 from controller_target.loop import ControllerLoop, TickStats
 
-__all__ = ["Executive", "TickStats"]
+__all__ = ["Executive", "TickStats", "warm_up"]
+
+log = logging.getLogger("controller")
+
+
+WARM_UP_TICKS = 40   # past INIT_CHECK and into RUNNING, and as many after the first move
+
+
+def warm_up(cfg: Config, firmware) -> int:
+    """Realtime, before the clock starts: a throwaway firmware of the same model and config
+    ticked through a session's start (link up, INIT_CHECK on frames at the start pose,
+    READY, RUNNING, the hold and the first move) on simulated time, its log silenced. Those
+    first ticks cost 5-15 ms here (the trajectory planned at the start, first calls of the
+    libraries); in the loop that was an overrun and a stale-data e-stop at every start.
+    Returns the ticks run."""
+    twin = type(firmware)(cfg, firmware.model)
+    T = cfg.controller.period_s
+    q0 = np.asarray(firmware.model.pose(cfg.scenario.q0), dtype=float)
+    tau = np.zeros(firmware.n)
+    ticks = WARM_UP_TICKS + to_ticks(cfg.scenario.start_delay_s, T) + WARM_UP_TICKS
+    was = log.disabled
+    log.disabled = True
+    try:
+        twin.link_event("link_up", "warm-up")
+        for k in range(ticks):
+            # the drives apply what was commanded (else the firmware e-stops: drives off)
+            out = twin.tick(k, k * T, StateFrame(q0, tau, seq=k, ack=k, sim_time_s=k * T))
+            tau = np.asarray(out.tau_cmd, dtype=float)
+        twin.link_event("shutdown", "warm-up done")
+    finally:
+        log.disabled = was
+    return ticks
 
 
 class Executive(ControllerLoop):
@@ -74,6 +111,7 @@ class Executive(ControllerLoop):
         spin_s = self.cfg.controller.wake_spin_s
         gc = None
         if self.rt_plan is not None:
+            warm_up(self.cfg, self.fw)
             # this (the tick) thread: pinned, SCHED_FIFO, the collector out of the loop;
             # under SCHED_FIFO the busy-wait is bounded (the thread sleeps every period)
             plan = self.rt_plan.enter_critical()

@@ -11,9 +11,10 @@ time-critical thread calls :meth:`Plan.enter_critical` once, as it starts:
   process's affinity mask, the controller's tick thread gets the last one and the plant's
   physics thread the one before (both programs apply the same rule, so they never share a
   core); with one CPU nothing is pinned. Every other thread of the process (the admin
-  server, the recorder's writer, the plant's asyncio loop) is moved off the time-critical
-  CPUs (off both programs' if that leaves one, else off its own program's), and so is any
-  thread created later by them (threads inherit their creator's mask).
+  server, the recorder's writer, the plant's asyncio loop) is moved to the spare CPUs (off
+  both time-critical ones); with none spare (2 CPUs) to its own time-critical thread's CPU
+  under SCHED_FIFO (see :meth:`Plan._side`: the GIL), else off it; threads created later
+  by them inherit that.
 * **SCHED_FIFO** (``rt_priority``: 1-99; 0 = normal scheduling) for the time-critical
   thread where the OS permits it (Linux as root or with CAP_SYS_NICE); one log line says
   when it does not. A SCHED_FIFO thread must sleep every cycle: a thread that spins
@@ -139,7 +140,7 @@ class Plan:
 
     role: str
     cpu: int | None = None                 # the time-critical thread's CPU (None: not pinned)
-    side_cpus: frozenset = frozenset()     # every other thread's CPUs (empty: not pinned)
+    side_cpus: frozenset = frozenset()     # spare CPUs for the other threads (see _side)
     rt_priority: int = 0                   # SCHED_FIFO priority (0: normal scheduling)
     gc_mode: str = "python"
     all_cpus: frozenset = frozenset()      # the process's affinity mask before the plan
@@ -147,6 +148,7 @@ class Plan:
     pinned: bool = False                   # the critical thread is pinned (after enter_critical)
     gc: GcBetweenDeadlines | None = None   # "between_deadlines": the loop's collector
     notes: list = field(default_factory=list)   # what could not be applied, and why
+    side_in_force: frozenset = frozenset()  # the other threads' CPUs (after enter_critical)
     side_priority: int = 1                 # the other Python threads' SCHED_FIFO (0: none)
     _moved: list = field(default_factory=list)  # native ids whose affinity was changed
     _side_fifo: list = field(default_factory=list)   # native ids given side_priority
@@ -156,16 +158,16 @@ class Plan:
         """Called by the time-critical thread itself, once: pin it (and move the process's
         other threads off its CPU), SCHED_FIFO, the collector out of the loop."""
         tid = threading.get_native_id()
+        if self.rt_priority > 0:
+            self.fifo = _set_fifo(tid, self.rt_priority, self.notes, self.role)
         if self.cpu is not None:
             self.pinned = _set_affinity(tid, {self.cpu}, self.notes, "the time-critical thread")
             if self.pinned:
                 self._moved.append(tid)
-            if self.pinned and self.side_cpus:
+                self.side_in_force = self._side()
                 for native in _other_threads(tid):
-                    if _set_affinity(native, self.side_cpus, None, ""):
+                    if _set_affinity(native, self.side_in_force, None, ""):
                         self._moved.append(native)
-        if self.rt_priority > 0:
-            self.fifo = _set_fifo(tid, self.rt_priority, self.notes, self.role)
         if self.fifo and self.side_priority > 0:
             # the GIL has no priority inheritance: a thread of ours holding it must not be
             # preempted by an ordinary process while the time-critical one waits for it
@@ -181,6 +183,17 @@ class Plan:
             self.gc = GcBetweenDeadlines()
         log.debug("%s", self.describe())
         return self
+
+    def _side(self) -> frozenset:
+        """The other threads' CPUs: the spare ones (neither program's time-critical CPU);
+        with none spare (2 CPUs), under SCHED_FIFO this thread's own CPU: one of them holding
+        the GIL then runs as soon as this thread waits for it (on the other program's CPU it
+        would wait behind that program's time-critical thread: a 6 ms tick held the plant's
+        frames up by as much); under normal scheduling the other CPU (on its own, a pinned
+        thread at normal priority would share its core with them)."""
+        if self.side_cpus:
+            return self.side_cpus
+        return frozenset({self.cpu}) if self.fifo else self.all_cpus - {self.cpu}
 
     def leave_critical(self) -> None:
         """Called by the time-critical thread when its loop has ended (a process that goes
@@ -218,8 +231,8 @@ class Plan:
 
     def describe(self) -> str:
         cpu = f"cpu {self.cpu}" if self.pinned else "not pinned"
-        side = (f", other threads on {','.join(map(str, sorted(self.side_cpus)))}"
-                if self.pinned and self.side_cpus else "")
+        side = (f", other threads on {','.join(map(str, sorted(self.side_in_force)))}"
+                if self.pinned and self.side_in_force else "")
         sched = f"SCHED_FIFO {self.rt_priority}" if self.fifo else "normal scheduling"
         gcm = "gc frozen, young generation between deadlines" if self.gc is not None else "gc automatic"
         return f"{self.role} time-critical thread: {cpu}{side}, {sched}, {gcm}"
@@ -245,10 +258,7 @@ def plan(role: str, cpu, rt_priority: int, gc_mode: str, *, other_cpu=None,
     mine = critical_cpu(cpu, role, cpus)
     side: frozenset = frozenset()
     if mine is not None:
-        other = _other_cpu(other_cpu, role, cpus)
-        side = frozenset(cpus) - {mine, other}
-        if not side:
-            side = frozenset(cpus) - {mine}
+        side = frozenset(cpus) - {mine, _other_cpu(other_cpu, role, cpus)}
     return Plan(role, mine, side, int(rt_priority), gc_mode, frozenset(cpus))
 
 
@@ -295,17 +305,27 @@ def _fifo(tid: int, priority: int) -> bool:
         return False
 
 
-def _set_fifo(tid: int, priority: int, notes: list, role: str) -> bool:
+def _set_fifo(tid: int, priority: int, notes: list, role: str,
+              off: str | None = None) -> bool:
     try:
         os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
         return True
     except (AttributeError, OSError) as exc:
         text = (f"{role}: SCHED_FIFO {priority} not permitted ({_why(exc)}); the time-critical "
                 f"thread keeps normal scheduling (run as root or with CAP_SYS_NICE, or set "
-                f"{role}.rt_priority = 0 to silence this)")
+                f"{off or role + '.rt_priority = 0'} to silence this)")
         notes.append(text)
         log.warning("%s", text)
         return False
+
+
+def fifo_this_thread(priority: int, role: str, off: str) -> bool:
+    """SCHED_FIFO ``priority`` for the calling thread, for a process that is event-driven
+    (it blocks between events and never spins: the fault proxy on the data path); one
+    warning line, naming ``off`` (how to turn it off), when not permitted. 0: nothing."""
+    if priority <= 0:
+        return False
+    return _set_fifo(threading.get_native_id(), priority, [], role, off)
 
 
 def _why(exc: BaseException) -> str:
@@ -315,4 +335,4 @@ def _why(exc: BaseException) -> str:
 
 
 __all__ = ["CPU_CHOICES", "FIFO_MAX_SPIN_FRACTION", "GC_MODES", "GcBetweenDeadlines", "Plan",
-           "critical_cpu", "plan", "plan_for", "usable_cpus"]
+           "critical_cpu", "fifo_this_thread", "plan", "plan_for", "usable_cpus"]

@@ -42,6 +42,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
+import numpy as np
+
 from protocol import (CLOSED, NEED_DATA, CommandFrame, Decoder, FrameKind, HelloFrame, Mode,
                       RefuseFrame, RemoteProtocolError, Role, Wire, check_hello, encode)
 from hil_timing.clock import RealClock, reduce_timer_slack, set_switch_interval, yield_cpu
@@ -319,6 +321,31 @@ class _RealtimeStream:
             pass
 
 
+WARM_UP_SUBSTEPS = 25   # per phase: braked, zero duty, driven
+
+
+def warm_up(cfg: Config, plant: Plant, wire: Wire) -> None:
+    """Realtime, before the physics thread's loop: every code path of a session's start (the
+    substeps braked, the first command, the drives enabled, a state frame encoded) run once
+    on a throwaway plant of the same model and parameters. Their first calls cost 2-9 ms
+    each here (lazy initialisation in the libraries, the kernels' dispatch): in the loop,
+    at the controller's first command, that was a stale-data e-stop at every start."""
+    twin = Plant(plant.model, plant.p)
+    twin.reset(plant.q.copy())
+    ep = PlantEndpoint(cfg, twin)
+    ep.new_connection()
+    ep.stream_started(twin.t_s)
+    h = 1.0 / plant.p.physics_rate_hz
+    hold = 0.01 * np.ones(plant.n)
+    for seq, duty in enumerate((None, np.zeros(plant.n), hold)):
+        if duty is not None:
+            ep.receive(CommandFrame(duty, seq=seq), None, twin.t_s)
+        for _ in range(WARM_UP_SUBSTEPS):
+            state = ep.substep(h)
+        encode(ep.state_frame(state), wire)
+    ep.disconnect("warm-up done")
+
+
 class PlantServer:
     """Serve ``plant`` to one controller at a time, paced by ``cfg.link.mode``."""
 
@@ -516,6 +543,7 @@ class PlantServer:
         per_frame = max(1, int(round(self.plant.p.physics_rate_hz / self.cfg.plant.state_rate_hz)))
         spin_s, gc = self.cfg.plant.wake_spin_s, None
         if self.rt_plan is not None:
+            warm_up(self.cfg, self.plant, self.wire)
             # this thread pinned (the loop thread moved off its CPU), SCHED_FIFO, the
             # collector out of the loop; under SCHED_FIFO the busy-wait is bounded
             plan = self.rt_plan.enter_critical()

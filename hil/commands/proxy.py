@@ -10,6 +10,7 @@ import signal
 import sys
 
 from protocol import describe_sizes
+from hil_timing.realtime import fifo_this_thread
 
 from hil.faults.addresses import (DEFAULT_CONTROL, DEFAULT_LISTEN, DEFAULT_UPSTREAM,
                                      exposure_warning, format_address, parse_address)
@@ -18,6 +19,7 @@ from hil.faults.proxy import FaultProxy, ProxyConfig
 from hil.faults.spec import FAULT_TYPES, FaultError, FaultSpec, parse_fault_spec
 
 log = logging.getLogger("hil.proxy")
+PROXY_RT_PRIORITY = 5   # below the programs' time-critical threads (rt_priority 10)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -51,6 +53,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="a fault to start with (repeatable; see below)")
     p.add_argument("--connect-timeout", type=float, default=2.0, metavar="S",
                    help="give up connecting to the upstream after S seconds (default 2)")
+    p.add_argument("--rt-priority", type=int, default=PROXY_RT_PRIORITY, metavar="P",
+                   help="SCHED_FIFO priority of the proxy's thread where permitted (default "
+                        f"{PROXY_RT_PRIORITY}, below the plant's and the controller's time-critical "
+                        "threads: on the data path of a realtime session it must not wait "
+                        "behind ordinary processes); 0 = normal scheduling")
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     p.set_defaults(func=run_proxy)
 
@@ -84,6 +91,9 @@ def run_proxy(args: argparse.Namespace) -> int:
         except FaultError as exc:
             raise UserError(f"--fault {text!r}: {exc}") from None
     _setup_logging(args.log_level)
+    if not 0 <= args.rt_priority <= 99:
+        raise UserError(f"--rt-priority {args.rt_priority}: expected 0 (normal scheduling) to 99")
+    fifo_this_thread(args.rt_priority, "hil proxy", "--rt-priority 0")
     return asyncio.run(serve_proxy(cfg, specs))
 
 

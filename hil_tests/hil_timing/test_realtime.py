@@ -37,7 +37,10 @@ def test_auto_gives_the_two_programs_different_cpus_and_the_side_threads_the_res
     assert R.critical_cpu("auto", "controller", two) == 1
     assert R.critical_cpu("auto", "plant", two) == 0
     c = R.plan("controller", "auto", 0, "python", other_cpu="auto", cpus=two)
-    assert (c.cpu, set(c.side_cpus)) == (1, {0})        # 2 CPUs: off its own only
+    assert (c.cpu, set(c.side_cpus)) == (1, set())      # 2 CPUs: none spare
+    assert c._side() == {0}                             # normal scheduling: off its own
+    c.fifo = True
+    assert c._side() == {1}                             # SCHED_FIFO: beside it (the GIL)
     c = R.plan("controller", "auto", 0, "python", other_cpu="auto", cpus=four)
     p = R.plan("plant", "auto", 0, "python", other_cpu="auto", cpus=four)
     assert (c.cpu, p.cpu) == (3, 2)
@@ -195,12 +198,14 @@ def _fifo_permitted() -> bool:
 
 @pytest.mark.skipif(not _fifo_permitted(), reason="SCHED_FIFO not permitted here")
 def test_fifo_puts_the_other_python_threads_just_below_and_leave_restores_both():
-    p = R.plan("plant", "none", 10, "python")
+    cpus = R.usable_cpus()
+    p = R.plan("plant", "auto", 10, "python", other_cpu="auto")
     seen = {}
 
     def critical(side):
         me = threading.get_native_id()
         p.enter_critical()
+        seen["cpus"] = (os.sched_getaffinity(me), os.sched_getaffinity(side.native_id))
         seen["mine"] = (os.sched_getscheduler(me), os.sched_getparam(me).sched_priority)
         seen["side"] = (os.sched_getscheduler(side.native_id),
                         os.sched_getparam(side.native_id).sched_priority)
@@ -213,3 +218,20 @@ def test_fifo_puts_the_other_python_threads_just_below_and_leave_restores_both()
     assert seen["mine"] == (os.SCHED_FIFO, 10) and seen["side"] == (os.SCHED_FIFO, 1)
     assert seen["spin"] == pytest.approx(100e-6)
     assert seen["after"] == (os.SCHED_OTHER, os.SCHED_OTHER)
+    if len(cpus) == 2:   # none spare: the side thread beside the time-critical one
+        assert seen["cpus"] == ({cpus[0]}, {cpus[0]})
+
+
+def test_an_event_driven_thread_asks_for_fifo_and_says_how_to_turn_it_off(monkeypatch, caplog):
+    asked = []
+
+    def refuse(tid, policy, param):
+        asked.append(param.sched_priority)
+        raise PermissionError(1, "Operation not permitted")
+    monkeypatch.setattr(R.os, "sched_setscheduler", refuse, raising=False)
+    assert R.fifo_this_thread(0, "hil proxy", "--rt-priority 0") is False and asked == []
+    with caplog.at_level(logging.WARNING, logger="realtime"):
+        assert R.fifo_this_thread(5, "hil proxy", "--rt-priority 0") is False
+    assert asked == [5]
+    (line,) = [r.getMessage() for r in caplog.records]
+    assert line.startswith("hil proxy: SCHED_FIFO 5 not permitted") and "--rt-priority 0" in line
