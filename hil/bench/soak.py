@@ -241,7 +241,22 @@ def run_session(seconds: float, workdir: Path, *, record: Path | None, hold: boo
         rep["states_dropped"] = c.get("states_dropped", 0)
     except (OSError, ValueError):
         rep["states_dropped"] = None
+    rep["realtime_settings"] = realtime_settings(session / "session.toml")
     return rep, op, span
+
+
+def realtime_settings(path: Path) -> dict | None:
+    """The session's real-time keys (hil_timing/realtime.py, the plant's physics pacing), as
+    the session's effective config file has them; None if it cannot be read."""
+    from hil_config.schema import ConfigError, load
+    try:
+        cfg = load(path)
+    except (ConfigError, OSError):
+        return None
+    keys = ("cpu", "rt_priority", "gc")
+    return {"controller": {k: getattr(cfg.controller, k) for k in keys},
+            "plant": {**{k: getattr(cfg.plant, k) for k in keys},
+                      "physics_pacing": cfg.plant.physics_pacing}}
 
 
 def _trip_window(age_ms: float | None) -> tuple[float, float]:
@@ -377,6 +392,7 @@ def summarize(rep: dict, op: Operator, span: dict, probes: list[dict], *, minute
         "state_frames_dropped": t.get("state_frames_dropped"),
         "reconnects": t.get("reconnects"), "link_losses": len(rep.get("link_losses", [])),
         "recorded": {"path": str(record), "bytes": size} if record is not None else False,
+        "realtime_settings": rep.get("realtime_settings"),
         "operator": {"status_polls": op.polls, "status_errors": op.poll_errors,
                      "status_reply_ms": _pct(op.reply_ms), "gain_changes": op.gain_sets,
                      "gain_changes_refused": op.gain_refused,

@@ -115,3 +115,20 @@ def test_by_default_the_floor_probe_runs_before_and_after_the_session_not_during
     covered = float(r.stdout.split("separately")[1].split()[0])
     assert 2.9 <= covered <= 3.5   # half the soak before, half after
     assert "floor probe alone for 1.5 s" in r.stderr
+
+
+def test_set_overrides_reach_the_session_and_the_settings_are_reported(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "hil", "bench", "soak", "--minutes", "0.05", "--json",
+                        "--floor-minutes", "0.01", "--workdir", str(tmp_path),
+                        "--set", "controller.rt_priority=0", "--set", "plant.cpu=none",
+                        "--set", "plant.physics_pacing=substeps"],
+                       cwd=REPO, capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout)
+    assert out["sets"] == ["controller.rt_priority=0", "plant.cpu=none",
+                           "plant.physics_pacing=substeps"]
+    rt = out["realtime_settings"]
+    assert rt["controller"] == {"cpu": "auto", "rt_priority": 0, "gc": "between_deadlines"}
+    assert rt["plant"] == {"cpu": "none", "rt_priority": 10, "gc": "between_deadlines",
+                           "physics_pacing": "substeps"}
+    assert out["ticks"] > 0
