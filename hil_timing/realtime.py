@@ -155,8 +155,9 @@ class Plan:
     _gc_was_enabled: bool = False
 
     def enter_critical(self) -> "Plan":
-        """Called by the time-critical thread itself, once: pin it (and move the process's
-        other threads off its CPU), SCHED_FIFO, the collector out of the loop."""
+        """Called by the time-critical thread itself, once: SCHED_FIFO (the process's other
+        Python threads just below it), pin it (the process's other threads to the CPUs of
+        :meth:`_side`), the collector out of the loop."""
         tid = threading.get_native_id()
         if self.rt_priority > 0:
             self.fifo = _set_fifo(tid, self.rt_priority, self.notes, self.role)

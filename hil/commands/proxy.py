@@ -19,7 +19,7 @@ from hil.faults.proxy import FaultProxy, ProxyConfig
 from hil.faults.spec import FAULT_TYPES, FaultError, FaultSpec, parse_fault_spec
 
 log = logging.getLogger("hil.proxy")
-PROXY_RT_PRIORITY = 5   # below the programs' time-critical threads (rt_priority 10)
+PROXY_RT_PRIORITY = 0   # normal scheduling unless asked (--rt-priority)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -54,10 +54,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--connect-timeout", type=float, default=2.0, metavar="S",
                    help="give up connecting to the upstream after S seconds (default 2)")
     p.add_argument("--rt-priority", type=int, default=PROXY_RT_PRIORITY, metavar="P",
-                   help="SCHED_FIFO priority of the proxy's thread where permitted (default "
-                        f"{PROXY_RT_PRIORITY}, below the plant's and the controller's time-critical "
-                        "threads: on the data path of a realtime session it must not wait "
-                        "behind ordinary processes); 0 = normal scheduling")
+                   help="SCHED_FIFO priority of the proxy's thread where permitted, e.g. 5: "
+                        "below the plant's and the controller's time-critical threads (10), "
+                        "above every ordinary process, for a proxy on the data path of a "
+                        "realtime session on a busy machine (default 0: normal scheduling)")
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     p.set_defaults(func=run_proxy)
 
