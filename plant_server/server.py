@@ -9,8 +9,10 @@ Pacing
   current state; each command advances one control period and is answered by the next
   state. No command within ``plant.step_timeout_s`` ends the connection with a diagnosis;
   the plant keeps its state and resumes with the next controller.
-* realtime: a physics thread integrates on the wall clock with absolute deadlines and
-  publishes a state frame every ``1/state_rate_hz``; the last valid command is held; state
+* realtime: a physics thread integrates on the wall clock, on a grid of absolute substep
+  deadlines, and publishes a state frame every ``1/state_rate_hz``: by default on demand
+  (it sleeps until a command arrives or a frame is due, then integrates the substeps due;
+  ``plant.physics_pacing``), else waking at every substep; the last valid command is held; state
   frames are latest-value (dropped and counted when the client reads too slowly). The drive
   watchdog disables the drives after ``plant.cmd_timeout_s`` without a valid command.
 
@@ -40,15 +42,18 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
+import numpy as np
+
 from protocol import (CLOSED, NEED_DATA, CommandFrame, Decoder, FrameKind, HelloFrame, Mode,
                       RefuseFrame, RemoteProtocolError, Role, Wire, check_hello, encode)
 from hil_timing.clock import RealClock, reduce_timer_slack, set_switch_interval, yield_cpu
 from hil_config.schema import Config
+from hil_timing.realtime import plan_for
 from hil_timing.stats import LatencyStats
 
 from plant_server.core import Plant
 from plant_server.endpoint import PlantEndpoint
-from plant_server.loop import LOCKSTEP_SPIN_S, Lockstep, PlantLoop, Realtime
+from plant_server.loop import LOCKSTEP_SPIN_S, Lockstep, OnDemand, PlantLoop, Realtime
 
 log = logging.getLogger("plant")
 
@@ -317,6 +322,31 @@ class _RealtimeStream:
             pass
 
 
+WARM_UP_SUBSTEPS = 25   # per phase: braked, zero duty, driven
+
+
+def warm_up(cfg: Config, plant: Plant, wire: Wire) -> None:
+    """Realtime, before the physics thread's loop: every code path of a session's start (the
+    substeps braked, the first command, the drives enabled, a state frame encoded) run once
+    on a throwaway plant of the same model and parameters. Their first calls cost 2-9 ms
+    each here (lazy initialisation in the libraries, the kernels' dispatch): in the loop,
+    at the controller's first command, that was a stale-data e-stop at every start."""
+    twin = Plant(plant.model, plant.p)
+    twin.reset(plant.q.copy())
+    ep = PlantEndpoint(cfg, twin)
+    ep.new_connection()
+    ep.stream_started(twin.t_s)
+    h = 1.0 / plant.p.physics_rate_hz
+    hold = 0.01 * np.ones(plant.n)
+    for seq, duty in enumerate((None, np.zeros(plant.n), hold)):
+        if duty is not None:
+            ep.receive(CommandFrame(duty, seq=seq), None, twin.t_s)
+        for _ in range(WARM_UP_SUBSTEPS):
+            state = ep.substep(h)
+        encode(ep.state_frame(state), wire)
+    ep.disconnect("warm-up done")
+
+
 class PlantServer:
     """Serve ``plant`` to one controller at a time, paced by ``cfg.link.mode``."""
 
@@ -348,6 +378,10 @@ class PlantServer:
                               send_timeout_s=cfg.plant.step_timeout_s)
         self._physics: threading.Thread | None = None
         self._physics_stop = threading.Event()
+        # realtime: the physics thread's CPU, scheduling and collector (hil_timing/realtime.py;
+        # a CPU this process may not use is an error here, ValueError)
+        self.rt_plan = (plan_for("plant", cfg.plant, cfg.controller)
+                        if self.mode is Mode.REALTIME and clock is None else None)
         self.failure: str | None = None
         self.bound_port = port
         # called on the loop thread when a controller's stream starts (after the hellos)
@@ -506,9 +540,22 @@ class PlantServer:
 
     def _physics_thread(self) -> None:
         reduce_timer_slack()
+        h = 1.0 / self.plant.p.physics_rate_hz
         per_frame = max(1, int(round(self.plant.p.physics_rate_hz / self.cfg.plant.state_rate_hz)))
-        Realtime(self.clock, 1.0 / self.plant.p.physics_rate_hz, per_frame,
-                 spin_s=self.cfg.plant.wake_spin_s).run(self.data, self._physics_stop.is_set)
+        spin_s, gc = self.cfg.plant.wake_spin_s, None
+        if self.rt_plan is not None:
+            warm_up(self.cfg, self.plant, self.wire)
+            # this thread pinned (the loop thread moved off its CPU), SCHED_FIFO, the
+            # collector out of the loop; under SCHED_FIFO the busy-wait is bounded
+            plan = self.rt_plan.enter_critical()
+            spin_s, gc = plan.spin_cap(spin_s, h), plan.gc
+        pacing = OnDemand if self.cfg.plant.physics_pacing == "on_demand" else Realtime
+        try:
+            pacing(self.clock, h, per_frame, spin_s=spin_s, gc=gc).run(
+                self.data, self._physics_stop.is_set)
+        finally:
+            if self.rt_plan is not None:
+                self.rt_plan.leave_critical()
 
     # the data path's shell (loop.py), called from its thread --------------------------
     def close_stream(self, rt: "_RealtimeStream", reason: str) -> None:

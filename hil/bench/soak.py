@@ -194,7 +194,7 @@ def _stop(proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
 
 
 def run_session(seconds: float, workdir: Path, *, record: Path | None, hold: bool,
-                gain_every_s: float) -> tuple[dict, Operator, dict]:
+                gain_every_s: float, sets: list[str] = ()) -> tuple[dict, Operator, dict]:
     """``hil up --mode realtime`` for ``seconds`` with an operator on its admin port; returns
     (hil up's JSON report, the operator, the session's perf_counter span)."""
     session = workdir / "session"
@@ -203,6 +203,8 @@ def run_session(seconds: float, workdir: Path, *, record: Path | None, hold: boo
            "--json", "--workdir", str(session), "--port", "0", "--admin-port", "0"]
     if record is not None:
         cmd += ["--record", str(record)]
+    for kv in sets:
+        cmd += ["--set", kv]
     # files, not pipes: hil up prints its report at the end, and a report larger than a pipe
     # buffer would block it while this process is still polling
     out_path, err_path = workdir / "hil_up.json", workdir / "hil_up.err"
@@ -222,7 +224,7 @@ def run_session(seconds: float, workdir: Path, *, record: Path | None, hold: boo
             while proc.poll() is None and time.perf_counter() < give_up:
                 op.poll()
                 next_poll = max(next_poll + POLL_S, time.perf_counter())
-                time.sleep(next_poll - time.perf_counter())
+                time.sleep(max(0.0, next_poll - time.perf_counter()))
         except KeyboardInterrupt:
             op.restore_gain()
     finally:
@@ -239,7 +241,22 @@ def run_session(seconds: float, workdir: Path, *, record: Path | None, hold: boo
         rep["states_dropped"] = c.get("states_dropped", 0)
     except (OSError, ValueError):
         rep["states_dropped"] = None
+    rep["realtime_settings"] = realtime_settings(session / "session.toml")
     return rep, op, span
+
+
+def realtime_settings(path: Path) -> dict | None:
+    """The session's real-time keys (hil_timing/realtime.py, the plant's physics pacing), as
+    the session's effective config file has them; None if it cannot be read."""
+    from hil_config.schema import ConfigError, load
+    try:
+        cfg = load(path)
+    except (ConfigError, OSError):
+        return None
+    keys = ("cpu", "rt_priority", "gc")
+    return {"controller": {k: getattr(cfg.controller, k) for k in keys},
+            "plant": {**{k: getattr(cfg.plant, k) for k in keys},
+                      "physics_pacing": cfg.plant.physics_pacing}}
 
 
 def _trip_window(age_ms: float | None) -> tuple[float, float]:
@@ -294,9 +311,9 @@ def run_soak(minutes: float, *, record: str | None = None,
              floor_separately: bool = True, floor_minutes: float | None = None,
              hold: bool = False,
              gain_every_s: float = GAIN_EVERY_S, workdir: Path | None = None,
-             log=lambda text: None) -> dict:
+             sets: list[str] = (), log=lambda text: None) -> dict:
     """The soak; returns the result (see :func:`render`). ``record``: a path, or "" for one
-    in the work directory."""
+    in the work directory; ``sets``: config overrides of the session (``KEY=VALUE``)."""
     seconds = minutes * 60.0
     tmp = None
     if workdir is None:
@@ -314,7 +331,7 @@ def run_soak(minutes: float, *, record: str | None = None,
         log(f"realtime session for {seconds:g} s ...")
         try:
             rep, op, span = run_session(seconds, workdir, record=rec_path, hold=hold,
-                                        gain_every_s=gain_every_s)
+                                        gain_every_s=gain_every_s, sets=sets)
         finally:
             if probe is not None:
                 probes.append(probe.result())
@@ -331,6 +348,7 @@ def run_soak(minutes: float, *, record: str | None = None,
         elif rec_path is not None:
             result["recorded"]["kept"] = True
         result["workdir"] = None if tmp is not None else str(workdir)
+        result["sets"] = list(sets)
         return result
     finally:
         if tmp is not None:
@@ -374,6 +392,7 @@ def summarize(rep: dict, op: Operator, span: dict, probes: list[dict], *, minute
         "state_frames_dropped": t.get("state_frames_dropped"),
         "reconnects": t.get("reconnects"), "link_losses": len(rep.get("link_losses", [])),
         "recorded": {"path": str(record), "bytes": size} if record is not None else False,
+        "realtime_settings": rep.get("realtime_settings"),
         "operator": {"status_polls": op.polls, "status_errors": op.poll_errors,
                      "status_reply_ms": _pct(op.reply_ms), "gain_changes": op.gain_sets,
                      "gain_changes_refused": op.gain_refused,

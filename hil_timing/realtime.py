@@ -1,0 +1,339 @@
+"""Real-time settings of a process and its threads: the garbage collector out of the loop,
+CPU pinning and SCHED_FIFO for the one time-critical thread of each program.
+
+A realtime session runs two time-critical threads: the controller's tick thread and the
+plant's physics thread. Each program builds a :class:`Plan` from its config keys at start-up
+(``controller.cpu`` / ``plant.cpu``, ``controller.rt_priority`` / ``plant.rt_priority``,
+``controller.gc`` / ``plant.gc``; :func:`plan` validates them against the machine) and its
+time-critical thread calls :meth:`Plan.enter_critical` once, as it starts:
+
+* **CPU pinning** (``cpu``: "auto" | a CPU number | "none"). "auto": with >= 2 CPUs in the
+  process's affinity mask, the controller's tick thread gets the last one and the plant's
+  physics thread the one before (both programs apply the same rule, so they never share a
+  core); with one CPU nothing is pinned. Every other thread of the process (the admin
+  server, the recorder's writer, the plant's asyncio loop) is moved to the spare CPUs (off
+  both time-critical ones); with none spare (2 CPUs) to its own time-critical thread's CPU
+  under SCHED_FIFO (see :meth:`Plan._side`: the GIL), else off it; threads created later
+  by them inherit that.
+* **SCHED_FIFO** (``rt_priority``: 1-99; 0 = normal scheduling) for the time-critical
+  thread where the OS permits it (Linux as root or with CAP_SYS_NICE); one log line says
+  when it does not. A SCHED_FIFO thread must sleep every cycle: a thread that spins
+  without sleeping is throttled by the kernel (``sched_rt_runtime_us``: 50 ms of every
+  second) and starves everything else on its core, so :meth:`Plan.spin_cap` bounds the
+  busy-wait of the clock to :data:`FIFO_MAX_SPIN_FRACTION` of the period under it. The
+  process's other Python threads (the admin server, the recorder's writer, the plant's
+  asyncio loop; they all block between events, none spins) get SCHED_FIFO 1, below it: the
+  GIL has no priority inheritance, and one of them preempted by an ordinary process while
+  it holds the GIL would hold the time-critical thread up for a time slice (milliseconds).
+* **The garbage collector** (``gc``: "between_deadlines" | "python"). "between_deadlines":
+  at :meth:`Plan.enter_critical` everything allocated so far (modules, the model, the JIT's
+  objects) is collected once and frozen (``gc.freeze``: never scanned again), automatic
+  collection is disabled, and the time-critical loop collects the young generation itself,
+  between deadlines, when there is slack for it (:class:`GcBetweenDeadlines`). "python":
+  CPython's automatic collector, which runs whenever allocations cross its threshold, i.e.
+  in the middle of a tick.
+
+Everything here is best effort outside Linux (no affinity, no SCHED_FIFO: the plan says so
+and the program runs as before).
+"""
+
+from __future__ import annotations
+
+import gc
+import logging
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+
+log = logging.getLogger("realtime")
+
+CPU_CHOICES = ("auto", "none")
+GC_MODES = ("between_deadlines", "python")
+ROLES = ("controller", "plant")
+# "auto": the time-critical thread of each role on this CPU of the sorted usable ones
+_AUTO_INDEX = {"controller": -1, "plant": -2}
+
+FIFO_MAX_SPIN_FRACTION = 0.5
+"""Under SCHED_FIFO the clock busy-waits at most this fraction of the period before a
+release: the thread then sleeps the rest of every period (no RT throttling, the core's other
+threads run)."""
+
+
+def usable_cpus() -> list[int]:
+    """The CPUs this process may run on (sorted; the calling thread's mask, so ask before
+    pinning); [] where the OS does not say."""
+    try:
+        return sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):   # pragma: no cover - not Linux
+        return []
+
+
+def critical_cpu(setting, role: str, cpus: list[int] | None = None) -> int | None:
+    """The CPU ``role``'s time-critical thread is pinned to, for the config value
+    ``setting`` ("auto", "none" or a CPU number), or None (not pinned). ValueError, with
+    the key and the usable CPUs, for a CPU this process may not run on."""
+    cpus = usable_cpus() if cpus is None else cpus
+    if setting == "none" or not cpus:
+        return None
+    if setting == "auto":
+        return cpus[_AUTO_INDEX[role]] if len(cpus) >= 2 else None
+    if setting not in cpus:
+        raise ValueError(f"{role}.cpu = {setting!r}: this process may run on CPU(s) "
+                         f"{', '.join(map(str, cpus))} only (its affinity mask); give one of "
+                         "them, 'auto' or 'none'")
+    return int(setting)
+
+
+class GcBetweenDeadlines:
+    """Young-generation collections, run by the time-critical loop between deadlines.
+
+    With automatic collection disabled the loop calls :meth:`maybe_collect` with the time
+    left before its next deadline; a collection runs when the young generation holds
+    ``threshold`` new objects (CPython's own default, 700) and the slack exceeds the
+    longest collection seen so far plus ``margin_s``: a collection never makes a deadline
+    late. Generation 1 is collected instead of 0 every ``gen1_every`` collections (as
+    CPython does); the old generation never (what start-up made is frozen; what the
+    running session leaves as cyclic garbage is young). If there is never slack (an
+    overloaded machine), a collection runs anyway once ``force_factor`` x ``threshold``
+    objects wait, so that memory stays bounded.
+    """
+
+    __slots__ = ("threshold", "gen1_every", "margin_s", "force_at", "collections",
+                 "forced", "longest_s", "_young", "_perf")
+
+    def __init__(self, threshold: int = 700, gen1_every: int = 10, margin_s: float = 50e-6,
+                 force_factor: int = 100) -> None:
+        self.threshold = threshold
+        self.gen1_every = gen1_every
+        self.margin_s = margin_s
+        self.force_at = threshold * force_factor
+        self.collections = 0
+        self.forced = 0
+        self.longest_s = 100e-6      # until measured: a young collection takes ~10-100 us
+        self._young = 0
+        self._perf = time.perf_counter
+
+    def maybe_collect(self, slack_s: float) -> bool:
+        """Collect if due and ``slack_s`` (time to the next deadline) allows; True if it did."""
+        pending = gc.get_count()[0]
+        if pending < self.threshold:
+            return False
+        if slack_s < self.longest_s + self.margin_s:
+            if pending < self.force_at:
+                return False
+            self.forced += 1
+        gen = 1 if self._young >= self.gen1_every else 0
+        self._young = 0 if gen else self._young + 1
+        t = self._perf()
+        gc.collect(gen)
+        took = self._perf() - t
+        if took > self.longest_s:
+            self.longest_s = took
+        self.collections += 1
+        return True
+
+
+@dataclass
+class Plan:
+    """One program's real-time settings, resolved; :meth:`enter_critical` applies them."""
+
+    role: str
+    cpu: int | None = None                 # the time-critical thread's CPU (None: not pinned)
+    side_cpus: frozenset = frozenset()     # spare CPUs for the other threads (see _side)
+    rt_priority: int = 0                   # SCHED_FIFO priority (0: normal scheduling)
+    gc_mode: str = "python"
+    all_cpus: frozenset = frozenset()      # the process's affinity mask before the plan
+    fifo: bool = False                     # SCHED_FIFO in force (after enter_critical)
+    pinned: bool = False                   # the critical thread is pinned (after enter_critical)
+    gc: GcBetweenDeadlines | None = None   # "between_deadlines": the loop's collector
+    notes: list = field(default_factory=list)   # what could not be applied, and why
+    side_in_force: frozenset = frozenset()  # the other threads' CPUs (after enter_critical)
+    side_priority: int = 1                 # the other Python threads' SCHED_FIFO (0: none)
+    _moved: list = field(default_factory=list)  # native ids whose affinity was changed
+    _side_fifo: list = field(default_factory=list)   # native ids given side_priority
+    _gc_was_enabled: bool = False
+
+    def enter_critical(self) -> "Plan":
+        """Called by the time-critical thread itself, once: SCHED_FIFO (the process's other
+        Python threads just below it), pin it (the process's other threads to the CPUs of
+        :meth:`_side`), the collector out of the loop."""
+        tid = threading.get_native_id()
+        if self.rt_priority > 0:
+            self.fifo = _set_fifo(tid, self.rt_priority, self.notes, self.role)
+        if self.cpu is not None:
+            self.pinned = _set_affinity(tid, {self.cpu}, self.notes, "the time-critical thread")
+            if self.pinned:
+                self._moved.append(tid)
+                self.side_in_force = self._side()
+                for native in _other_threads(tid):
+                    if _set_affinity(native, self.side_in_force, None, ""):
+                        self._moved.append(native)
+        if self.fifo and self.side_priority > 0:
+            # the GIL has no priority inheritance: a thread of ours holding it must not be
+            # preempted by an ordinary process while the time-critical one waits for it
+            for t in threading.enumerate():
+                if t.native_id not in (None, tid) and t.is_alive() and _fifo(
+                        t.native_id, min(self.side_priority, self.rt_priority - 1)):
+                    self._side_fifo.append(t.native_id)
+        if self.gc_mode == "between_deadlines":
+            self._gc_was_enabled = gc.isenabled()
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+            self.gc = GcBetweenDeadlines()
+        log.debug("%s", self.describe())
+        return self
+
+    def _side(self) -> frozenset:
+        """The other threads' CPUs: the spare ones (neither program's time-critical CPU);
+        with none spare (2 CPUs), under SCHED_FIFO this thread's own CPU: one of them holding
+        the GIL then runs as soon as this thread waits for it (on the other program's CPU it
+        would wait behind that program's time-critical thread: a 6 ms tick held the plant's
+        frames up by as much); under normal scheduling the other CPU (on its own, a pinned
+        thread at normal priority would share its core with them)."""
+        if self.side_cpus:
+            return self.side_cpus
+        return frozenset({self.cpu}) if self.fifo else self.all_cpus - {self.cpu}
+
+    def leave_critical(self) -> None:
+        """Called by the time-critical thread when its loop has ended (a process that goes
+        on, e.g. an in-process bench): normal scheduling, every thread moved back to all
+        usable CPUs, automatic collection as it was."""
+        if self.fifo:
+            for native in [threading.get_native_id()] + self._side_fifo:
+                try:
+                    os.sched_setscheduler(native, os.SCHED_OTHER, os.sched_param(0))
+                except OSError:   # the thread has ended
+                    pass
+            self._side_fifo.clear()
+            self.fifo = False
+        cpus = set(self.all_cpus)
+        for native in self._moved:
+            try:
+                os.sched_setaffinity(native, cpus)
+            except OSError:   # the thread has ended
+                pass
+        self._moved.clear()
+        if self.gc is not None:
+            g = self.gc
+            log.debug("%s: %d young collections between deadlines (%d forced, longest %.0f us), "
+                     "%d objects waiting", self.role, g.collections, g.forced, g.longest_s * 1e6,
+                     gc.get_count()[0])
+            gc.unfreeze()
+            if self._gc_was_enabled:
+                gc.enable()
+            self.gc = None
+
+    def spin_cap(self, spin_s: float, period_s: float) -> float:
+        """The clock's busy-wait for a loop of ``period_s``: ``spin_s``, bounded under
+        SCHED_FIFO to :data:`FIFO_MAX_SPIN_FRACTION` of the period (module docstring)."""
+        return min(spin_s, FIFO_MAX_SPIN_FRACTION * period_s) if self.fifo else spin_s
+
+    def describe(self) -> str:
+        cpu = f"cpu {self.cpu}" if self.pinned else "not pinned"
+        side = (f", other threads on {','.join(map(str, sorted(self.side_in_force)))}"
+                if self.pinned and self.side_in_force else "")
+        sched = f"SCHED_FIFO {self.rt_priority}" if self.fifo else "normal scheduling"
+        gcm = "gc frozen, young generation between deadlines" if self.gc is not None else "gc automatic"
+        return f"{self.role} time-critical thread: {cpu}{side}, {sched}, {gcm}"
+
+    def as_dict(self) -> dict:
+        return {"cpu": self.cpu if self.pinned else None, "fifo_priority": self.rt_priority
+                if self.fifo else 0, "gc": self.gc_mode,
+                "gc_collections": self.gc.collections if self.gc is not None else None,
+                "notes": list(self.notes)}
+
+
+def plan(role: str, cpu, rt_priority: int, gc_mode: str, *, other_cpu=None,
+         cpus: list[int] | None = None) -> Plan:
+    """The plan for ``role`` ("controller" or "plant") from its keys; ``other_cpu``: the
+    other program's ``cpu`` setting (the side threads keep off its CPU too if that leaves
+    one). ValueError for a CPU the process may not use or an unknown gc mode."""
+    if role not in ROLES:
+        raise ValueError(f"role {role!r}: expected one of {', '.join(ROLES)}")
+    if gc_mode not in GC_MODES:
+        raise ValueError(f"{role}.gc = {gc_mode!r}: expected one of "
+                         + ", ".join(repr(m) for m in GC_MODES))
+    cpus = usable_cpus() if cpus is None else cpus
+    mine = critical_cpu(cpu, role, cpus)
+    side: frozenset = frozenset()
+    if mine is not None:
+        side = frozenset(cpus) - {mine, _other_cpu(other_cpu, role, cpus)}
+    return Plan(role, mine, side, int(rt_priority), gc_mode, frozenset(cpus))
+
+
+def plan_for(role: str, own, other) -> Plan:
+    """:func:`plan` from config sections: ``own`` (``cfg.controller`` or ``cfg.plant``: its
+    ``cpu``, ``rt_priority``, ``gc``) and ``other`` (the other program's section)."""
+    return plan(role, own.cpu, own.rt_priority, own.gc, other_cpu=other.cpu)
+
+
+def _other_cpu(setting, role: str, cpus: list[int]) -> int | None:
+    other = ROLES[1 - ROLES.index(role)]
+    try:
+        return critical_cpu(setting, other, cpus) if setting is not None else None
+    except ValueError:
+        return None   # the other program says so itself
+
+
+def _other_threads(tid: int) -> list[int]:
+    """The native ids of the process's other threads: every task of the process on Linux
+    (also those Python did not start: a library's worker threads), else Python's."""
+    try:
+        ids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        ids = [t.native_id for t in threading.enumerate() if t.native_id is not None]
+    return [t for t in ids if t != tid]
+
+
+def _set_affinity(tid: int, cpus: set | frozenset, notes: list | None, what: str) -> bool:
+    try:
+        os.sched_setaffinity(tid, cpus)
+        return True
+    except (AttributeError, OSError) as exc:   # (a thread that ended meanwhile: ESRCH)
+        if notes is not None:
+            notes.append(f"{what} not pinned to CPU(s) {sorted(cpus)}: {_why(exc)}")
+            log.warning("%s", notes[-1])
+        return False
+
+
+def _fifo(tid: int, priority: int) -> bool:
+    try:
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (AttributeError, OSError, ValueError):   # (priority 0: the critical one is at 1)
+        return False
+
+
+def _set_fifo(tid: int, priority: int, notes: list, role: str,
+              off: str | None = None) -> bool:
+    try:
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        return True
+    except (AttributeError, OSError) as exc:
+        text = (f"{role}: SCHED_FIFO {priority} not permitted ({_why(exc)}); the time-critical "
+                f"thread keeps normal scheduling (run as root or with CAP_SYS_NICE, or set "
+                f"{off or role + '.rt_priority = 0'} to silence this)")
+        notes.append(text)
+        log.warning("%s", text)
+        return False
+
+
+def fifo_this_thread(priority: int, role: str, off: str) -> bool:
+    """SCHED_FIFO ``priority`` for the calling thread, for a process that is event-driven
+    (it blocks between events and never spins: the fault proxy on the data path); one
+    warning line, naming ``off`` (how to turn it off), when not permitted. 0: nothing."""
+    if priority <= 0:
+        return False
+    return _set_fifo(threading.get_native_id(), priority, [], role, off)
+
+
+def _why(exc: BaseException) -> str:
+    if isinstance(exc, AttributeError):
+        return "not supported on this OS"
+    return getattr(exc, "strerror", None) or str(exc)
+
+
+__all__ = ["CPU_CHOICES", "FIFO_MAX_SPIN_FRACTION", "GC_MODES", "GcBetweenDeadlines", "Plan",
+           "critical_cpu", "fifo_this_thread", "plan", "plan_for", "usable_cpus"]
