@@ -48,7 +48,7 @@ from hil_timing.ticks import nearest_ticks, to_ticks
 from protocol.errors import RemoteProtocolError
 
 from hil.errors import UserError
-from hil.faults.config import CLOSING, fault_set
+from hil.faults.config import fault_set
 from hil.runners.inprocess import Cores, make_cores
 
 EPS_S = 1e-9   # simulated times closer than this are the same instant

@@ -6,11 +6,8 @@ from __future__ import annotations
 import io
 import os
 import subprocess
-import sys
 import textwrap
-import threading
 
-import pytest
 
 import hil_jit
 
