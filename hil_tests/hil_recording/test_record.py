@@ -184,11 +184,12 @@ def test_the_raw_path_reads_back_what_the_rerun_writer_did(tmp_path):
     from hil_tests.fixtures.make_recording_digests import TICKS as N, digests
     want = json.loads((Path(__file__).parents[1] / "fixtures" / "recording_old_path.json")
                       .read_text())
+    keys = want.pop("config keys")   # the config is compared over the keys 818be75 had
     _, path, _, _, _ = recorded_session(tmp_path, ticks=N)
     for source in ("raw parts", "merged"):
         if source == "merged":
             R.merge_parts(path, n=6, recording_id="test-session")
-        got = digests(read_session(path))
+        got = digests(read_session(path), keys)
         assert sorted(got) == sorted(want), source
         assert [k for k in sorted(want) if got[k] != want[k]] == [], source
 
