@@ -29,9 +29,8 @@ from protocol.sequence import SequenceTracker
 
 
 # lockstep: busy-poll this long for the plant's answer before blocking; 0: block at once
-# (spinning took the CPU the plant needed when the cores are shared: plant_server/loop.py,
-# LOCKSTEP_SPIN_S)
-SPIN_S = 0.0
+# (plant_server/loop.py, LOCKSTEP_SPIN_S, says why 1 ms)
+SPIN_S = 0.001
 
 
 class LinkError(ConnectionError):

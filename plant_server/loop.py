@@ -37,12 +37,11 @@ from plant_server.endpoint import ControllerRanAhead, PlantEndpoint
 log = logging.getLogger("plant")
 
 IDLE_SPIN_S = 30e-6  # realtime, no controller connected: sleep to this before a substep
-# lockstep: busy-poll this long for the next command before blocking. 0: block at once. A
-# busy poll kept an idle vCPU from halting (docs/architecture.md), but with other work on
-# the cores the spinning programs took the CPU their peer needed: two-process lockstep ran
-# at 1,075 steps/s spinning 1 ms and 1,650 blocking (medians of 6 alternated runs, 2 vCPUs
-# shared with other sessions; spinning 0.1 ms: 1,380)
-LOCKSTEP_SPIN_S = 0.0
+# lockstep: busy-poll this long for the next command before blocking (0: block at once).
+# On the quiet 2-vCPU VM spinning ran 2-3x faster (5,880 / 4,409 against 1,935 / 1,920 raw
+# steps/s); with other work on the cores blocking wins (1,650 against 1,075): see
+# docs/architecture.md, lockstep
+LOCKSTEP_SPIN_S = 0.001
 STALL_SUBSTEPS = 10     # realtime: this far behind the clock (in substeps), skip deadlines
 CATCH_UP_FRAMES = 200   # realtime: at most this many frame periods of catch-up substeps
 # per physics substep / lockstep wait: decode at most this many frames (a flooding client
