@@ -209,7 +209,9 @@ def _file_chunks(path: Path, out: SessionRecording, tmp: Path):
     from hil_recording import rawlog as RAW
     from hil_recording.convert import convert_to_rrd
 
-    if not path.exists() or not RAW.is_raw_log(path):
+    # a raw part is known by its magic; a .raw file without it is a damaged part, and says
+    # so (reading it as rerun would say "not an RRD file", which it is not meant to be)
+    if not path.exists() or not (RAW.is_raw_log(path) or path.suffix == ".raw"):
         yield from _chunks(path, out)
         return
     try:

@@ -254,7 +254,11 @@ def test_a_killed_controller_leaves_a_readable_recording_that_says_when(tmp_path
 
 def test_bad_input_is_one_line(tmp_path):
     (tmp_path / "x.rrd").write_text("not a recording")
+    (tmp_path / "y.plant.raw").write_text("not a raw part")
     cases = [
+        (["replay", str(tmp_path / "y.plant.raw")], "y.plant.raw is not a hil raw log"),
+        (["up", "--set", "plant.physics_pacing=fast", "--port", "0", "--admin-port", "0"],
+         "plant.physics_pacing = 'fast': expected one of 'on_demand', 'substeps'"),
         (["replay", str(tmp_path / "x.rrd")], "is not a readable rerun recording"),
         (["replay", str(tmp_path / "missing.rrd")], "no such recording"),
         (["replay", str(tmp_path / "x.rrd"), "--export", "csv"], "--export needs --out FILE"),
