@@ -61,10 +61,20 @@ def _cpu_opt(thread: str, auto: str) -> Any:
                 f"CPUs {auto}; 'none' = not pinned; a number = that CPU", kind="cpu")
 
 
-def _rt_priority_opt(thread: str) -> Any:
-    return _opt(10, f"realtime: SCHED_FIFO priority of the {thread} where the OS permits it "
-                "(root or CAP_SYS_NICE; one log line when not); 0 = normal scheduling",
+def _rt_priority_opt(thread: str, default: int, why: str = "") -> Any:
+    return _opt(default, f"realtime: SCHED_FIFO priority of the {thread} where the OS permits "
+                f"it (root or CAP_SYS_NICE; one log line when not){why}; 0 = normal scheduling",
                 ge=0, le=99)
+
+
+def _cpu_idle_opt(thread: str) -> Any:
+    return _opt("poll", f"realtime: 'poll' = while the session runs, the CPU of the {thread} "
+                "polls instead of halting when it has nothing to run (Linux PM QoS: that "
+                "CPU's pm_qos_resume_latency_us set to 'n/a', root only, one log line when not "
+                "permitted; restored at exit): on a VM a halted vCPU wakes late and with cold "
+                "caches (tick compute 140 us instead of 46 us, the plant's frames up to 8 ms "
+                "late here, see docs/benchmarks.md); 'os' = the OS's idle states",
+                choices=("poll", "os"))
 
 
 def _gc_opt(thread: str) -> Any:
@@ -143,10 +153,13 @@ class PlantConfig:
                                "period); 'substeps' = it wakes at every substep's deadline "
                                "(physics_rate_hz times a second)",
                                choices=("on_demand", "substeps"))
-    cpu: Any = _cpu_opt("physics thread", "the one before the controller's (the last but "
-                        "one), the plant's other threads kept off it")
-    rt_priority: int = _rt_priority_opt("physics thread")
+    cpu: Any = _cpu_opt("physics thread", "the last one, shared with the controller's tick "
+                        "thread (one polling CPU for both, see cpu_idle), the plant's other "
+                        "threads kept off it")
+    rt_priority: int = _rt_priority_opt("physics thread", 9, ", below the controller's tick "
+                                        "thread: on a shared CPU the tick preempts the physics")
     gc: str = _gc_opt("physics thread")
+    cpu_idle: str = _cpu_idle_opt("physics thread")
     integrator: str = _opt("semi_implicit_euler", "integration scheme",
                            choices=("semi_implicit_euler", "rk4"))
     friction: str = _opt("viscous_coulomb", "friction model",
@@ -313,11 +326,12 @@ class ControllerConfig:
                               "instead of sleeping; >= period_s keeps the core as firmware owns "
                               "its MCU (lateness p99 ~15 us here, but on 2 cores it starves "
                               "the plant, see docs/benchmarks.md)", unit="s", ge=0.0)
-    cpu: Any = _cpu_opt("tick thread", "the last one (the plant's physics thread takes the "
-                        "one before), the controller's other threads (admin, recorder) kept off "
-                        "it")
-    rt_priority: int = _rt_priority_opt("tick thread")
+    cpu: Any = _cpu_opt("tick thread", "the last one (shared with the plant's physics "
+                        "thread, see cpu_idle), the controller's other threads (admin, "
+                        "recorder) kept off it")
+    rt_priority: int = _rt_priority_opt("tick thread", 10)
     gc: str = _gc_opt("tick thread")
+    cpu_idle: str = _cpu_idle_opt("tick thread")
     law: str = _opt("pd", "feedback law", choices=("pd", "pid"))
     kp: Any = _opt(None, "proportional gain (PUMA560 default: seed 000)", unit="N m/rad",
                    kind="joints", ge=0.0)

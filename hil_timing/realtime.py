@@ -8,13 +8,24 @@ plant's physics thread. Each program builds a :class:`Plan` from its config keys
 time-critical thread calls :meth:`Plan.enter_critical` once, as it starts:
 
 * **CPU pinning** (``cpu``: "auto" | a CPU number | "none"). "auto": with >= 2 CPUs in the
-  process's affinity mask, the controller's tick thread gets the last one and the plant's
-  physics thread the one before (both programs apply the same rule, so they never share a
-  core); with one CPU nothing is pinned. Every other thread of the process (the admin
+  process's affinity mask, both time-critical threads share the last one, the realtime CPU
+  (the controller's tick thread above the plant's physics thread: ``rt_priority`` 10 and
+  9); with one CPU nothing is pinned. Every other thread of the process (the admin
   server, the recorder's writer, the plant's asyncio loop) is moved to the spare CPUs (off
-  both time-critical ones); with none spare (2 CPUs) to its own time-critical thread's CPU
-  under SCHED_FIFO (see :meth:`Plan._side`: the GIL), else off it; threads created later
-  by them inherit that.
+  both time-critical ones); with none spare to its own time-critical thread's CPU under
+  SCHED_FIFO (see :meth:`Plan._side`: the GIL), else off it; threads created later by
+  them inherit that. Why one shared CPU: on the 2-vCPU VMs this is built on, the host
+  stalls the VM's vCPUs far more often when both are busy (two spinning threads: 37 stalls
+  over 5 ms in 20 s; one: 0-4), so only one CPU may be kept awake (below), and the two
+  threads together use about a third of it (docs/benchmarks.md, "Realtime settings").
+* **Polling idle** (``cpu_idle``: "poll" | "os"). "poll": while the session runs, the
+  time-critical thread's CPU polls instead of halting when it has nothing to run (Linux PM
+  QoS, :class:`PollWhenIdle`: the CPU's ``pm_qos_resume_latency_us`` set to "n/a", as
+  cyclictest and PREEMPT_RT set-ups keep an RT core out of deep idle states; root only,
+  one log line when not permitted, restored at exit). On a VM a halted vCPU wakes late and
+  with cold caches: here a firmware tick costs 140 us after a halt and 46 us on a polling
+  CPU, and the plant's frames were up to 8 ms late (stale-data e-stops) when its CPU
+  halted.
 * **SCHED_FIFO** (``rt_priority``: 1-99; 0 = normal scheduling) for the time-critical
   thread where the OS permits it (Linux as root or with CAP_SYS_NICE); one log line says
   when it does not. A SCHED_FIFO thread must sleep every cycle: a thread that spins
@@ -39,20 +50,81 @@ and the program runs as before).
 
 from __future__ import annotations
 
+import atexit
 import gc
 import logging
 import os
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 log = logging.getLogger("realtime")
 
 CPU_CHOICES = ("auto", "none")
 GC_MODES = ("between_deadlines", "python")
+IDLE_MODES = ("poll", "os")
 ROLES = ("controller", "plant")
-# "auto": the time-critical thread of each role on this CPU of the sorted usable ones
-_AUTO_INDEX = {"controller": -1, "plant": -2}
+# "auto": the time-critical thread of each role on this CPU of the sorted usable ones (both
+# on the last: one realtime CPU, kept polling; the module docstring says why)
+_AUTO_INDEX = {"controller": -1, "plant": -1}
+
+PM_QOS_RESUME_LATENCY = "/sys/devices/system/cpu/cpu{cpu}/power/pm_qos_resume_latency_us"
+NO_RESUME_LATENCY = "n/a"   # no idle state that takes time to leave: the CPU polls
+
+
+class PollWhenIdle:
+    """Keep one CPU polling instead of halting while held (Linux per-CPU PM QoS).
+
+    :meth:`hold` reads the CPU's ``pm_qos_resume_latency_us`` (normally "0": no
+    constraint), keeps it in a small file in the runtime directory and writes "n/a"; the
+    cpuidle governor then never picks a halting state for that CPU. :meth:`release` (at
+    the end of the loop, else at exit) writes the old value back. The sysfs setting
+    outlives a process killed by SIGKILL; the next holder finds the old value in the file
+    and restores it when it ends. Two sessions on one machine share the setting: the first
+    to end restores it."""
+
+    def __init__(self, cpu: int, template: str = PM_QOS_RESUME_LATENCY,
+                 state_dir: Path | None = None) -> None:
+        self.cpu = cpu
+        self.path = Path(template.format(cpu=cpu))
+        base = state_dir if state_dir is not None else (
+            Path(tempfile.gettempdir()) / f"hil-workbench-{os.getuid()}")
+        self.saved = base / f"cpu{cpu}-pm_qos_resume_latency_us"
+        self.previous: str | None = None   # the value to restore (None: not held)
+
+    def hold(self) -> str | None:
+        """Make the CPU poll; None on success, else why not (one line)."""
+        try:
+            current = self.path.read_text().strip()
+            previous = current
+            if current == NO_RESUME_LATENCY:
+                try:   # a holder that was killed, or another session: the original value
+                    previous = self.saved.read_text().strip() or current
+                except OSError:
+                    pass
+            else:
+                self.saved.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+                self.saved.write_text(current + "\n")
+            self.path.write_text(NO_RESUME_LATENCY)
+        except OSError as exc:
+            return _why(exc)
+        self.previous = previous
+        atexit.register(self.release)
+        return None
+
+    def release(self) -> None:
+        """Write the old value back (once; nothing if not held or it was "n/a" already)."""
+        previous, self.previous = self.previous, None
+        if previous is None:
+            return
+        try:
+            if previous != NO_RESUME_LATENCY:
+                self.path.write_text(previous)
+            self.saved.unlink(missing_ok=True)
+        except OSError:
+            pass
 
 FIFO_MAX_SPIN_FRACTION = 0.5
 """Under SCHED_FIFO the clock busy-waits at most this fraction of the period before a
@@ -150,6 +222,8 @@ class Plan:
     notes: list = field(default_factory=list)   # what could not be applied, and why
     side_in_force: frozenset = frozenset()  # the other threads' CPUs (after enter_critical)
     side_priority: int = 1                 # the other Python threads' SCHED_FIFO (0: none)
+    idle: str = "os"                       # cpu_idle: "poll" keeps the CPU polling
+    polling: PollWhenIdle | None = None    # held (after enter_critical)
     _moved: list = field(default_factory=list)  # native ids whose affinity was changed
     _side_fifo: list = field(default_factory=list)   # native ids given side_priority
     _gc_was_enabled: bool = False
@@ -169,6 +243,17 @@ class Plan:
                 for native in _other_threads(tid):
                     if _set_affinity(native, self.side_in_force, None, ""):
                         self._moved.append(native)
+            if self.pinned and self.idle == "poll":
+                hold = PollWhenIdle(self.cpu)
+                why = hold.hold()
+                if why is None:
+                    self.polling = hold
+                else:
+                    self.notes.append(f"{self.role}: CPU {self.cpu} not kept polling when idle "
+                                      f"({why}); it may halt between deadlines (run as root "
+                                      f"with /sys writable, or set {self.role}.cpu_idle = "
+                                      "'os' to silence this)")
+                    log.warning("%s", self.notes[-1])
         if self.fifo and self.side_priority > 0:
             # the GIL has no priority inheritance: a thread of ours holding it must not be
             # preempted by an ordinary process while the time-critical one waits for it
@@ -199,7 +284,10 @@ class Plan:
     def leave_critical(self) -> None:
         """Called by the time-critical thread when its loop has ended (a process that goes
         on, e.g. an in-process bench): normal scheduling, every thread moved back to all
-        usable CPUs, automatic collection as it was."""
+        usable CPUs, the CPU's idle states back, automatic collection as it was."""
+        if self.polling is not None:
+            self.polling.release()
+            self.polling = None
         if self.fifo:
             for native in [threading.get_native_id()] + self._side_fifo:
                 try:
@@ -236,37 +324,44 @@ class Plan:
                 if self.pinned and self.side_in_force else "")
         sched = f"SCHED_FIFO {self.rt_priority}" if self.fifo else "normal scheduling"
         gcm = "gc frozen, young generation between deadlines" if self.gc is not None else "gc automatic"
-        return f"{self.role} time-critical thread: {cpu}{side}, {sched}, {gcm}"
+        idle = ", its CPU polling when idle" if self.polling is not None else ""
+        return f"{self.role} time-critical thread: {cpu}{idle}{side}, {sched}, {gcm}"
 
     def as_dict(self) -> dict:
         return {"cpu": self.cpu if self.pinned else None, "fifo_priority": self.rt_priority
                 if self.fifo else 0, "gc": self.gc_mode,
                 "gc_collections": self.gc.collections if self.gc is not None else None,
+                "cpu_idle": "poll" if self.polling is not None else "os",
                 "notes": list(self.notes)}
 
 
 def plan(role: str, cpu, rt_priority: int, gc_mode: str, *, other_cpu=None,
-         cpus: list[int] | None = None) -> Plan:
+         cpus: list[int] | None = None, idle: str = "os") -> Plan:
     """The plan for ``role`` ("controller" or "plant") from its keys; ``other_cpu``: the
     other program's ``cpu`` setting (the side threads keep off its CPU too if that leaves
-    one). ValueError for a CPU the process may not use or an unknown gc mode."""
+    one); ``idle``: ``cpu_idle`` ("poll" applies only to a pinned thread). ValueError for a
+    CPU the process may not use or an unknown gc or idle mode."""
     if role not in ROLES:
         raise ValueError(f"role {role!r}: expected one of {', '.join(ROLES)}")
     if gc_mode not in GC_MODES:
         raise ValueError(f"{role}.gc = {gc_mode!r}: expected one of "
                          + ", ".join(repr(m) for m in GC_MODES))
+    if idle not in IDLE_MODES:
+        raise ValueError(f"{role}.cpu_idle = {idle!r}: expected one of "
+                         + ", ".join(repr(m) for m in IDLE_MODES))
     cpus = usable_cpus() if cpus is None else cpus
     mine = critical_cpu(cpu, role, cpus)
     side: frozenset = frozenset()
     if mine is not None:
         side = frozenset(cpus) - {mine, _other_cpu(other_cpu, role, cpus)}
-    return Plan(role, mine, side, int(rt_priority), gc_mode, frozenset(cpus))
+    return Plan(role, mine, side, int(rt_priority), gc_mode, frozenset(cpus), idle=idle)
 
 
 def plan_for(role: str, own, other) -> Plan:
     """:func:`plan` from config sections: ``own`` (``cfg.controller`` or ``cfg.plant``: its
-    ``cpu``, ``rt_priority``, ``gc``) and ``other`` (the other program's section)."""
-    return plan(role, own.cpu, own.rt_priority, own.gc, other_cpu=other.cpu)
+    ``cpu``, ``rt_priority``, ``gc``, ``cpu_idle``) and ``other`` (the other program's
+    section)."""
+    return plan(role, own.cpu, own.rt_priority, own.gc, other_cpu=other.cpu, idle=own.cpu_idle)
 
 
 def _other_cpu(setting, role: str, cpus: list[int]) -> int | None:
@@ -335,5 +430,5 @@ def _why(exc: BaseException) -> str:
     return getattr(exc, "strerror", None) or str(exc)
 
 
-__all__ = ["CPU_CHOICES", "FIFO_MAX_SPIN_FRACTION", "GC_MODES", "GcBetweenDeadlines", "Plan",
-           "critical_cpu", "fifo_this_thread", "plan", "plan_for", "usable_cpus"]
+__all__ = ["CPU_CHOICES", "FIFO_MAX_SPIN_FRACTION", "GC_MODES", "GcBetweenDeadlines",
+           "IDLE_MODES", "Plan", "PollWhenIdle", "critical_cpu", "fifo_this_thread", "plan", "plan_for", "usable_cpus"]

@@ -8,7 +8,17 @@ the same minutes must be read against.
 
 The probe spins: it takes a whole core for as long as it runs (on a 2-vCPU machine, half
 the machine). :func:`start` runs it in its own process; ``python -m hil.bench.floor
-SECONDS`` prints its JSON result.
+SECONDS [THRESHOLD_S [CPU]]`` prints its JSON result (with CPU: the sleeper below).
+
+A second probe, :func:`sleeper`, is the cyclictest of the realtime CPU: a SCHED_FIFO 99
+thread pinned to that CPU wakes every ``SLEEPER_PERIOD_S`` (0.5 ms) on absolute deadlines
+and records every wake more than ``threshold_s`` late. On a CPU kept polling when idle
+(``cpu_idle = 'poll'``) such a thread is woken within tens of microseconds, before anything
+of the session's, unless the machine itself stops the CPU; so its late wakes are the VM's
+stalls of the session's own CPU at that moment, measured during the session at a cost of
+~2 % of that CPU (a spinning probe would take a core, and a core elsewhere does not see
+this one's stalls). A late wake of ``g`` beyond its period is recorded as a gap of ``g``: a
+lower bound of the stall (which may have begun up to a period before).
 
 Times are ``time.perf_counter()`` readings; on Linux that is ``CLOCK_MONOTONIC``, the same
 clock in every process, so a gap's time compares directly with another process's
@@ -28,6 +38,8 @@ from hil.errors import UserError
 
 THRESHOLD_S = 1e-3
 LEVELS_MS = (1, 2, 5, 10)
+SLEEPER_PERIOD_S = 0.5e-3
+SLEEPER_PRIORITY = 99
 
 
 def spin(seconds: float, threshold_s: float = THRESHOLD_S, stop=lambda: False) -> dict:
@@ -49,6 +61,40 @@ def spin(seconds: float, threshold_s: float = THRESHOLD_S, stop=lambda: False) -
             break
     return {"t0": t0, "t1": prev, "wall_t0": wall0, "loops": loops,
             "threshold_s": threshold_s, "gaps": gaps}
+
+
+def sleeper(seconds: float, cpu: int, threshold_s: float = THRESHOLD_S, stop=lambda: False,
+            period_s: float = SLEEPER_PERIOD_S, priority: int = SLEEPER_PRIORITY) -> dict:
+    """Wake every ``period_s`` on ``cpu`` at SCHED_FIFO ``priority`` for ``seconds`` (or
+    until ``stop()``); the wakes more than ``threshold_s`` late as gaps ``[deadline, late]``
+    (the record of :func:`spin`, plus ``cpu`` and ``fifo``: whether SCHED_FIFO was
+    permitted; without it the late wakes are the scheduler's, not the machine's)."""
+    import os
+    os.sched_setaffinity(0, {cpu})
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        fifo = True
+    except OSError:
+        fifo = False
+    pc, sleep = time.perf_counter, time.sleep
+    gaps: list[list[float]] = []
+    wall0, t0 = time.time(), pc()
+    t_end = t0 + seconds
+    deadline = t0
+    loops = 0
+    now = t0
+    while now < t_end and not ((loops & 0x3FF) == 0 and stop()):
+        deadline += period_s
+        wait = deadline - pc()
+        if wait > 0:
+            sleep(wait)
+        now = pc()
+        if now - deadline > threshold_s:
+            gaps.append([deadline, now - deadline])
+            deadline = now       # the missed wakes are not owed
+        loops += 1
+    return {"t0": t0, "t1": now, "wall_t0": wall0, "loops": loops, "threshold_s": threshold_s,
+            "gaps": gaps, "probe": "sleeper", "cpu": cpu, "fifo": fifo, "period_s": period_s}
 
 
 def summarize(result: dict, levels_ms=LEVELS_MS) -> dict:
@@ -99,10 +145,14 @@ class Probe:
                             exit_code=1) from None
 
 
-def start(max_seconds: float, threshold_s: float = THRESHOLD_S) -> Probe:
-    """Start the probe (it ends after ``max_seconds`` or at :meth:`Probe.result`)."""
-    proc = subprocess.Popen([sys.executable, "-m", "hil.bench.floor", str(max_seconds),
-                             str(threshold_s)], stdout=subprocess.PIPE, text=True)
+def start(max_seconds: float, threshold_s: float = THRESHOLD_S, *,
+          sleeper_cpu: int | None = None) -> Probe:
+    """Start the probe (it ends after ``max_seconds`` or at :meth:`Probe.result`): the spin
+    loop, or with ``sleeper_cpu`` the sleeper on that CPU."""
+    argv = [sys.executable, "-m", "hil.bench.floor", str(max_seconds), str(threshold_s)]
+    if sleeper_cpu is not None:
+        argv.append(str(sleeper_cpu))
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)
     return Probe(proc)
 
 
@@ -117,7 +167,11 @@ def _main(argv: list[str]) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # a terminal's Ctrl-C: the soak decides
     seconds = float(argv[0])
     threshold = float(argv[1]) if len(argv) > 1 else THRESHOLD_S
-    print(json.dumps(spin(seconds, threshold, lambda: bool(stopped))), flush=True)
+    if len(argv) > 2:
+        result = sleeper(seconds, int(argv[2]), threshold, lambda: bool(stopped))
+    else:
+        result = spin(seconds, threshold, lambda: bool(stopped))
+    print(json.dumps(result), flush=True)
 
 
 if __name__ == "__main__":

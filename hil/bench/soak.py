@@ -17,6 +17,13 @@ measured its own contention with the session (docs/benchmarks.md, "soak").
 it: was the probe stalled by more than 5 ms while the frames were missing (and how often
 is it at a moment picked at random)?
 
+During the session, whatever the spin probe does, the sleeper of :mod:`hil.bench.floor`
+runs on the session's realtime CPU (the controller's tick CPU): a SCHED_FIFO 99 thread
+that wakes every 0.5 ms, the cyclictest of that CPU. It costs ~2 % of the CPU and sees
+the VM's stalls of the very CPU the session runs on, at the moment they happen: each
+stale-data trip is paired with it ("floor": "stalled" when it was kept more than 5 ms
+from a wake while the frames were missing).
+
     hil bench soak --minutes 60                # text table
     hil bench soak --minutes 2 --json          # one JSON object
     hil bench soak --minutes 10 --record       # and record the session (rerun)
@@ -253,7 +260,7 @@ def realtime_settings(path: Path) -> dict | None:
         cfg = load(path)
     except (ConfigError, OSError):
         return None
-    keys = ("cpu", "rt_priority", "gc")
+    keys = ("cpu", "rt_priority", "gc", "cpu_idle")
     return {"controller": {k: getattr(cfg.controller, k) for k in keys},
             "plant": {**{k: getattr(cfg.plant, k) for k in keys},
                       "physics_pacing": cfg.plant.physics_pacing}}
@@ -328,6 +335,10 @@ def run_soak(minutes: float, *, record: str | None = None,
             log(f"floor probe alone for {alone_s:g} s ...")
             probes.append(floor.measure(alone_s))
         probe = None if floor_separately else floor.start(seconds + START_TIMEOUT_S + 60.0)
+        rt_cpu = realtime_cpu(sets)
+        beside = (floor.start(seconds + START_TIMEOUT_S + 60.0, sleeper_cpu=rt_cpu)
+                  if rt_cpu is not None else None)
+        sleepers: list[dict] = []
         log(f"realtime session for {seconds:g} s ...")
         try:
             rep, op, span = run_session(seconds, workdir, record=rec_path, hold=hold,
@@ -335,6 +346,8 @@ def run_soak(minutes: float, *, record: str | None = None,
         finally:
             if probe is not None:
                 probes.append(probe.result())
+            if beside is not None:
+                sleepers.append(beside.result())
         load_end = _loads()
         if floor_separately and rep.get("hil_up_exit_code") != 130:   # not after a Ctrl-C
             log(f"floor probe alone for {alone_s:g} s ...")
@@ -342,7 +355,8 @@ def run_soak(minutes: float, *, record: str | None = None,
             load_end = _loads()
         result = summarize(rep, op, span, probes, minutes=minutes,
                            floor_mode="separately" if floor_separately else "during",
-                           record=rec_path, hold=hold, loads=(load_start, op.loads, load_end))
+                           record=rec_path, hold=hold, loads=(load_start, op.loads, load_end),
+                           sleepers=sleepers)
         if rec_path is not None and tmp is not None and record == "":
             result["recorded"]["kept"] = False   # the work directory goes
         elif rec_path is not None:
@@ -355,13 +369,32 @@ def run_soak(minutes: float, *, record: str | None = None,
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+def realtime_cpu(sets=()) -> int | None:
+    """The session's realtime CPU (its controller's tick thread's, from ``controller.cpu``
+    as ``sets`` leave it), or None (not pinned, one CPU, or a value the session refuses)."""
+    from hil_timing.realtime import critical_cpu
+    setting = "auto"
+    for item in sets:
+        key, _, value = item.partition("=")
+        if key.strip() == "controller.cpu":
+            v = value.strip().strip("'\"")
+            setting = int(v) if v.lstrip("-").isdigit() else v
+    try:
+        return critical_cpu(setting, "controller")
+    except ValueError:
+        return None
+
+
 def summarize(rep: dict, op: Operator, span: dict, probes: list[dict], *, minutes: float,
-              floor_mode: str, record: Path | None, hold: bool, loads) -> dict:
+              floor_mode: str, record: Path | None, hold: bool, loads,
+              sleepers: list[dict] = ()) -> dict:
     t = rep["timing"]
     states = rep.get("states", [])
     stale = [e for e in states if e.get("event") == "stale_data"]
     estops = [e for e in states if e.get("state") == "ESTOP"]
-    trips = _trips(rep, op, probes)
+    # a trip is paired with the probe that ran during the session on its CPU, if any
+    pairing = list(sleepers) or (probes if floor_mode == "during" else [])
+    trips = _trips(rep, op, pairing or probes)
     merged = {"t0": min(p["t0"] for p in probes), "t1": max(p["t1"] for p in probes),
               "loops": sum(p["loops"] for p in probes),
               "gaps": [g for p in probes for g in p["gaps"]]}
@@ -402,7 +435,24 @@ def summarize(rep: dict, op: Operator, span: dict, probes: list[dict], *, minute
         "per_minute": op.minutes,
         "floor": fl,
         "trips": trips,
+        "realtime_cpu_floor": _sleeper_summary(sleepers, span),
         "trips_with_floor_stall": sum(r.get("floor") == "stalled" for r in trips),
-        "chance_of_floor_stall": chance_of_stall(probes, _trip_window(None))
-        if floor_mode == "during" else None,
+        "chance_of_floor_stall": chance_of_stall(pairing, _trip_window(None))
+        if pairing else None,
     }
+
+
+def _sleeper_summary(sleepers: list[dict], span: dict) -> dict | None:
+    """The realtime CPU's sleeper during the session (module docstring), or None."""
+    if not sleepers:
+        return None
+    s = sleepers[0]
+    out = floor.summarize(s)
+    out.update(cpu=s.get("cpu"), sched_fifo=s.get("fifo"), period_s=s.get("period_s"),
+               overlap_s=round(min(span["t1"], s["t1"]) - max(span["t0"], s["t0"]), 3),
+               note="a SCHED_FIFO 99 thread on the session's realtime CPU waking every "
+                    "0.5 ms: its wakes late by more than the level (a lower bound of the "
+                    "VM's stall of that CPU)" + ("" if s.get("fifo") else
+                                                "; SCHED_FIFO was not permitted, so these "
+                                                "are scheduling delays, not the machine's"))
+    return out

@@ -52,11 +52,18 @@ def render(r: dict) -> str:
                                              f"{pm['10']:g} per min)"),
         ("floor: longest stall, time stalled", f"{fl['max_ms']:g} ms, {fl['stalled_s']:g} s"),
     ]
+    rc = r.get("realtime_cpu_floor")
+    if rc:
+        ro = rc["over_ms"]
+        rows.append((f"realtime CPU {rc['cpu']} during the session: wakes late > 1 / 2 / 5 / 10 ms",
+                     f"{ro['1']} / {ro['2']} / {ro['5']} / {ro['10']} (longest {rc['max_ms']:g} "
+                     f"ms; SCHED_FIFO 99 sleeper{'' if rc['sched_fifo'] else ' NOT PERMITTED'})"))
     w = max(len(k) for k, _ in rows)
     lines = [f"hil bench soak: {r['minutes']:g} min realtime, scenario {r['scenario']!r} "
              f"({r['scenario_handling']}), exit: {r['exit']}", load]
     lines += [f"  {k:<{w}}  {v}" for k, v in rows]
-    if r["trips"] and fl["mode"] != "during":
+    paired = fl["mode"] == "during" or bool(rc)
+    if r["trips"] and not paired:
         shown = ", ".join(f"{t['t_s']:.3f}" for t in r["trips"][:40])
         more = f", ... {len(r['trips']) - 40} more (--json)" if len(r["trips"]) > 40 else ""
         lines.append(f"stale-data trips at t [s]: {shown}{more} (the probe ran before and after "
@@ -64,8 +71,9 @@ def render(r: dict) -> str:
     elif r["trips"]:
         chance = r["chance_of_floor_stall"]
         lines.append(f"stale-data trips against the floor: {r['trips_with_floor_stall']} of "
-                     f"{len(r['trips'])} with the probe stalled > 5 ms while the frames were "
-                     "missing" + (f" (a moment picked at random: {chance:.0%})"
+                     f"{len(r['trips'])} with the "
+                     + ("realtime CPU's sleeper" if rc else "probe")
+                     + " stalled > 5 ms while the frames were missing" + (f" (a moment picked at random: {chance:.0%})"
                                   if chance is not None else "") + ":")
         for t in r["trips"][:30]:
             what = t["floor"]

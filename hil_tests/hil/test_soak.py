@@ -128,7 +128,13 @@ def test_set_overrides_reach_the_session_and_the_settings_are_reported(tmp_path)
     assert out["sets"] == ["controller.rt_priority=0", "plant.cpu=none",
                            "plant.physics_pacing=substeps"]
     rt = out["realtime_settings"]
-    assert rt["controller"] == {"cpu": "auto", "rt_priority": 0, "gc": "between_deadlines"}
-    assert rt["plant"] == {"cpu": "none", "rt_priority": 10, "gc": "between_deadlines",
-                           "physics_pacing": "substeps"}
+    assert rt["controller"] == {"cpu": "auto", "rt_priority": 0, "gc": "between_deadlines",
+                                "cpu_idle": "poll"}
+    assert rt["plant"] == {"cpu": "none", "rt_priority": 9, "gc": "between_deadlines",
+                           "cpu_idle": "poll", "physics_pacing": "substeps"}
     assert out["ticks"] > 0
+    # the realtime CPU's sleeper ran beside the session on the controller's CPU (the last)
+    rc = out["realtime_cpu_floor"]
+    assert rc is not None and rc["cpu"] == max(os.sched_getaffinity(0))
+    assert rc["overlap_s"] >= out["session_wall_s"] - 0.5 and rc["loops_per_s"] > 500
+    assert rc["over_ms"]["10"] <= rc["over_ms"]["5"] <= rc["over_ms"]["2"] <= rc["over_ms"]["1"]

@@ -32,20 +32,25 @@ def gc_off():
             gc.enable()
 
 
-def test_auto_gives_the_two_programs_different_cpus_and_the_side_threads_the_rest():
+def test_auto_gives_both_programs_the_last_cpu_and_the_side_threads_the_rest():
     two, four = [0, 1], [0, 1, 2, 3]
     assert R.critical_cpu("auto", "controller", two) == 1
-    assert R.critical_cpu("auto", "plant", two) == 0
+    assert R.critical_cpu("auto", "plant", two) == 1    # one realtime CPU, kept polling
     c = R.plan("controller", "auto", 0, "python", other_cpu="auto", cpus=two)
-    assert (c.cpu, set(c.side_cpus)) == (1, set())      # 2 CPUs: none spare
-    assert c._side() == {0}                             # normal scheduling: off its own
+    assert (c.cpu, set(c.side_cpus)) == (1, {0})        # the other CPU is spare
+    assert c._side() == {0}
     c.fifo = True
-    assert c._side() == {1}                             # SCHED_FIFO: beside it (the GIL)
+    assert c._side() == {0}
     c = R.plan("controller", "auto", 0, "python", other_cpu="auto", cpus=four)
     p = R.plan("plant", "auto", 0, "python", other_cpu="auto", cpus=four)
-    assert (c.cpu, p.cpu) == (3, 2)
-    assert set(c.side_cpus) == set(p.side_cpus) == {0, 1}   # off both time-critical CPUs
-    assert R.plan("plant", 3, 0, "python", other_cpu=3, cpus=four).side_cpus == {0, 1, 2}
+    assert (c.cpu, p.cpu) == (3, 3)
+    assert set(c.side_cpus) == set(p.side_cpus) == {0, 1, 2}   # off the time-critical CPU
+    # two CPUs given apart, none spare: the side threads beside their own under SCHED_FIFO
+    c = R.plan("controller", 1, 0, "python", other_cpu=0, cpus=two)
+    assert (c.cpu, set(c.side_cpus), c._side()) == (1, set(), {0})
+    c.fifo = True
+    assert c._side() == {1}                             # SCHED_FIFO: beside it (the GIL)
+    assert R.plan("plant", 3, 0, "python", other_cpu=2, cpus=four).side_cpus == {0, 1}
 
 
 def test_one_cpu_or_none_pins_nothing():
@@ -73,13 +78,95 @@ def test_the_keys_are_validated_with_clear_messages(text, why):
         loads(text)
 
 
-def test_the_keys_default_to_auto_fifo_10_and_the_collector_between_deadlines():
-    cfg = loads("[controller]\ncpu = 1\n[plant]\ncpu = 'none'\nrt_priority = 0")
-    assert (cfg.controller.cpu, cfg.plant.cpu, cfg.plant.rt_priority) == (1, "none", 0)
+def test_the_keys_default_to_auto_fifo_10_above_9_polling_and_the_collector_between_deadlines():
+    cfg = loads("[controller]\ncpu = 1\n[plant]\ncpu = 'none'\nrt_priority = 0\ncpu_idle = 'os'")
+    assert (cfg.controller.cpu, cfg.plant.cpu, cfg.plant.rt_priority, cfg.plant.cpu_idle) == \
+        (1, "none", 0, "os")
     d = loads("")
-    assert (d.controller.cpu, d.controller.rt_priority, d.controller.gc) == \
-        ("auto", 10, "between_deadlines")
-    assert (d.plant.cpu, d.plant.rt_priority, d.plant.gc) == ("auto", 10, "between_deadlines")
+    assert (d.controller.cpu, d.controller.rt_priority, d.controller.gc, d.controller.cpu_idle) \
+        == ("auto", 10, "between_deadlines", "poll")
+    # the plant below the controller: on their shared CPU the tick preempts the physics
+    assert (d.plant.cpu, d.plant.rt_priority, d.plant.gc, d.plant.cpu_idle) == \
+        ("auto", 9, "between_deadlines", "poll")
+
+
+def test_a_bad_cpu_idle_is_refused_with_the_key_and_the_choices():
+    with pytest.raises(ConfigError, match=r"plant\.cpu_idle = 'halt': expected one of 'poll', 'os'"):
+        loads("[plant]\ncpu_idle = 'halt'")
+    with pytest.raises(ValueError, match=r"controller\.cpu_idle = 'x': expected one of 'poll'"):
+        R.plan("controller", "auto", 0, "python", idle="x", cpus=[0, 1])
+
+
+def _qos(tmp_path, value="0"):
+    """A stand-in for /sys/devices/system/cpu/cpu1/power/pm_qos_resume_latency_us."""
+    f = tmp_path / "cpu1" / "pm_qos_resume_latency_us"
+    f.parent.mkdir()
+    f.write_text(value + "\n")
+    return str(tmp_path / "cpu{cpu}" / "pm_qos_resume_latency_us"), f
+
+
+def test_poll_when_idle_writes_na_and_restores_the_value_it_found(tmp_path):
+    template, f = _qos(tmp_path, "0")
+    hold = R.PollWhenIdle(1, template, state_dir=tmp_path / "state")
+    assert hold.hold() is None
+    assert f.read_text() == "n/a"
+    assert (tmp_path / "state" / "cpu1-pm_qos_resume_latency_us").read_text().strip() == "0"
+    hold.release()
+    assert f.read_text() == "0"
+    assert not (tmp_path / "state" / "cpu1-pm_qos_resume_latency_us").exists()
+    hold.release()                                      # twice (the loop's end, then atexit)
+    assert f.read_text() == "0"
+
+
+def test_poll_when_idle_after_a_killed_holder_restores_the_original_value(tmp_path):
+    template, f = _qos(tmp_path, "0")
+    state = tmp_path / "state"
+    R.PollWhenIdle(1, template, state_dir=state).hold()   # never released: SIGKILL
+    assert f.read_text() == "n/a"
+    nxt = R.PollWhenIdle(1, template, state_dir=state)
+    assert nxt.hold() is None and f.read_text() == "n/a"
+    nxt.release()
+    assert f.read_text() == "0"                           # what the first one found
+
+
+def test_poll_when_idle_leaves_a_setting_of_the_users_own_alone(tmp_path):
+    template, f = _qos(tmp_path, "n/a")                   # set by hand, nothing saved
+    hold = R.PollWhenIdle(1, template, state_dir=tmp_path / "state")
+    assert hold.hold() is None
+    hold.release()
+    assert f.read_text().strip() == "n/a"
+
+
+def test_poll_when_idle_not_permitted_is_one_warning_naming_the_key(tmp_path, monkeypatch, caplog):
+    template = str(tmp_path / "missing{cpu}" / "pm_qos_resume_latency_us")
+    real = R.PollWhenIdle
+    monkeypatch.setattr(R, "PollWhenIdle", lambda cpu: real(cpu, template, tmp_path / "s"))
+    monkeypatch.setattr(R, "_set_affinity", lambda *a: True)
+    p = R.plan("plant", 1, 0, "python", idle="poll", cpus=[0, 1])
+    with caplog.at_level(logging.WARNING, logger="realtime"):
+        p.enter_critical()
+    try:
+        lines = [r.getMessage() for r in caplog.records]
+        assert len(lines) == 1 and "plant: CPU 1 not kept polling when idle" in lines[0]
+        assert "plant.cpu_idle = 'os'" in lines[0]
+        assert p.polling is None and p.as_dict()["cpu_idle"] == "os"
+    finally:
+        p.leave_critical()
+
+
+def test_the_plan_holds_polling_while_critical_and_gives_it_back_at_the_end(tmp_path, monkeypatch):
+    template, f = _qos(tmp_path, "0")
+    real = R.PollWhenIdle
+    monkeypatch.setattr(R, "PollWhenIdle", lambda cpu: real(cpu, template, tmp_path / "s"))
+    monkeypatch.setattr(R, "_set_affinity", lambda *a: True)
+    p = R.plan("controller", 1, 0, "python", idle="poll", cpus=[0, 1])
+    p.enter_critical()
+    try:
+        assert f.read_text() == "n/a" and p.as_dict()["cpu_idle"] == "poll"
+        assert "its CPU polling when idle" in p.describe()
+    finally:
+        p.leave_critical()
+    assert f.read_text() == "0"
 
 
 def test_fifo_refused_says_so_once_and_the_thread_keeps_normal_scheduling(monkeypatch, caplog):
@@ -218,8 +305,8 @@ def test_fifo_puts_the_other_python_threads_just_below_and_leave_restores_both()
     assert seen["mine"] == (os.SCHED_FIFO, 10) and seen["side"] == (os.SCHED_FIFO, 1)
     assert seen["spin"] == pytest.approx(100e-6)
     assert seen["after"] == (os.SCHED_OTHER, os.SCHED_OTHER)
-    if len(cpus) == 2:   # none spare: the side thread beside the time-critical one
-        assert seen["cpus"] == ({cpus[0]}, {cpus[0]})
+    if len(cpus) == 2:   # the realtime CPU (the last) for it, the spare one for the side
+        assert seen["cpus"] == ({cpus[1]}, {cpus[0]})
 
 
 def test_an_event_driven_thread_asks_for_fifo_and_says_how_to_turn_it_off(monkeypatch, caplog):
