@@ -156,8 +156,9 @@ class PlantConfig:
     cpu: Any = _cpu_opt("physics thread", "the last one, shared with the controller's tick "
                         "thread (one polling CPU for both, see cpu_idle), the plant's other "
                         "threads kept off it")
-    rt_priority: int = _rt_priority_opt("physics thread", 9, ", below the controller's tick "
-                                        "thread: on a shared CPU the tick preempts the physics")
+    rt_priority: int = _rt_priority_opt("physics thread", 10, ", level with the controller's "
+                                        "tick thread: on their shared CPU neither preempts the "
+                                        "other (docs/benchmarks.md, soak)")
     gc: str = _gc_opt("physics thread")
     cpu_idle: str = _cpu_idle_opt("physics thread")
     integrator: str = _opt("semi_implicit_euler", "integration scheme",

@@ -9,8 +9,8 @@ time-critical thread calls :meth:`Plan.enter_critical` once, as it starts:
 
 * **CPU pinning** (``cpu``: "auto" | a CPU number | "none"). "auto": with >= 2 CPUs in the
   process's affinity mask, both time-critical threads share the last one, the realtime CPU
-  (the controller's tick thread above the plant's physics thread: ``rt_priority`` 10 and
-  9); with one CPU nothing is pinned. Every other thread of the process (the admin
+  (both at ``rt_priority`` 10: at one SCHED_FIFO level neither preempts the other, each
+  runs until it sleeps); with one CPU nothing is pinned. Every other thread of the process (the admin
   server, the recorder's writer, the plant's asyncio loop) is moved to the spare CPUs (off
   both time-critical ones); with none spare to its own time-critical thread's CPU under
   SCHED_FIFO (see :meth:`Plan._side`: the GIL), else off it; threads created later by

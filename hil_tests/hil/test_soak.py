@@ -130,7 +130,7 @@ def test_set_overrides_reach_the_session_and_the_settings_are_reported(tmp_path)
     rt = out["realtime_settings"]
     assert rt["controller"] == {"cpu": "auto", "rt_priority": 0, "gc": "between_deadlines",
                                 "cpu_idle": "poll"}
-    assert rt["plant"] == {"cpu": "none", "rt_priority": 9, "gc": "between_deadlines",
+    assert rt["plant"] == {"cpu": "none", "rt_priority": 10, "gc": "between_deadlines",
                            "cpu_idle": "poll", "physics_pacing": "substeps"}
     assert out["ticks"] > 0
     # the realtime CPU's sleeper ran beside the session on the controller's CPU (the last)

@@ -78,16 +78,16 @@ def test_the_keys_are_validated_with_clear_messages(text, why):
         loads(text)
 
 
-def test_the_keys_default_to_auto_fifo_10_above_9_polling_and_the_collector_between_deadlines():
+def test_the_keys_default_to_auto_fifo_10_polling_and_the_collector_between_deadlines():
     cfg = loads("[controller]\ncpu = 1\n[plant]\ncpu = 'none'\nrt_priority = 0\ncpu_idle = 'os'")
     assert (cfg.controller.cpu, cfg.plant.cpu, cfg.plant.rt_priority, cfg.plant.cpu_idle) == \
         (1, "none", 0, "os")
     d = loads("")
     assert (d.controller.cpu, d.controller.rt_priority, d.controller.gc, d.controller.cpu_idle) \
         == ("auto", 10, "between_deadlines", "poll")
-    # the plant below the controller: on their shared CPU the tick preempts the physics
+    # level with the controller: on their shared CPU neither preempts the other
     assert (d.plant.cpu, d.plant.rt_priority, d.plant.gc, d.plant.cpu_idle) == \
-        ("auto", 9, "between_deadlines", "poll")
+        ("auto", 10, "between_deadlines", "poll")
 
 
 def test_a_bad_cpu_idle_is_refused_with_the_key_and_the_choices():
