@@ -150,3 +150,10 @@ def pytest_sessionstart(session):
 
     compile_plant(numpy_path=True)
     compile_firmware()
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Leave the machine as the suite found it: a realtime program a test killed (SIGKILL)
+    could not give its CPU's idle states back (hil_timing.realtime.PollWhenIdle)."""
+    from hil_timing.realtime import restore_leftovers
+    restore_leftovers()

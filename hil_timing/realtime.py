@@ -74,6 +74,40 @@ PM_QOS_RESUME_LATENCY = "/sys/devices/system/cpu/cpu{cpu}/power/pm_qos_resume_la
 NO_RESUME_LATENCY = "n/a"   # no idle state that takes time to leave: the CPU polls
 
 
+SAVED_SUFFIX = "-pm_qos_resume_latency_us"
+
+
+def _state_dir(state_dir: Path | None = None) -> Path:
+    return state_dir if state_dir is not None else (
+        Path(tempfile.gettempdir()) / f"hil-workbench-{os.getuid()}")
+
+
+def restore_leftovers(state_dir: Path | None = None,
+                      template: str = PM_QOS_RESUME_LATENCY) -> list[int]:
+    """After a session whose programs may have been killed (``hil up`` calls it when both
+    have ended; the test suite at its end): every CPU a holder left polling gets its saved
+    value back. Returns those CPUs. A holder that ended normally left nothing to do."""
+    restored = []
+    try:
+        saved = sorted(_state_dir(state_dir).glob(f"cpu*{SAVED_SUFFIX}"))
+    except OSError:
+        return restored
+    for f in saved:
+        cpu = f.name[3:-len(SAVED_SUFFIX)]
+        if not cpu.isdigit():
+            continue
+        try:
+            value = f.read_text().strip()
+            path = Path(template.format(cpu=int(cpu)))
+            if value and value != NO_RESUME_LATENCY and path.read_text().strip() == NO_RESUME_LATENCY:
+                path.write_text(value)
+                restored.append(int(cpu))
+            f.unlink()
+        except OSError:
+            pass
+    return restored
+
+
 class PollWhenIdle:
     """Keep one CPU polling instead of halting while held (Linux per-CPU PM QoS).
 
@@ -81,17 +115,16 @@ class PollWhenIdle:
     constraint), keeps it in a small file in the runtime directory and writes "n/a"; the
     cpuidle governor then never picks a halting state for that CPU. :meth:`release` (at
     the end of the loop, else at exit) writes the old value back. The sysfs setting
-    outlives a process killed by SIGKILL; the next holder finds the old value in the file
-    and restores it when it ends. Two sessions on one machine share the setting: the first
+    outlives a process killed by SIGKILL: :func:`restore_leftovers` (``hil up`` when both
+    programs have ended) writes the saved value back, and so does the next holder when it
+    ends. Two sessions on one machine share the setting: the first
     to end restores it."""
 
     def __init__(self, cpu: int, template: str = PM_QOS_RESUME_LATENCY,
                  state_dir: Path | None = None) -> None:
         self.cpu = cpu
         self.path = Path(template.format(cpu=cpu))
-        base = state_dir if state_dir is not None else (
-            Path(tempfile.gettempdir()) / f"hil-workbench-{os.getuid()}")
-        self.saved = base / f"cpu{cpu}-pm_qos_resume_latency_us"
+        self.saved = _state_dir(state_dir) / f"cpu{cpu}{SAVED_SUFFIX}"
         self.previous: str | None = None   # the value to restore (None: not held)
 
     def hold(self) -> str | None:
@@ -431,4 +464,4 @@ def _why(exc: BaseException) -> str:
 
 
 __all__ = ["CPU_CHOICES", "FIFO_MAX_SPIN_FRACTION", "GC_MODES", "GcBetweenDeadlines",
-           "IDLE_MODES", "Plan", "PollWhenIdle", "critical_cpu", "fifo_this_thread", "plan", "plan_for", "usable_cpus"]
+           "IDLE_MODES", "Plan", "PollWhenIdle", "critical_cpu", "restore_leftovers", "fifo_this_thread", "plan", "plan_for", "usable_cpus"]

@@ -491,6 +491,11 @@ def run_programs(cfg, workdir: Path, *, label: str = "", console: Console | None
         console.close()
         signal.signal(signal.SIGINT, previous)
         signal.signal(signal.SIGTERM, previous_term)
+        if cfg.link.mode == "realtime":
+            # a program killed while it kept the realtime CPU polling (SIGKILL, a crash)
+            # could not give it back: its saved value is restored now
+            from hil_timing.realtime import restore_leftovers
+            restore_leftovers()
     exit_reason = result.failure
     if result.interrupted:
         how = "Ctrl-C" if hits["signal"] == signal.SIGINT else signal.Signals(hits["signal"]).name

@@ -129,6 +129,20 @@ def test_poll_when_idle_after_a_killed_holder_restores_the_original_value(tmp_pa
     assert f.read_text() == "0"                           # what the first one found
 
 
+def test_what_a_killed_holder_left_polling_is_restored_after_the_session(tmp_path):
+    template, f = _qos(tmp_path, "0")
+    state = tmp_path / "state"
+    R.PollWhenIdle(1, template, state_dir=state).hold()   # never released: SIGKILL
+    assert f.read_text() == "n/a"
+    assert R.restore_leftovers(state, template) == [1]
+    assert f.read_text() == "0" and not list(state.iterdir())
+    assert R.restore_leftovers(state, template) == []     # nothing left the second time
+    hold = R.PollWhenIdle(1, template, state_dir=state)   # a clean holder leaves nothing
+    hold.hold()
+    hold.release()
+    assert R.restore_leftovers(state, template) == [] and f.read_text() == "0"
+
+
 def test_poll_when_idle_leaves_a_setting_of_the_users_own_alone(tmp_path):
     template, f = _qos(tmp_path, "n/a")                   # set by hand, nothing saved
     hold = R.PollWhenIdle(1, template, state_dir=tmp_path / "state")
