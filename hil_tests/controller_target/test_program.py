@@ -55,7 +55,11 @@ def test_estop_reset_and_gain_change_over_the_admin_port(tmp_path):
         assert not bad["ok"] and "out of range" in bad["error"]
         r = admin_request(admin, {"cmd": "estop"})
         assert r["ok"] and r["state"] in ("ESTOP", "SAFE_STOP")
-        assert admin_request(admin, {"cmd": "status"})["state"] == "SAFE_STOP"
+        # ESTOP ramps the duty to zero, then SAFE_STOP: up to 5 ticks later (asserted on the
+        # report below), so a status sent at once may still see ESTOP
+        deadline = time.monotonic() + 5
+        while (state := admin_request(admin, {"cmd": "status"})["state"]) != "SAFE_STOP":
+            assert state == "ESTOP" and time.monotonic() < deadline
         refused = admin_request(admin, {"cmd": "start"})
         assert not refused["ok"] and "send reset first" in refused["error"]
         assert admin_request(admin, {"cmd": "reset"})["state"] == "INIT_CHECK"
