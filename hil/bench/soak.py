@@ -174,7 +174,8 @@ def _pct(values: list[float]) -> dict:
             "p99": round(float(np.percentile(a, 99)), 3), "max": round(float(a.max()), 3)}
 
 
-def _read_admin(workdir: Path, proc: subprocess.Popen, timeout_s: float) -> dict:
+def _read_admin(workdir: Path, proc: subprocess.Popen, timeout_s: float,
+                err_path: Path | None = None) -> dict:
     path = workdir / "admin.json"
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -186,8 +187,13 @@ def _read_admin(workdir: Path, proc: subprocess.Popen, timeout_s: float) -> dict
         if proc.poll() is not None:
             break
         time.sleep(0.05)
-    raise UserError(f"the soak session did not start (hil up exited with {proc.poll()}; see "
-                    f"{workdir / 'hil_up.err'})", exit_code=1)
+    try:
+        said = [ln for ln in (err_path or workdir / "hil_up.err").read_text().splitlines()
+                if ln.strip()]
+    except OSError:
+        said = []
+    raise UserError(f"the soak session did not start (hil up exited with {proc.poll()}"
+                    + (f": {said[-1]}" if said else "") + ")", exit_code=1)
 
 
 def _stop(proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
@@ -221,7 +227,7 @@ def run_session(seconds: float, workdir: Path, *, record: Path | None, hold: boo
     span = {"t0": time.perf_counter()}
     give_up = span["t0"] + START_TIMEOUT_S + seconds + 60.0
     try:
-        info = _read_admin(session, proc, START_TIMEOUT_S)
+        info = _read_admin(session, proc, START_TIMEOUT_S, err_path)
         host, _, port = info["admin"].rpartition(":")
         op = Operator((host, int(port)), info.get("token_file"), hold=hold,
                       gain_every_s=gain_every_s, end_s=seconds)
@@ -372,17 +378,12 @@ def run_soak(minutes: float, *, record: str | None = None,
 def realtime_cpu(sets=()) -> int | None:
     """The session's realtime CPU (its controller's tick thread's, from ``controller.cpu``
     as ``sets`` leave it), or None (not pinned, one CPU, or a value the session refuses)."""
+    from hil.scenarios.assemble import parse_set
     from hil_timing.realtime import critical_cpu
-    setting = "auto"
-    for item in sets:
-        key, _, value = item.partition("=")
-        if key.strip() == "controller.cpu":
-            v = value.strip().strip("'\"")
-            setting = int(v) if v.lstrip("-").isdigit() else v
     try:
-        return critical_cpu(setting, "controller")
-    except ValueError:
-        return None
+        return critical_cpu(parse_set(list(sets)).get("controller.cpu", "auto"), "controller")
+    except (ValueError, UserError):
+        return None   # hil up says what is wrong with it
 
 
 def summarize(rep: dict, op: Operator, span: dict, probes: list[dict], *, minutes: float,

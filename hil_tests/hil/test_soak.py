@@ -138,3 +138,12 @@ def test_set_overrides_reach_the_session_and_the_settings_are_reported(tmp_path)
     assert rc is not None and rc["cpu"] == max(os.sched_getaffinity(0))
     assert rc["overlap_s"] >= out["session_wall_s"] - 0.5 and rc["loops_per_s"] > 500
     assert rc["over_ms"]["10"] <= rc["over_ms"]["5"] <= rc["over_ms"]["2"] <= rc["over_ms"]["1"]
+
+
+def test_a_session_that_cannot_start_says_why_in_one_line(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "hil", "bench", "soak", "--minutes", "0.01",
+                        "--floor-minutes", "0.001", "--set", "controller.cpu=99"],
+                       cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    line = r.stderr.strip().splitlines()[-1]
+    assert "the soak session did not start" in line and "controller.cpu = 99" in line
