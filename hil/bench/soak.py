@@ -1,7 +1,7 @@
 """``hil bench soak --minutes N``: a realtime session held for N minutes, read against the floor.
 
 One ``hil up --mode realtime --duration N*60 --json`` session with the default configuration
-(two processes, the plant's physics thread keeping its core) while this process acts as an
+(two processes, their time-critical threads sharing one polling CPU) while this process acts as an
 operator would: a ``status`` poll every 0.3 s as ``hil up`` does on a terminal, a gain
 changed every ~20 s and put back 20 s later (``set``, with the session token), the scenario
 started again when it has ended (``--hold``: let it hold), and after a stale-data e-stop a
