@@ -14,10 +14,14 @@ Holds of zero length are left out. A waypoint is a joint vector (n,) [rad] or a
 (``ctraj`` + ``ctraj_to_joints`` on the firmware's model), refused with the IK report if it
 passes near a singularity, beyond a joint limit, or jumps branches.
 
-Each move is sampled once, when the plan is built, on a grid of at most ``sample_period_s``
-(the control period by default) with ``robot_model.trajectory.jtraj``; :meth:`sample`
-interpolates linearly between grid points, so it costs the same every tick and is exact on
-the grid (the executive samples at multiples of its period). Between grid points the
+Each move is sampled on a grid of at most ``sample_period_s`` (the control period by
+default) with ``robot_model.trajectory.jtraj``, a block of ``BLOCK_ROWS`` grid points at a
+time when :meth:`sample` first needs it (``jtraj_rows``: the same values bit for bit), so
+that building a plan costs no more than a few tens of microseconds: the firmware builds one
+on its tick thread at every start, and a whole plan sampled at once took 1.5-5 ms, an
+overrun at every repeat of the scenario. :meth:`sample` interpolates linearly between grid
+points, so it costs the same every tick and is exact on the grid (the executive samples at
+multiples of its period). Between grid points the
 error is at most ``qdd_max h^2 / 8`` in q (1e-6 rad for 8 rad/s^2 at h = 1 ms). Both ends of
 every move are exact: q equals the waypoint, qd and qdd are zero, so q and qd are
 continuous across segment boundaries. Cartesian moves get qd and qdd by differentiating
@@ -65,13 +69,58 @@ def _lerp_into(Q, QD, QDD, k: int, w: float, q, qd, qdd) -> None:
         qdd[j] = QDD[k, j] + w * (QDD[k + 1, j] - QDD[k, j])
 
 
+BLOCK_ROWS = 64   # grid points a move samples at a time (64 ms at 1 kHz: ~15 us)
+
+
+class _Samples:
+    """The (N, n) samples q, qd, qdd of one move on its grid ``t_s`` (N,): given whole
+    (Cartesian lines), or a quintic joint move filled a block of rows at a time on demand."""
+
+    def __init__(self, t_s: np.ndarray, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray,
+                 ends: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        self.t_s, self.q, self.qd, self.qdd = t_s, q, qd, qdd
+        self._ends = ends   # (q0, q1) of a lazy jtraj move; None: every row is there
+        blocks = -(-t_s.shape[0] // BLOCK_ROWS)
+        self._filled = np.zeros(blocks, dtype=bool) if ends is not None else None
+
+    @classmethod
+    def quintic(cls, q0: np.ndarray, q1: np.ndarray, t_s: np.ndarray) -> "_Samples":
+        shape = (t_s.shape[0], q0.shape[0])
+        return cls(t_s, np.empty(shape), np.empty(shape), np.empty(shape), (q0, q1))
+
+    def rows(self, k: int) -> None:
+        """Make rows ``k`` and ``k + 1`` available."""
+        f = self._filled
+        if f is None:
+            return
+        for b in {k // BLOCK_ROWS, (k + 1) // BLOCK_ROWS}:
+            if b < f.shape[0] and not f[b]:
+                self._fill(b)
+
+    def _fill(self, b: int) -> None:
+        from robot_model.trajectory import jtraj_rows
+
+        lo = b * BLOCK_ROWS
+        hi = min(lo + BLOCK_ROWS, self.t_s.shape[0])
+        q0, q1 = self._ends
+        self.q[lo:hi], self.qd[lo:hi], self.qdd[lo:hi] = jtraj_rows(q0, q1, self.t_s, lo, hi)
+        self._filled[b] = True
+
+    def whole(self) -> "_Samples":
+        if self._filled is not None:
+            for b in np.flatnonzero(~self._filled):
+                self._fill(int(b))
+        return self
+
+
 @dataclass(frozen=True, eq=False)
 class Segment:
     """One piece of the plan on [t0_s, t1_s].
 
     kind: 'hold', 'move' (jtraj) or 'line' (Cartesian); waypoint: index of the waypoint
     moved to or held at (-1 for the start hold); q0_rad, q1_rad (n,): the ends; for moves
-    t_s (N,) (from t0_s), q (N, n), qd (N, n), qdd (N, n): the samples.
+    t_s (N,) (from t0_s) and the samples, q (N, n), qd (N, n), qdd (N, n) (a move's are
+    computed when first asked for).
     """
 
     kind: str
@@ -81,13 +130,23 @@ class Segment:
     q0_rad: np.ndarray
     q1_rad: np.ndarray
     t_s: np.ndarray | None = field(default=None, repr=False)
-    q: np.ndarray | None = field(default=None, repr=False)
-    qd: np.ndarray | None = field(default=None, repr=False)
-    qdd: np.ndarray | None = field(default=None, repr=False)
+    samples: _Samples | None = field(default=None, repr=False)
 
     @property
     def duration_s(self) -> float:
         return self.t1_s - self.t0_s
+
+    @property
+    def q(self) -> np.ndarray | None:
+        return None if self.samples is None else self.samples.whole().q
+
+    @property
+    def qd(self) -> np.ndarray | None:
+        return None if self.samples is None else self.samples.whole().qd
+
+    @property
+    def qdd(self) -> np.ndarray | None:
+        return None if self.samples is None else self.samples.whole().qdd
 
 
 class ReferencePlan:
@@ -143,13 +202,13 @@ class ReferencePlan:
         return segs
 
     def _move(self, i: int, target: Any, q0: np.ndarray, t0: float, dur: float) -> Segment:
-        from robot_model.trajectory import ctraj, ctraj_to_joints, jtraj
+        from robot_model.trajectory import ctraj, ctraj_to_joints
 
         steps = max(1, math.ceil(dur / self.sample_period_s * (1.0 - 1e-12)))
         tv = np.linspace(0.0, dur, steps + 1)
         if not isinstance(target, CartesianTarget):
-            tr = jtraj(q0, target, tv)
-            return Segment("move", t0, t0 + dur, i, q0, target, tv, tr.q, tr.qd, tr.qdd)
+            return Segment("move", t0, t0 + dur, i, q0, target, tv,
+                           _Samples.quintic(q0, target, tv))
         Ts = ctraj(self._model.fkine(q0), target.T, tv)
         Q, report = ctraj_to_joints(self._model, Ts, q0, sigma_threshold=self._sigma)
         if not report.ok:
@@ -162,7 +221,7 @@ class ReferencePlan:
         QDD = np.gradient(QD, tv, axis=0)
         QD[[0, -1]] = 0.0
         QDD[[0, -1]] = 0.0
-        return Segment("line", t0, t0 + dur, i, q0, Q[-1].copy(), tv, Q, QD, QDD)
+        return Segment("line", t0, t0 + dur, i, q0, Q[-1].copy(), tv, _Samples(tv, Q, QD, QDD))
 
     # ------------------------------------------------------------------ queries
     def segment_index(self, t_s: float) -> int:
@@ -196,7 +255,9 @@ class ReferencePlan:
         w = float((tau - seg.t_s[k]) / h)
         n = self.q_start_rad.shape[0]
         q, qd, qdd = np.empty(n), np.empty(n), np.empty(n)
-        _lerp_into(seg.q, seg.qd, seg.qdd, k, w, q, qd, qdd)
+        sm = seg.samples
+        sm.rows(k)
+        _lerp_into(sm.q, sm.qd, sm.qdd, k, w, q, qd, qdd)
         return q, qd, qdd
 
     def remaining_from(self, index: int, q_start_rad: Any,

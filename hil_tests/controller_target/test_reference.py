@@ -76,6 +76,27 @@ def test_samples_on_the_grid_are_jtraj_and_between_are_close():
     assert_allclose(qdd, tr.qdd[1], atol=1e-9)
 
 
+def test_moves_are_sampled_a_block_at_a_time_bit_for_bit():
+    """Building a plan samples nothing (it is built on the tick thread at every start); the
+    first sample of a move fills only the block it needs; on the grid every sample is
+    jtraj's, to the bit, whatever the order the plan is asked in."""
+    from controller_target.reference import BLOCK_ROWS
+    from robot_model.trajectory import jtraj
+
+    p = plan(start_delay_s=0.0)
+    moves = [s for s in p.segments if s.kind == "move"]
+    assert all(not s.samples._filled.any() for s in moves)
+    move = moves[0]
+    k = 3 * BLOCK_ROWS + 5
+    p.sample(float(move.t_s[k]))
+    assert np.flatnonzero(move.samples._filled).tolist() == [3]
+    tr = jtraj(Q0, W1, move.t_s)
+    for k in np.random.default_rng(3).permutation(len(move.t_s) - 1)[:300]:
+        q, qd, qdd = p.sample(float(move.t_s[k]))
+        assert (q == tr.q[k]).all() and (qd == tr.qd[k]).all() and (qdd == tr.qdd[k]).all()
+    assert (move.q == tr.q).all() and (move.qd == tr.qd).all() and (move.qdd == tr.qdd).all()
+
+
 def test_remaining_from_replans_to_the_waypoints_left():
     p = plan()
     q_now = np.array([0.3, 0.1, -1.4, 0.2, -0.3, 0.2])
