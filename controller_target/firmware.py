@@ -49,8 +49,8 @@ from controller_target.metrics import TrackingAccumulator
 from controller_target.reference import CartesianTarget, ReferencePlan
 from controller_target.scheduler import RateTable
 from controller_target.safety import (DRIVES_ON, Event, SafetyMachine, SafetyParams, State, check_soft_limits,
-                     check_stale, check_temperature, check_torque, estop_duty,
-                     estop_ramp_ticks)
+                     check_stale, check_stream_deficit, check_temperature, check_torque,
+                     estop_duty, estop_ramp_ticks, stream_deficit)
 from controller_target.thermal import ThermalEstimateParams, decay_factor, thermal_init
 
 log = logging.getLogger("controller")
@@ -224,6 +224,10 @@ class Firmware:
         self.framed = cfg.link.wire == "framed"
         # commands take up to the loop delay to show in the frames, plus the stale budget
         self._drives_off_limit = self.safety_p.stale_ticks + 2 + 2 * transport_ticks(cfg)
+        # the stream's rate check (realtime): frames per tick, and the deficit that trips
+        self._frame_period_s = 1.0 / cfg.plant.state_rate_hz
+        self._frames_per_tick = self.T / self._frame_period_s
+        self._behind_limit = self.safety_p.stale_ticks * self.T / self._frame_period_s
         self._tau_visible = 3.0 * float(self.pwm.torque_resolution_nm.max())
         self.reset_state()
 
@@ -287,6 +291,7 @@ class Firmware:
         self.qd = np.zeros(n)
         self.have_q = False
         self.ticks_since_frame = 0
+        self.stream_behind = 0.0             # frames the stream is behind the plant's rate
         self.drives_off_ticks = 0
         self.init_frames = 0
         self.temp_c = thermal_init(self.thermal_p)
@@ -409,6 +414,7 @@ class Firmware:
         elif state is State.INIT_CHECK:
             self.init_frames = 0
             self.ticks_since_frame = 0
+            self.stream_behind = 0.0
         elif state is State.READY:
             self.q_hold = self.q.copy()
             self.integral = pid_init(self.n)
@@ -466,12 +472,17 @@ class Firmware:
                 self.handle(Event.LINK_LOST, cause)
 
     # ------------------------------------------------------------------ the tick
-    def tick(self, k: int, t_s: float, frame) -> TickOutput:
+    def tick(self, k: int, t_s: float, frame, arrived: int | None = None) -> TickOutput:
         """One control period at time ``t_s`` with the newest state frame (or None): what
-        it decided, as a :class:`TickOutput` (``duty, enable = fw.tick(...)`` unpacks)."""
+        it decided, as a :class:`TickOutput` (``duty, enable = fw.tick(...)`` unpacks).
+        ``arrived`` (realtime): the state frames received since the last tick, superseded
+        ones included, for the stream's rate check (``safety.stream_deficit``); None: the
+        frames pace the ticks (lockstep), no rate to check."""
         self.tick_k, self.t_s = k, t_s
         self._tick_events = events = []
         samples = self.tracking.samples
+        if arrived is not None:
+            self.stream_behind = stream_deficit(self.stream_behind, self._frames_per_tick, arrived)
         try:
             duty, enable = self._tick(k, t_s, frame)
         finally:
@@ -508,6 +519,9 @@ class Firmware:
         if state in DRIVES_ON:
             stale = check_stale(self.ticks_since_frame, self.safety_p.stale_ticks, self.T) \
                 if self.ticks_since_frame > self.safety_p.stale_ticks else None
+            if stale is None and self.stream_behind > self._behind_limit:
+                stale = check_stream_deficit(self.stream_behind, self._frame_period_s,
+                                             self.safety_p.stale_ticks, self.T)
             if stale is not None:
                 self.stale_ticks += 1
                 self.handle(stale.event, stale.message, stale.value)

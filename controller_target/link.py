@@ -68,6 +68,7 @@ class PlantLink:
         self._seq = 0
         self._buf = bytearray(65536)
         self.connects = 0
+        self.states_received = 0   # state frames decoded (realtime polls), superseded ones too
         self.bytes_in = 0
         self.bytes_out = 0
         self.on_wire = None  # optional callback(direction, frame[, bytes sent]) for the recorder
@@ -280,6 +281,7 @@ class PlantLink:
                 self._fill(None)
                 continue
             if frame.__class__ is StateFrame and not self._duplicate(frame):
+                self.states_received += 1
                 if self.on_wire is not None:
                     self.on_wire("downstream", frame)
                 newest = frame

@@ -337,6 +337,9 @@ class ControllerLoop:
         pacing.start()
         k = 0
         connects, last_rx = self.link.connects, clock.now()
+        # the stream's rate check (firmware.tick): frames received, and the framed wire's
+        # seq gaps (frames sent but lost are not late)
+        received = self.link.states_received + self.link.states_missing
         while not self.stop_requested:
             rel = pacing.release(k)
             now, t_s, late = rel.now, rel.t_s, rel.late
@@ -375,8 +378,10 @@ class ControllerLoop:
                 if got is not None and self.measure_rtt:
                     rtt = self._rtt_realtime(got, now)
                 frame = driver.receive(now, got)
+            count = self.link.states_received + self.link.states_missing
+            arrived, received = count - received, count
             self._drain_admin()
-            self.last = out = self.fw.tick(k, t_s, frame)
+            self.last = out = self.fw.tick(k, t_s, frame, arrived)
             compute = clock.now() - now
             self.stats.compute.add(compute)
             sent = []

@@ -349,6 +349,39 @@ def check_stale(ticks_since_frame: int, stale_ticks: int, period_s: float) -> Fa
                  f"{limit_ms:.3g} ms): {_ACTION}", None, age_ms, limit_ms)
 
 
+STREAM_SLACK = 0.1   # of the plant's frame rate: a stream up to this much slower is let be
+
+
+def stream_deficit(deficit: float, expected: float, arrived: int) -> float:
+    """The frames the stream is behind the plant's rate, after one tick (realtime).
+
+    ``expected``: frames the plant sends per tick (``plant.state_rate_hz x period``);
+    ``arrived``: frames received since the last tick, the superseded ones included (framed
+    wire: the frames the seq says were sent, so that a dropped frame does not count as a
+    late one). Each tick adds what should have come, less ``STREAM_SLACK`` of it, and takes
+    off what came; never below 0 (a burst after a late frame pays the wait back). The
+    slack: the plant skips frames after a stall of its own, and the raw wire cannot tell a
+    dropped frame from a late one; neither may add up over an hour. A stream that falls
+    behind, frames that keep coming but ever older (a link slower than the stream, a proxy
+    queueing them), grows it by what it lacks every tick, where the gap between frames
+    (:func:`check_stale`) can stay under the limit for ever: frames 4.8 ms apart at 10 kB/s
+    never leave 5 ticks without one while their age grows by 0.8 s every second."""
+    return max(0.0, deficit + expected * (1.0 - STREAM_SLACK) - arrived)
+
+
+def check_stream_deficit(deficit_frames: float, frame_period_s: float, stale_ticks: int,
+                         period_s: float) -> Fault | None:
+    """``stale_data`` if the stream is behind by more than ``stale_ticks`` periods' worth of
+    frames: its newest data is at least that much older than it should be."""
+    behind_ms, limit_ms = deficit_frames * frame_period_s * 1e3, stale_ticks * period_s * 1e3
+    if not behind_ms > limit_ms:
+        return None
+    return Fault(Event.STALE_DATA, f"the state frames are falling behind the plant's rate: "
+                 f"{deficit_frames:.3g} frames short, the newest data at least {behind_ms:.3g} ms "
+                 f"old (limit {limit_ms:.3g} ms; a link slower than the stream?): {_ACTION}",
+                 None, behind_ms, limit_ms)
+
+
 def check_soft_limits(q_rad: np.ndarray, qlim_rad: np.ndarray,
                       margin_rad: float) -> Fault | None:
     """``soft_limit`` naming the joint furthest outside [qmin + margin, qmax - margin].
@@ -414,5 +447,6 @@ def check_temperature(temp_c: np.ndarray, temp_limit_c: float) -> Fault | None:
 
 __all__ = ["DRIVES_ON", "FAULTS", "Cell", "Event", "Fault", "Ignore", "MAX_ESTOP_RAMP_MS",
            "Refusal", "Refuse", "SafetyMachine", "SafetyParams", "State", "TABLE", "Transition",
-           "below", "check_finite", "check_soft_limits", "check_stale", "check_temperature",
-           "check_torque", "estop_duty", "estop_ramp_ticks", "torque_within", "within"]
+           "STREAM_SLACK", "below", "check_finite", "check_soft_limits", "check_stale",
+           "check_stream_deficit", "check_temperature", "check_torque", "estop_duty",
+           "estop_ramp_ticks", "stream_deficit", "torque_within", "within"]

@@ -293,7 +293,8 @@ class SafetyConfig:
     """Safety state machine limits."""
 
     stale_ticks: int = _opt(5, "ticks without a new state frame before ESTOP (5 ms at 1 kHz, "
-                            "seed 002 section 6.3)", ge=1)
+                            "seed 002 section 6.3); realtime, also the periods' worth of "
+                            "frames the stream may fall behind the plant's rate", ge=1)
     soft_limit_margin_rad: float = _opt(0.02, "soft limits sit this far inside the hard limits",
                                         unit="rad", ge=0.0)
     torque_assert_nm: Any = _opt(None, "|law output| above this trips ESTOP (an assertion; "

@@ -206,6 +206,10 @@ class SimRealtimeLink:
         return self.stats.states_duplicated
 
     @property
+    def states_received(self) -> int:
+        return self.stats.state_frames_received
+
+    @property
     def link_up_cause(self) -> str:
         return ("in-process link (simulated realtime)" if self.connection == 0 else
                 f"in-process link: reconnected (connection {self.connection + 1})")

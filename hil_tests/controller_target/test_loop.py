@@ -37,6 +37,7 @@ class FakeLink:
         self.connects = 0
         self.polls = 0
         self.seq = 0
+        self.states_received = 0
         self.calls: list[tuple] = []
         self.sent: list[tuple] = []     # (time, seq, duty, enable, ack)
 
@@ -56,6 +57,7 @@ class FakeLink:
         # some torque applied: the plant's drives are on (firmware.py, _check_drive_feedback)
         f = StateFrame(self.q, np.ones(len(self.q)), seq=self.seq, sim_time_s=self.clock.now())
         self.seq += 1
+        self.states_received += 1
         return f
 
     def poll_state(self):

@@ -7,9 +7,10 @@ from numpy.testing import assert_allclose
 
 from controller_target.hal import ParameterError
 from controller_target.safety import (TABLE, Event, Ignore, Refuse, SafetyMachine, SafetyParams,
-                                      State, check_finite, check_soft_limits, check_stale,
-                                      check_temperature, check_torque, estop_duty,
-                                      estop_ramp_ticks)
+                                      State, STREAM_SLACK, check_finite, check_soft_limits,
+                                      check_stale, check_stream_deficit, check_temperature,
+                                      check_torque, estop_duty, estop_ramp_ticks,
+                                      stream_deficit)
 
 # Expected outcome of every event in every state, written out by hand from the rules:
 # a state name = transition; "-" = ignored; "no" = refused with a reason.
@@ -146,6 +147,29 @@ def test_stale_data_message():
     assert f.event == Event.STALE_DATA
     assert f.message == ("no new state frame for 12 ms (limit 5 ms): drives disabled, "
                          "state SAFE_STOP")
+
+
+def test_stream_deficit_grows_by_what_a_slow_stream_lacks_and_a_burst_pays_it_back():
+    # one frame per tick expected; a stream at rate r owes (1 - slack - r) per tick
+    d = 0.0
+    for k in range(100):
+        d = stream_deficit(d, 1.0, 1 if k % 4 == 3 else 0)   # a quarter of the rate
+    assert d == pytest.approx(100 * (1 - STREAM_SLACK) - 25)
+    assert stream_deficit(d, 1.0, 1000) == 0.0                # the backlog arrives: paid
+    d = 0.0
+    for k in range(10_000):                                   # 10 % lost: never grows
+        d = stream_deficit(d, 1.0, 0 if k % 10 == 0 else 1)
+        assert d <= 1.0
+    assert stream_deficit(0.0, 1.0, 1) == 0.0                 # on time: nothing owed
+
+
+def test_stream_deficit_message():
+    assert check_stream_deficit(5.0, 1e-3, 5, 1e-3) is None
+    f = check_stream_deficit(6.5, 1e-3, 5, 1e-3)
+    assert f.event == Event.STALE_DATA and f.value == pytest.approx(6.5)
+    assert f.message == ("the state frames are falling behind the plant's rate: 6.5 frames "
+                         "short, the newest data at least 6.5 ms old (limit 5 ms; a link slower "
+                         "than the stream?): drives disabled, state SAFE_STOP")
 
 
 QLIM = np.array([[-1.0, 1.0], [-2.0, 0.5]])

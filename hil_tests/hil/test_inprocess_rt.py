@@ -68,6 +68,29 @@ def test_a_downstream_stall_trips_the_stale_data_estop_after_5_ms():
     assert s.link_stats.watchdog_trips == 0 and not s.plant.drives_enabled
 
 
+def test_a_stream_falling_behind_trips_the_stale_data_estop_though_frames_keep_coming():
+    """10 kB/s for a 48 kB/s stream: the frames still come, 4.8 ms apart (under the 5 ms
+    gap limit, for ever), each 3.8 ms older than the one before. The stream's rate check
+    (0.9 frame owed per tick after the 10 % slack, one paid every 4.8 ticks) trips it once
+    the frames are more than 5 ms' worth behind, 6 ticks in. Before that check the wrist was
+    driven on ever older data into its end stop, and INIT_CHECK failed after the reset (the
+    fault matrix's bandwidth row, now and then)."""
+    gaps, run = [], [0]
+
+    def on_step(k, frame, cmd):
+        if k >= 1000:
+            run[0] = 0 if frame is not None else run[0] + 1
+            gaps.append(run[0])
+
+    rep, s = report(["bandwidth:downstream,bytes_per_s=10000,start_s=1"], 1.5, on_step=on_step)
+    (t, event), *_ = estops(rep)
+    trip = next(x for x in rep["states"] if x["state"] == "ESTOP")
+    assert event == "stale_data" and 1.0 < t <= 1.008
+    assert 5.0 < trip["value"] < 6.0          # ms behind, over the 5 ms limit
+    assert max(gaps[:int(round((t - 1.0) * 1000))]) <= 5   # the gap check alone: no trip
+    assert rep["final_state"] == "SAFE_STOP"
+
+
 def test_an_upstream_stall_trips_the_plants_drive_watchdog_after_50_ms():
     rep, s = report(["stall:upstream,ms=200,start_s=1"], 1.5)
     assert s.link_stats.watchdog_trips >= 1
