@@ -416,6 +416,9 @@ class Firmware:
             self.ticks_since_frame = 0
             self.stream_behind = 0.0
         elif state is State.READY:
+            # the stream's rate counts from here: a plant's stream starts at its own pace
+            # (3 frames in 7-8 ms under load), which INIT_CHECK's frame count already judges
+            self.stream_behind = 0.0
             self.q_hold = self.q.copy()
             self.integral = pid_init(self.n)
             self._t_control = None
