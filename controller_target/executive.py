@@ -121,4 +121,7 @@ class Executive(ControllerLoop):
         # the period keeps the core awake (docs/benchmarks.md). The spin yields the core
         # to anything runnable until 50 us before the release.
         self.clock = RealClock(spin_s=spin_s, yield_until_s=50e-6)
+        c = self.cfg.controller
+        if c.release_sync == "state_frames":
+            self.release_offset_s = c.release_offset_s
         return Periodic(self.clock, self.period_s, gc=gc)

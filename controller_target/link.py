@@ -269,6 +269,21 @@ class PlantLink:
             self.on_wire("downstream", frame)
         return frame
 
+    def next_arrival(self, timeout_s: float) -> float | None:
+        """Realtime, once at a connection: drop what has arrived, then wait (spinning on a
+        zero-timeout select, for the precision of the moment) until new bytes arrive, and
+        leave them unread; the clock time they arrived, or None after ``timeout_s``."""
+        self.poll_state()
+        sock, clock = self.sock, self.clock
+        deadline = clock.now() + timeout_s
+        while True:
+            r, _, _ = select.select([sock], [], [], 0)
+            now = clock.now()
+            if r:
+                return now
+            if now >= deadline:
+                return None
+
     def poll_state(self) -> StateFrame | None:
         """Realtime: drain everything received; return the newest state frame (or None)."""
         newest = None

@@ -42,6 +42,7 @@ from controller_target.link import LinkError, LinkLost, LinkMismatch
 log = logging.getLogger("controller")
 
 RECONNECT_TIMEOUT_S = 0.2   # realtime: a reconnect attempt inside the loop stays this short
+SYNC_TIMEOUT_S = 0.05       # realtime: wait this long for a state frame to time the releases by
 
 
 @dataclass
@@ -101,6 +102,9 @@ class ControllerLoop:
         self._t_start = 0.0
         self._state_owed = False  # lockstep: a command was sent, its state not yet received
         self.open_ended = False   # realtime with duration 0: runs until stopped
+        # realtime on the wall clock with controller.release_sync = 'state_frames': the
+        # releases this long after a state frame's arrival (None: free phase)
+        self.release_offset_s: float | None = None
         self.last: object = None  # the last TickOutput
 
     # ------------------------------------------------------------------ helpers
@@ -334,7 +338,15 @@ class ControllerLoop:
             if not self.stop_requested:
                 self.exit_reason = "plant unreachable"
             return self.exit_reason
-        pacing.start()
+        at = None
+        if self.release_offset_s is not None:   # in step with the state frames
+            arrival = self.link.next_arrival(SYNC_TIMEOUT_S)
+            if arrival is not None:
+                at = arrival + self.release_offset_s
+            else:
+                log.info("no state frame within %g s of the connection: the releases are not "
+                         "put in step with the frames (controller.release_sync)", SYNC_TIMEOUT_S)
+        pacing.start(at)
         k = 0
         connects, last_rx = self.link.connects, clock.now()
         # the stream's rate check (firmware.tick): frames received, and the framed wire's

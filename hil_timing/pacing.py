@@ -41,11 +41,14 @@ class Periodic:
     """Absolute deadlines ``t0 + k T`` on ``clock`` (RealClock or SimClock)."""
 
     def __init__(self, clock, period_s: float, *, warn_interval_s: float = 1.0,
-                 logger: logging.Logger | None = None, gc=None) -> None:
+                 logger: logging.Logger | None = None, gc=None, between=()) -> None:
         self.clock = clock
         # hil_timing.realtime.GcBetweenDeadlines (automatic collection off): collects the
         # young generation before the sleep to a release, when the slack allows
         self.gc = gc
+        # more work of that kind: callables(slack_s) that run only if the slack allows
+        # (the firmware's tracking metrics fold their rows so)
+        self.between = tuple(between)
         self.period_s = period_s
         self.warn_interval_s = warn_interval_s
         self.log = logger or log
@@ -54,9 +57,10 @@ class Periodic:
         self.warnings = 0        # overrun warnings logged
         self._last_warn = -math.inf
 
-    def start(self) -> None:
-        """Start the clock: iteration 0 is released now."""
-        self.t0 = self.clock.now()
+    def start(self, at: float | None = None) -> None:
+        """Start the clock: iteration 0 is released ``at`` (a clock time not in the past,
+        to put the releases at a phase), or now."""
+        self.t0 = self.clock.now() if at is None else at
 
     def deadline(self, k: int) -> float:
         return self.t0 + k * self.period_s
@@ -66,6 +70,8 @@ class Periodic:
         deadline = self.t0 + k * self.period_s
         if self.gc is not None:
             self.gc.maybe_collect(deadline - self.clock.now())
+        for work in self.between:
+            work(deadline - self.clock.now())
         now = self.clock.sleep_until(deadline)
         return Release(now, now - self.t0, now - deadline)
 

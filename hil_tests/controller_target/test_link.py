@@ -80,6 +80,39 @@ def test_the_raw_wire_has_no_seq_to_judge(pair):
     assert link.poll_state() is not None and link.states_duplicated == 0
 
 
+def test_poll_counts_every_state_received_for_the_streams_rate(pair):
+    a, b = pair
+    link = link_on(a)
+    b.sendall(b"".join(encode(state(s), "framed") for s in (0, 1, 1, 2, 5)))
+    link.poll_state()
+    # the rate check counts received + missing: what the plant sent (0, 1, 2, [3, 4], 5)
+    assert link.states_received == 4 and link.states_received + link.states_missing == 6
+
+
+def test_next_arrival_drops_what_came_and_times_new_bytes_left_unread(pair):
+    """The moment the releases are put in step with: the first new bytes after the call."""
+    a, b = pair
+
+    class PlantSendsAt(SteppingClock):   # the plant sends at the 5th reading (t = 5 ms)
+        readings = 0
+
+        def now(self):
+            self.readings += 1
+            if self.readings == 5:
+                b.sendall(encode(state(1, q=2.0), "raw"))
+            return super().now()
+
+    link = link_on(a, wire="raw", clock=SteppingClock(1e-3))
+    b.sendall(encode(state(0, q=1.0), "raw") * 2)          # before the call: dropped
+    assert link.next_arrival(0.0105) is None                # nothing new within 10 ms
+    assert link.states_received == 2
+    link.clock = clock = PlantSendsAt(1e-3)
+    t = link.next_arrival(0.05)
+    assert t == pytest.approx(6e-3)    # sent at the 5th reading, seen by the select after it
+    newest = link.poll_state()                              # left for the tick to read
+    assert newest is not None and newest.q_rad[0] == 2.0 and clock.readings < 10
+
+
 def test_a_closed_peer_and_bad_bytes_end_the_link_with_their_code(pair):
     a, b = pair
     link = link_on(a)

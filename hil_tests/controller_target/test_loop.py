@@ -111,6 +111,27 @@ def test_realtime_sends_every_tick_at_the_exact_due_time():
     assert not all(s in DRIVES_ON for s in states) and any(s in DRIVES_ON for s in states)
 
 
+def test_realtime_releases_are_put_in_step_with_the_state_frames():
+    """controller.release_sync = 'state_frames' (the executive sets release_offset_s on the
+    wall clock): tick 0 is released release_offset_s after the first new state frame's
+    arrival, every later tick a whole number of periods after it (each command leaves
+    125 us into its tick); no frame within the wait: free phase, released at once."""
+    cfg, fw, clock, link = rig({"scenario": {"autostart": False}})
+    link.next_arrival = lambda timeout_s: clock.now() + 0.37e-3   # the plant's phase
+    ex = Executive(cfg, fw, link, clock=clock, timing=False)
+    ex.release_offset_s = 0.1e-3
+    ex.run_realtime(0.005)
+    times = [t for t, *_ in link.sent]
+    assert times == pytest.approx([0.47e-3 + k * 1e-3 + 125e-6 for k in range(len(times))],
+                                  abs=1e-12)
+    cfg, fw, clock, link = rig({"scenario": {"autostart": False}})
+    link.next_arrival = lambda timeout_s: None
+    ex = Executive(cfg, fw, link, clock=clock, timing=False, quiet=True)
+    ex.release_offset_s = 0.1e-3
+    ex.run_realtime(0.003)
+    assert link.sent[0][0] == pytest.approx(125e-6, abs=1e-12)
+
+
 def test_realtime_without_a_plant_at_the_start_gives_up_after_the_connect_timeout():
     cfg, fw, clock, link = rig(connect_results=[False])
     ex = Executive(cfg, fw, link, clock=clock)
