@@ -11,10 +11,15 @@ time-critical thread calls :meth:`Plan.enter_critical` once, as it starts:
   process's affinity mask, both time-critical threads share the last one, the realtime CPU
   (both at ``rt_priority`` 10: at one SCHED_FIFO level neither preempts the other, each
   runs until it sleeps); with one CPU nothing is pinned. Every other thread of the process (the admin
-  server, the recorder's writer, the plant's asyncio loop) is moved to the spare CPUs (off
-  both time-critical ones); with none spare to its own time-critical thread's CPU under
-  SCHED_FIFO (see :meth:`Plan._side`: the GIL), else off it; threads created later by
-  them inherit that. Why one shared CPU: on the 2-vCPU VMs this is built on, the host
+  server, the recorder's writer, the plant's asyncio loop) goes, under SCHED_FIFO, to the
+  realtime CPU too, at SCHED_FIFO 1 (below): it runs only while both time-critical threads
+  sleep, so it never holds the GIL in parallel with them (on the other CPU the admin
+  thread serving a status poll every 0.3 s made an overrun every 0.3 s: every system call
+  of a tick gave the GIL away for up to the switch interval); under normal scheduling off
+  it. With CPUs given apart (``cpu`` numbers), the spare CPUs (off both time-critical
+  ones), with none spare its own time-critical thread's CPU under SCHED_FIFO (see
+  :meth:`Plan._side`), else off it; threads created later by them inherit that. Why one
+  shared CPU: on the 2-vCPU VMs this is built on, the host
   stalls the VM's vCPUs far more often when both are busy (two spinning threads: 37 stalls
   over 5 ms in 20 s; one: 0-4), so only one CPU may be kept awake (below), and the two
   threads together use about a third of it (docs/benchmarks.md, "Realtime settings").
@@ -304,8 +309,9 @@ class Plan:
         return self
 
     def _side(self) -> frozenset:
-        """The other threads' CPUs: the spare ones (neither program's time-critical CPU);
-        with none spare (2 CPUs), under SCHED_FIFO this thread's own CPU: one of them holding
+        """The other threads' CPUs: the spare ones (neither program's time-critical CPU,
+        when the two are apart); with none (2 CPUs given apart, or one CPU shared by both
+        time-critical threads), under SCHED_FIFO this thread's own CPU: one of them holding
         the GIL then runs as soon as this thread waits for it (on the other program's CPU it
         would wait behind that program's time-critical thread: a 6 ms tick held the plant's
         frames up by as much); under normal scheduling the other CPU (on its own, a pinned
@@ -385,8 +391,9 @@ def plan(role: str, cpu, rt_priority: int, gc_mode: str, *, other_cpu=None,
     cpus = usable_cpus() if cpus is None else cpus
     mine = critical_cpu(cpu, role, cpus)
     side: frozenset = frozenset()
-    if mine is not None:
-        side = frozenset(cpus) - {mine, _other_cpu(other_cpu, role, cpus)}
+    other = _other_cpu(other_cpu, role, cpus)
+    if mine is not None and other != mine:   # (one shared CPU: beside it, see _side)
+        side = frozenset(cpus) - {mine, other}
     return Plan(role, mine, side, int(rt_priority), gc_mode, frozenset(cpus), idle=idle)
 
 

@@ -32,19 +32,20 @@ def gc_off():
             gc.enable()
 
 
-def test_auto_gives_both_programs_the_last_cpu_and_the_side_threads_the_rest():
+def test_auto_gives_both_programs_the_last_cpu_and_the_side_threads_a_place_beside_it():
     two, four = [0, 1], [0, 1, 2, 3]
     assert R.critical_cpu("auto", "controller", two) == 1
     assert R.critical_cpu("auto", "plant", two) == 1    # one realtime CPU, kept polling
-    c = R.plan("controller", "auto", 0, "python", other_cpu="auto", cpus=two)
-    assert (c.cpu, set(c.side_cpus)) == (1, {0})        # the other CPU is spare
-    assert c._side() == {0}
-    c.fifo = True
-    assert c._side() == {0}
-    c = R.plan("controller", "auto", 0, "python", other_cpu="auto", cpus=four)
-    p = R.plan("plant", "auto", 0, "python", other_cpu="auto", cpus=four)
-    assert (c.cpu, p.cpu) == (3, 3)
-    assert set(c.side_cpus) == set(p.side_cpus) == {0, 1, 2}   # off the time-critical CPU
+    for cpus in (two, four):
+        c = R.plan("controller", "auto", 0, "python", other_cpu="auto", cpus=cpus)
+        p = R.plan("plant", "auto", 0, "python", other_cpu="auto", cpus=cpus)
+        assert c.cpu == p.cpu == cpus[-1] and not c.side_cpus and not p.side_cpus
+        assert c._side() == set(cpus) - {cpus[-1]}      # normal scheduling: off it
+        c.fifo = True
+        # SCHED_FIFO: beside it, below it: they run only while both critical threads sleep,
+        # never contending for the GIL in parallel (a status poll every 0.3 s was an
+        # overrun every 0.3 s with them on the other CPU)
+        assert c._side() == {cpus[-1]}
     # two CPUs given apart, none spare: the side threads beside their own under SCHED_FIFO
     c = R.plan("controller", 1, 0, "python", other_cpu=0, cpus=two)
     assert (c.cpu, set(c.side_cpus), c._side()) == (1, set(), {0})
@@ -319,8 +320,8 @@ def test_fifo_puts_the_other_python_threads_just_below_and_leave_restores_both()
     assert seen["mine"] == (os.SCHED_FIFO, 10) and seen["side"] == (os.SCHED_FIFO, 1)
     assert seen["spin"] == pytest.approx(100e-6)
     assert seen["after"] == (os.SCHED_OTHER, os.SCHED_OTHER)
-    if len(cpus) == 2:   # the realtime CPU (the last) for it, the spare one for the side
-        assert seen["cpus"] == ({cpus[1]}, {cpus[0]})
+    if len(cpus) >= 2:   # the realtime CPU (the last) for both: the side just below it
+        assert seen["cpus"] == ({cpus[-1]}, {cpus[-1]})
 
 
 def test_an_event_driven_thread_asks_for_fifo_and_says_how_to_turn_it_off(monkeypatch, caplog):
