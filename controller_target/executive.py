@@ -124,4 +124,6 @@ class Executive(ControllerLoop):
         c = self.cfg.controller
         if c.release_sync == "state_frames":
             self.release_offset_s = c.release_offset_s
-        return Periodic(self.clock, self.period_s, gc=gc)
+        # the tracking metrics' fold (0.5 ms every 1024 ticks) between deadlines, not in a tick
+        self.fw.tracking.fold_between_deadlines()
+        return Periodic(self.clock, self.period_s, gc=gc, between=(self.fw.tracking.maybe_fold,))

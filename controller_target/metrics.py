@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import copy
 import math
+import time
 
 import numpy as np
 
@@ -116,6 +117,8 @@ class TrackingAccumulator:
         self._ref = np.empty((block, n))
         self._q = np.empty((block, n))
         self.m = 0                    # rows in the current block
+        self._fold_at = block         # add() folds when this many rows wait
+        self.longest_fold_s = 300e-6  # maybe_fold: until measured
         self.count = 0                # rows folded
         self._prev: tuple | None = None  # last folded row (t, ref, q)
         self._sum_e2 = np.zeros(n)
@@ -143,21 +146,49 @@ class TrackingAccumulator:
         self._ref[m] = q_ref
         self._q[m] = q
         self.m = m + 1
-        if self.m == self.block:
+        if self.m == self._fold_at:
             self._fold()
+
+    def fold_between_deadlines(self, capacity_blocks: int = 4) -> None:
+        """Realtime: a full block is no longer folded by :meth:`add` (a fold of 1024 rows
+        costs 0.5 ms, inside the tick that filled it: an overrun every second) but by
+        :meth:`maybe_fold`, which the tick thread calls between deadlines; :meth:`add` still
+        folds once ``capacity_blocks`` blocks wait (a loop that never has the slack)."""
+        if self.m:
+            self._fold()
+        cap = self.block * max(1, int(capacity_blocks))
+        for name in ("_t", "_ref", "_q"):
+            a = getattr(self, name)
+            setattr(self, name, np.empty((cap,) + a.shape[1:]))
+        self._fold_at = cap
+
+    def maybe_fold(self, slack_s: float) -> bool:
+        """Fold the rows waiting if a block is full and ``slack_s`` (the time to the next
+        deadline) exceeds the fold's expected length (``longest_fold_s``) plus 100 us; True
+        if it did. The expected length is the longest fold seen, shrinking by 0.5 % at each
+        refusal: one fold stretched by a preemption must not stop all later ones."""
+        if self.m < self.block:
+            return False
+        if slack_s < self.longest_fold_s + 100e-6:
+            self.longest_fold_s *= 0.995
+            return False
+        t = time.perf_counter()
+        self._fold()
+        self.longest_fold_s = max(self.longest_fold_s, time.perf_counter() - t)
+        return True
 
     def extend(self, t_s: np.ndarray, q_ref: np.ndarray, q: np.ndarray) -> None:
         """Append many rows (same result, bit for bit, as :meth:`add` on each row)."""
         i, N = 0, len(t_s)
         while i < N:
-            take = min(self.block - self.m, N - i)
+            take = min(self._fold_at - self.m, N - i)
             m = self.m
             self._t[m:m + take] = t_s[i:i + take]
             self._ref[m:m + take] = q_ref[i:i + take]
             self._q[m:m + take] = q[i:i + take]
             self.m = m + take
             i += take
-            if self.m == self.block:
+            if self.m == self._fold_at:
                 self._fold()
 
     def snapshot(self) -> "TrackingAccumulator":

@@ -40,6 +40,34 @@ def test_running_metrics_equal_the_batch_ones_for_any_block_split(seed):
                 assert g[key] == pytest.approx(v, rel=1e-9, abs=1e-12), key
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_folds_between_deadlines_give_the_batch_metrics_and_leave_the_ticks_alone(seed):
+    """Realtime: add() never folds a block (it did, 0.5 ms inside a tick every 1024); the
+    loop's maybe_fold does when the slack allows, add() only once 4 blocks wait. Whatever
+    the slack, the metrics are the batch ones."""
+    rng = np.random.default_rng(seed)
+    N = 3000
+    t, ref, q = _case(rng, N)
+    acc = TrackingAccumulator(3, 1e-3, block=100, lag_ticks=2)
+    acc.fold_between_deadlines()
+    folds_in_add = folds_between = 0
+    for k in range(N):
+        before = acc.count
+        acc.add(t[k], ref[k], q[k])
+        folds_in_add += acc.count != before
+        slack = 0.0 if k < 1000 else float(rng.uniform(0, 1e-3))   # none at first
+        before = acc.count
+        assert acc.maybe_fold(slack) == (acc.count != before)
+        folds_between += acc.count != before
+        assert acc.m < 400                                      # 4 blocks at most
+    assert folds_in_add == 2 and folds_between > 10              # forced twice, in the first 1000
+    assert acc.longest_fold_s < 1e-2
+    want = tracking_metrics(t, ref, q, lag_ticks=2)
+    for g, w in zip(acc.metrics(), want):
+        for key, v in w.items():
+            assert g[key] is None if v is None else g[key] == pytest.approx(v, rel=1e-9, abs=1e-12), key
+
+
 def test_extend_gives_the_same_bits_as_add_and_state_stays_bounded():
     rng = np.random.default_rng(7)
     t, ref, q = _case(rng, 5000)
