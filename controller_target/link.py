@@ -69,6 +69,7 @@ class PlantLink:
         self._buf = bytearray(65536)
         self.connects = 0
         self.states_received = 0   # state frames decoded (realtime polls), superseded ones too
+        self._last_read = 0        # bytes the last read took
         self.bytes_in = 0
         self.bytes_out = 0
         self.on_wire = None  # optional callback(direction, frame[, bytes sent]) for the recorder
@@ -179,8 +180,9 @@ class PlantLink:
             sock.close()
 
     # ------------------------------------------------------------------ receive
-    def _fill(self, timeout_s: float | None) -> None:
-        """Read what is available (waiting up to ``timeout_s``; None = don't wait)."""
+    def _fill(self, timeout_s: float | None) -> bool:
+        """Read what is available (waiting up to ``timeout_s``; None = don't wait); False
+        if nothing was (the peer's close counts as something: the decoder reads it)."""
         sock = self.sock
         if sock is None:
             raise LinkLost("not connected")
@@ -188,17 +190,19 @@ class PlantLink:
             if timeout_s is not None:
                 nbytes = self._spin_recv(sock, timeout_s)
                 if nbytes is None:
-                    return
+                    return False
             else:
                 nbytes = sock.recv_into(self._buf, len(self._buf), socket.MSG_DONTWAIT)
         except BlockingIOError:
-            return
+            return False
         except OSError as exc:
             self.close()
             reason = "reset by peer" if exc.errno == errno.ECONNRESET else (exc.strerror or str(exc))
             raise LinkLost(f"link to the plant lost: {reason}", "link_lost") from None
         self.bytes_in += nbytes
+        self._last_read = nbytes
         self.decoder.feed(memoryview(self._buf)[:nbytes] if nbytes else b"")  # type: ignore[union-attr]
+        return True
 
     def _spin_recv(self, sock: socket.socket, timeout_s: float) -> int | None:
         """Wait for data: poll without sleeping for up to ``spin_s`` (lockstep), then block
@@ -285,15 +289,18 @@ class PlantLink:
                 return None
 
     def poll_state(self) -> StateFrame | None:
-        """Realtime: drain everything received; return the newest state frame (or None)."""
+        """Realtime: drain everything received; return the newest state frame (or None).
+        A read that finds nothing, or fewer bytes than it could take (the kernel had no
+        more), ends it: one system call a tick when the frame of the tick is all there is
+        (it was a select, a read and a select)."""
         newest = None
+        short = False
         while True:
             frame = self._next()
             if frame is NEED_DATA:
-                r, _, _ = select.select([self.sock], [], [], 0)
-                if not r:
+                if short or not self._fill(None):
                     return newest
-                self._fill(None)
+                short = self._last_read < len(self._buf)
                 continue
             if frame.__class__ is StateFrame and not self._duplicate(frame):
                 self.states_received += 1
