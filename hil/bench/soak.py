@@ -278,13 +278,31 @@ def _trip_window(age_ms: float | None) -> tuple[float, float]:
     return (age_ms or 6.0) * 1e-3 + TRIP_MARGIN_S, TRIP_MARGIN_S
 
 
+DRIVE_WATCHDOG_S = 0.05   # plant.cmd_timeout_s by default: a drives_off trip looks back this far
+
+
+def _event_window(e: dict) -> tuple[float, float]:
+    """The window of :func:`_trip_window` for any e-stop: a stale-data trip's frame age; a
+    drives_off trip (the plant's drive watchdog tripped: no command reached it for 50 ms)
+    the time the plant applied no torque plus the watchdog's 50 ms; otherwise a tick or two."""
+    if e.get("event") == "stale_data":
+        return _trip_window(e.get("value"))
+    if e.get("event") == "drives_off":
+        return (e.get("value") or 0.0) * 1e-3 + DRIVE_WATCHDOG_S + TRIP_MARGIN_S, TRIP_MARGIN_S
+    return _trip_window(None)
+
+
 def _trips(rep: dict, op: Operator, probes: list[dict]) -> list[dict]:
-    """Each stale-data e-stop, with the floor probe's stalls over 5 ms at that moment."""
+    """Each e-stop the session met (stale data, drives off after the plant's watchdog, any
+    other), with the floor probe's stalls over 5 ms at that moment."""
     out = []
     for e in rep.get("states", []):
-        if e.get("event") != "stale_data":
+        if e.get("state") != "ESTOP":
             continue
-        row = {"t_s": e["t_s"], "from": e["from"], "frame_age_ms": e.get("value")}
+        row = {"t_s": e["t_s"], "from": e["from"], "event": e.get("event"),
+               "value_ms": e.get("value")}
+        if e.get("event") == "stale_data":
+            row["frame_age_ms"] = e.get("value")
         if op.anchor is None:
             row["floor"] = "no time anchor (no status reply)"
         else:
@@ -293,7 +311,7 @@ def _trips(rep: dict, op: Operator, probes: list[dict]) -> list[dict]:
             if probe is None:
                 row["floor"] = "not running"
             else:
-                near = floor.stalls_near(probe, t, *_trip_window(row["frame_age_ms"]))
+                near = floor.stalls_near(probe, t, *_event_window(e))
                 row["floor"] = "stalled" if near else "running"
                 row["floor_stall_ms"] = round(max(g for _, g in near) * 1e3, 2) if near else None
                 ahead = [max(0.0, t - (s + g)) for s, g in probe["gaps"] if s <= t]
@@ -438,6 +456,8 @@ def summarize(rep: dict, op: Operator, span: dict, probes: list[dict], *, minute
         "trips": trips,
         "realtime_cpu_floor": _sleeper_summary(sleepers, span),
         "trips_with_floor_stall": sum(r.get("floor") == "stalled" for r in trips),
+        "stale_trips_with_floor_stall": sum(r.get("floor") == "stalled" for r in trips
+                                            if r.get("event") == "stale_data"),
         "chance_of_floor_stall": chance_of_stall(pairing, _trip_window(None))
         if pairing else None,
     }

@@ -66,15 +66,16 @@ def render(r: dict) -> str:
     if r["trips"] and not paired:
         shown = ", ".join(f"{t['t_s']:.3f}" for t in r["trips"][:40])
         more = f", ... {len(r['trips']) - 40} more (--json)" if len(r["trips"]) > 40 else ""
-        lines.append(f"stale-data trips at t [s]: {shown}{more} (the probe ran before and after "
+        lines.append(f"e-stops at t [s]: {shown}{more} (the probe ran before and after "
                      "the session; --floor-during pairs each trip with it)")
     elif r["trips"]:
         chance = r["chance_of_floor_stall"]
-        lines.append(f"stale-data trips against the floor: {r['trips_with_floor_stall']} of "
+        lines.append(f"e-stops against the floor: {r['trips_with_floor_stall']} of "
                      f"{len(r['trips'])} with the "
                      + ("realtime CPU's sleeper" if rc else "probe")
-                     + " stalled > 5 ms while the frames were missing" + (f" (a moment picked at random: {chance:.0%})"
-                                  if chance is not None else "") + ":")
+                     + " stalled > 5 ms while the frames (stale data) or the commands (drives"
+                     " off) were missing" + (f" (a moment picked at random: {chance:.0%})"
+                                             if chance is not None else "") + ":")
         for t in r["trips"][:30]:
             what = t["floor"]
             if what == "stalled":
@@ -83,7 +84,9 @@ def render(r: dict) -> str:
                 gap = t.get("last_floor_gap_end_s_before")
                 what = "probe ran" + (f" (its last gap > 1 ms ended {gap * 1e3:.0f} ms before)"
                                       if gap is not None else "")
-            lines.append(f"  t={t['t_s']:9.3f} s  frame age {t['frame_age_ms']} ms  {what}")
+            why = (f"frame age {t['frame_age_ms']} ms" if t.get("event") == "stale_data"
+                   else f"{t.get('event')} ({t.get('value_ms')} ms)")
+            lines.append(f"  t={t['t_s']:9.3f} s  {why}  {what}")
         if len(r["trips"]) > 30:
             lines.append(f"  ... {len(r['trips']) - 30} more (--json)")
     if r["trips"] and r["states_dropped"]:

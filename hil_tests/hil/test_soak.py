@@ -71,6 +71,28 @@ def test_each_stale_trip_is_paired_with_a_floor_stall_at_that_moment():
     assert "takes a whole core" in text and "load average" in text
 
 
+def test_a_drives_off_trip_is_paired_with_the_stall_that_starved_the_plants_watchdog():
+    """The plant's drive watchdog trips when no command reached it for 50 ms, and the
+    firmware e-stops (drives_off) once it has seen no torque for its value in ms: the stall
+    that did it lies up to value + 50 ms before the trip, and is listed with its length."""
+    op = Operator(("127.0.0.1", 1), None)
+    op.anchor = 100.0
+    rep = _report([])
+    rep["states"] += [{"tick": 30_000, "t_s": 30.0, "from": "RUNNING", "state": "ESTOP",
+                       "event": "drives_off", "value": 8.0},
+                      {"tick": 40_000, "t_s": 40.0, "from": "RUNNING", "state": "ESTOP",
+                       "event": "drives_off", "value": 8.0}]
+    probe = _probe(100.0, 150.0, [(129.94, 0.0516),      # 51.6 ms, ending 8.4 ms before
+                                  (139.80, 0.0516)])     # ended 148 ms before: not this one
+    r = summarize(rep, op, {"t0": 99.0, "t1": 151.0}, [probe], minutes=1, floor_mode="during",
+                  record=None, hold=False, loads=([1.0] * 3, [1.0], [1.0] * 3))
+    first, second = r["trips"]
+    assert (first["event"], first["floor"], first["floor_stall_ms"]) == ("drives_off", "stalled", 51.6)
+    assert second["floor"] == "running"
+    assert r["trips_with_floor_stall"] == 1 and r["stale_trips_with_floor_stall"] == 0
+    assert "drives_off (8.0 ms)  probe stalled 51.6 ms" in render(r)
+
+
 def test_chance_of_a_stall_is_the_share_of_moments_that_pair_with_one():
     # stalled 6 ms out of every 20 ms: with a window of 8 ms before, 0 after, a moment pairs
     # if a stall overlaps [t - 8 ms, t]: 14 ms of every 20
@@ -94,7 +116,8 @@ def test_a_short_soak_end_to_end_reports_the_session_and_the_floor():
     op = out["operator"]
     assert op["status_polls"] > 20 and op["gain_changes"] >= 1
     assert op["gain_changes_in_report"] == op["gain_changes"]
-    assert out["stale_estops"] == len(out["trips"]) or out["states_dropped"]
+    assert out["stale_estops"] == sum(t["event"] == "stale_data" for t in out["trips"]) \
+        or out["states_dropped"]
     assert all(t["floor"] in ("stalled", "running") for t in out["trips"])
     # the floor: nested counts, and it ran for the whole session
     fl = out["floor"]
