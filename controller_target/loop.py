@@ -54,6 +54,8 @@ class TickStats:
     rtt: LatencyStats = field(default_factory=LatencyStats)
     reconnects: int = 0
     link_losses: BoundedLog = field(default_factory=BoundedLog)
+    # realtime: (t_s of the release whose iteration overran, cycles skipped), bounded
+    overrun_events: BoundedLog = field(default_factory=lambda: BoundedLog(64, 1984))
     wall_s: float = 0.0           # wall-clock time of the run loop (steps per second = ticks / wall_s)
 
     def as_dict(self) -> dict:
@@ -145,7 +147,10 @@ class ControllerLoop:
                 "wall_s": round(s.wall_s, 6),
                 "states_duplicated": self.link.states_duplicated,
                 "states_missing": self.link.states_missing,
-                "send_stalls": self.link.send_stalls}
+                "send_stalls": self.link.send_stalls,
+                # when the overruns were (release t_s, cycles skipped): first 64, newest 1984
+                "overrun_events": [list(e) for e in s.overrun_events],
+                "overrun_events_total": s.overrun_events.total}
 
     def _lost(self, exc: LinkLost) -> None:
         self.stats.link_losses.append({"tick": self.stats.ticks, "code": exc.code, "reason": str(exc)})
@@ -409,7 +414,10 @@ class ControllerLoop:
             if self._finished(pacing.elapsed(k, t_s), duration_s, out):
                 break
             k = pacing.next(k, now)
-            self.stats.overruns = pacing.overruns
+            if pacing.overruns != self.stats.overruns:
+                self.stats.overrun_events.append((round(t_s, 4),
+                                                  pacing.overruns - self.stats.overruns))
+                self.stats.overruns = pacing.overruns
         return self.exit_reason
 
 

@@ -320,6 +320,29 @@ def _trips(rep: dict, op: Operator, probes: list[dict]) -> list[dict]:
     return out
 
 
+def overruns_against_floor(rep: dict, op: Operator, sleepers: list[dict],
+                           period_s: float = 1e-3) -> dict | None:
+    """The overrun cycles whose iteration met a stall of the realtime CPU (the sleeper late
+    by more than 1 ms within [release - 1 ms, release + (skipped + 1) periods]): what the
+    machine took, against what the program's own long iterations cost."""
+    events = (rep.get("timing") or {}).get("overrun_events")
+    if not sleepers or op.anchor is None or events is None:
+        return None
+    s = sleepers[0]
+    with_stall = cycles = 0
+    for t_s, skipped in events:
+        t = op.anchor + t_s
+        cycles += skipped
+        if floor.covers(s, t) and floor.stalls_near(s, t, period_s, (skipped + 1) * period_s,
+                                                    over_s=1e-3):
+            with_stall += skipped
+    total = (rep.get("timing") or {}).get("overrun_events_total", len(events))
+    return {"events": total, "events_listed": len(events), "cycles_listed": cycles,
+            "cycles_with_cpu_stall": with_stall, "cycles_without": cycles - with_stall,
+            "note": "overrun cycles of the listed events whose iteration met a stall > 1 ms of "
+                    "the realtime CPU's sleeper (the machine's), and the rest (the program's)"}
+
+
 def chance_of_stall(probes: list[dict], window: tuple[float, float], samples: int = 2000) -> float | None:
     """How often a moment picked at random (evenly over the probe's time) finds the probe
     stalled > 5 ms within ``window``: what the trips' pairing is to be compared with."""
@@ -455,6 +478,7 @@ def summarize(rep: dict, op: Operator, span: dict, probes: list[dict], *, minute
         "floor": fl,
         "trips": trips,
         "realtime_cpu_floor": _sleeper_summary(sleepers, span),
+        "overruns_against_floor": overruns_against_floor(rep, op, list(sleepers)),
         "trips_with_floor_stall": sum(r.get("floor") == "stalled" for r in trips),
         "stale_trips_with_floor_stall": sum(r.get("floor") == "stalled" for r in trips
                                             if r.get("event") == "stale_data"),

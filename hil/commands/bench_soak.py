@@ -58,6 +58,13 @@ def render(r: dict) -> str:
         rows.append((f"realtime CPU {rc['cpu']} during the session: wakes late > 1 / 2 / 5 / 10 ms",
                      f"{ro['1']} / {ro['2']} / {ro['5']} / {ro['10']} (longest {rc['max_ms']:g} "
                      f"ms; SCHED_FIFO 99 sleeper{'' if rc['sched_fifo'] else ' NOT PERMITTED'})"))
+    of = r.get("overruns_against_floor")
+    if of:
+        rows.append(("overrun cycles with the realtime CPU stalled > 1 ms",
+                     f"{of['cycles_with_cpu_stall']:,} of {of['cycles_listed']:,} (the program's "
+                     f"own: {of['cycles_without']:,}; {of['events']:,} overrun events"
+                     + (f", the newest {of['events_listed']:,} listed" if of['events_listed']
+                        < of['events'] else "") + ")"))
     w = max(len(k) for k, _ in rows)
     lines = [f"hil bench soak: {r['minutes']:g} min realtime, scenario {r['scenario']!r} "
              f"({r['scenario_handling']}), exit: {r['exit']}", load]

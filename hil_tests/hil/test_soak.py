@@ -93,6 +93,27 @@ def test_a_drives_off_trip_is_paired_with_the_stall_that_starved_the_plants_watc
     assert "drives_off (8.0 ms)  probe stalled 51.6 ms" in render(r)
 
 
+def test_overrun_cycles_are_split_into_the_machines_and_the_programs():
+    """An overrun whose iteration met a stall of the realtime CPU (its sleeper > 1 ms late
+    within [release - 1 ms, release + (skipped + 1) ms]) is the machine's; the rest the
+    program's own long iterations."""
+    op = Operator(("127.0.0.1", 1), None)
+    op.anchor = 100.0
+    rep = _report([])
+    rep["timing"]["overrun_events"] = [[10.0, 3], [20.0, 1], [30.0, 2]]
+    rep["timing"]["overrun_events_total"] = 3
+    sleeper = _probe(100.0, 150.0, [(110.0005, 0.0031),   # during the first: the machine's
+                                    (119.990, 0.0012),    # ended 8.8 ms before the second
+                                    (130.0015, 0.0008)])  # under 1 ms: not a stall
+    r = summarize(rep, op, {"t0": 99.0, "t1": 151.0}, [sleeper], minutes=1, floor_mode="during",
+                  record=None, hold=False, loads=([1.0] * 3, [1.0], [1.0] * 3), sleepers=[sleeper])
+    of = r["overruns_against_floor"]
+    assert (of["cycles_listed"], of["cycles_with_cpu_stall"], of["cycles_without"]) == (6, 3, 3)
+    text = render(r)
+    assert "overrun cycles with the realtime CPU stalled > 1 ms" in text
+    assert "3 of 6 (the program's own: 3; 3 overrun events)" in text
+
+
 def test_chance_of_a_stall_is_the_share_of_moments_that_pair_with_one():
     # stalled 6 ms out of every 20 ms: with a window of 8 ms before, 0 after, a moment pairs
     # if a stall overlaps [t - 8 ms, t]: 14 ms of every 20
