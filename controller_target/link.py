@@ -273,20 +273,33 @@ class PlantLink:
             self.on_wire("downstream", frame)
         return frame
 
-    def next_arrival(self, timeout_s: float) -> float | None:
-        """Realtime, once at a connection: drop what has arrived, then wait (spinning on a
-        zero-timeout select, for the precision of the moment) until new bytes arrive, and
-        leave them unread; the clock time they arrived, or None after ``timeout_s``."""
-        self.poll_state()
+    def arrival_phase(self, period_s: float, frames: int = 20,
+                      timeout_s: float = 0.1) -> float | None:
+        """Realtime, once at a connection: the moment state frames arrive, as a clock time
+        ``t`` with frames arriving at ``t + k period_s``: the median phase of ``frames``
+        arrivals on the period's circle (a frame held up by anything, or two in a burst,
+        moves only its own phase), each timed by spinning on a zero-timeout select and then
+        read. None if fewer than half of them came within ``timeout_s``."""
+        self.poll_state()   # what came before the call: its arrival was not seen
         sock, clock = self.sock, self.clock
         deadline = clock.now() + timeout_s
-        while True:
+        times: list[float] = []
+        while len(times) < frames:
             r, _, _ = select.select([sock], [], [], 0)
             now = clock.now()
             if r:
-                return now
-            if now >= deadline:
-                return None
+                times.append(now)
+                self.poll_state()
+            elif now >= deadline:
+                break
+        if len(times) < max(1, frames // 2):
+            return None
+        ref = times[-1]
+        for _ in range(2):   # around the last arrival, then around the median found
+            # each arrival's offset from ref on the period's circle, in [-T/2, T/2)
+            phases = sorted(((t - ref + period_s / 2) % period_s) - period_s / 2 for t in times)
+            ref += phases[len(phases) // 2]
+        return ref
 
     def poll_state(self) -> StateFrame | None:
         """Realtime: drain everything received; return the newest state frame (or None).

@@ -42,7 +42,8 @@ from controller_target.link import LinkError, LinkLost, LinkMismatch
 log = logging.getLogger("controller")
 
 RECONNECT_TIMEOUT_S = 0.2   # realtime: a reconnect attempt inside the loop stays this short
-SYNC_TIMEOUT_S = 0.05       # realtime: wait this long for a state frame to time the releases by
+SYNC_FRAMES = 20            # realtime: state frames timed to put the releases in step with
+SYNC_TIMEOUT_S = 0.1        # ... within this long
 
 
 @dataclass
@@ -345,12 +346,16 @@ class ControllerLoop:
             return self.exit_reason
         at = None
         if self.release_offset_s is not None:   # in step with the state frames
-            arrival = self.link.next_arrival(SYNC_TIMEOUT_S)
+            arrival = self.link.arrival_phase(1.0 / self.cfg.plant.state_rate_hz,
+                                              SYNC_FRAMES, SYNC_TIMEOUT_S)
             if arrival is not None:
+                T, now = self.period_s, clock.now()
                 at = arrival + self.release_offset_s
+                at += max(0, math.ceil((now - at) / T)) * T   # the first such moment ahead
             else:
-                log.info("no state frame within %g s of the connection: the releases are not "
-                         "put in step with the frames (controller.release_sync)", SYNC_TIMEOUT_S)
+                log.info("fewer than %d state frames within %g s of the connection: the "
+                         "releases are not put in step with them (controller.release_sync)",
+                         SYNC_FRAMES // 2, SYNC_TIMEOUT_S)
         pacing.start(at)
         k = 0
         connects, last_rx = self.link.connects, clock.now()

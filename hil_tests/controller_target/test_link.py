@@ -89,28 +89,30 @@ def test_poll_counts_every_state_received_for_the_streams_rate(pair):
     assert link.states_received == 4 and link.states_received + link.states_missing == 6
 
 
-def test_next_arrival_drops_what_came_and_times_new_bytes_left_unread(pair):
-    """The moment the releases are put in step with: the first new bytes after the call."""
+def test_arrival_phase_is_the_frames_phase_whatever_some_late_ones_say(pair):
+    """The moment the releases are put in step with: frames due every 1 ms arrive at
+    0.3 ms past each millisecond, three of them held up (0.8 ms, the last one 0.6 ms, and
+    0.5 ms later); what came before the call is dropped, the median phase on the period's
+    circle is the frames' (a late one is not an early one), and fewer than half the frames
+    asked for is None."""
     a, b = pair
+    late = {3: 0.8e-3, 6: 0.5e-3, 10: 0.6e-3}
+    due = [k * 1e-3 + 0.3e-3 + late.get(k, 0.0) for k in range(1, 11)]
 
-    class PlantSendsAt(SteppingClock):   # the plant sends at the 5th reading (t = 5 ms)
-        readings = 0
-
+    class Plant(SimClock):        # each reading moves 10 us on; a frame at each due time
         def now(self):
-            self.readings += 1
-            if self.readings == 5:
-                b.sendall(encode(state(1, q=2.0), "raw"))
-            return super().now()
+            t = self.advance(10e-6)
+            while due and due[0] <= t - 5e-6:   # sent just before this reading
+                due.pop(0)
+                b.sendall(encode(state(0, q=2.0), "raw"))
+            return t
 
-    link = link_on(a, wire="raw", clock=SteppingClock(1e-3))
+    link = link_on(a, wire="raw", clock=Plant())
     b.sendall(encode(state(0, q=1.0), "raw") * 2)          # before the call: dropped
-    assert link.next_arrival(0.0105) is None                # nothing new within 10 ms
-    assert link.states_received == 2
-    link.clock = clock = PlantSendsAt(1e-3)
-    t = link.next_arrival(0.05)
-    assert t == pytest.approx(6e-3)    # sent at the 5th reading, seen by the select after it
-    newest = link.poll_state()                              # left for the tick to read
-    assert newest is not None and newest.q_rad[0] == 2.0 and clock.readings < 10
+    t = link.arrival_phase(1e-3, frames=10, timeout_s=0.05)
+    assert (t % 1e-3) == pytest.approx(0.31e-3, abs=15e-6)  # seen 10-20 us after it came
+    assert link.states_received == 2 + 10
+    assert link.arrival_phase(1e-3, frames=10, timeout_s=0.01) is None   # no frames now
 
 
 def test_a_closed_peer_and_bad_bytes_end_the_link_with_their_code(pair):

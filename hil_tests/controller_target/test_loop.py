@@ -117,7 +117,7 @@ def test_realtime_releases_are_put_in_step_with_the_state_frames():
     arrival, every later tick a whole number of periods after it (each command leaves
     125 us into its tick); no frame within the wait: free phase, released at once."""
     cfg, fw, clock, link = rig({"scenario": {"autostart": False}})
-    link.next_arrival = lambda timeout_s: clock.now() + 0.37e-3   # the plant's phase
+    link.arrival_phase = lambda period_s, frames, timeout_s: clock.now() + 0.37e-3
     ex = Executive(cfg, fw, link, clock=clock, timing=False)
     ex.release_offset_s = 0.1e-3
     ex.run_realtime(0.005)
@@ -125,7 +125,7 @@ def test_realtime_releases_are_put_in_step_with_the_state_frames():
     assert times == pytest.approx([0.47e-3 + k * 1e-3 + 125e-6 for k in range(len(times))],
                                   abs=1e-12)
     cfg, fw, clock, link = rig({"scenario": {"autostart": False}})
-    link.next_arrival = lambda timeout_s: None
+    link.arrival_phase = lambda period_s, frames, timeout_s: None
     ex = Executive(cfg, fw, link, clock=clock, timing=False, quiet=True)
     ex.release_offset_s = 0.1e-3
     ex.run_realtime(0.003)
