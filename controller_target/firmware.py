@@ -414,7 +414,6 @@ class Firmware:
         elif state is State.INIT_CHECK:
             self.init_frames = 0
             self.ticks_since_frame = 0
-            self.stream_behind = 0.0
         elif state is State.READY:
             # the stream's rate counts from here: a plant's stream starts at its own pace
             # (3 frames in 7-8 ms under load), which INIT_CHECK's frame count already judges
