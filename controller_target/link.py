@@ -278,20 +278,27 @@ class PlantLink:
         """Realtime, once at a connection: the moment state frames arrive, as a clock time
         ``t`` with frames arriving at ``t + k period_s``: the median phase of ``frames``
         arrivals on the period's circle (a frame held up by anything, or two in a burst,
-        moves only its own phase), each timed by spinning on a zero-timeout select and then
-        read. None if fewer than half of them came within ``timeout_s``."""
+        moves only its own phase), each timed as the thread wakes from a blocking select,
+        then read. None if fewer than half of them came within ``timeout_s``.
+
+        It blocks, it does not spin: under SCHED_FIFO on the CPU it shares with the plant's
+        physics thread (the default), a spin at the same priority kept the plant from
+        running at all, so no frame came within the timeout, the releases were never put in
+        step, and the plant's physics was held up 0.1 s at every start. Waking from a sleep
+        is how each tick meets its frame too, so the wake-up's latency is in the phase
+        found as it is in every release."""
         self.poll_state()   # what came before the call: its arrival was not seen
         sock, clock = self.sock, self.clock
         deadline = clock.now() + timeout_s
         times: list[float] = []
         while len(times) < frames:
-            r, _, _ = select.select([sock], [], [], 0)
-            now = clock.now()
-            if r:
-                times.append(now)
-                self.poll_state()
-            elif now >= deadline:
+            left = deadline - clock.now()
+            if left <= 0:
                 break
+            r, _, _ = select.select([sock], [], [], left)
+            if r:
+                times.append(clock.now())
+                self.poll_state()
         if len(times) < max(1, frames // 2):
             return None
         ref = times[-1]

@@ -271,6 +271,16 @@ class Plan:
         Python threads just below it), pin it (the process's other threads to the CPUs of
         :meth:`_side`), the collector out of the loop."""
         tid = threading.get_native_id()
+        # the full collection first, at normal priority: in a process with numba and
+        # Pinocchio loaded it takes 0.1-0.2 s, which under SCHED_FIFO on the shared realtime
+        # CPU held the other program's time-critical thread up (the plant's physics 150 ms
+        # late as the controller started)
+        if self.gc_mode == "between_deadlines":
+            self._gc_was_enabled = gc.isenabled()
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+            self.gc = GcBetweenDeadlines()
         if self.rt_priority > 0:
             self.fifo = _set_fifo(tid, self.rt_priority, self.notes, self.role)
         if self.cpu is not None:
@@ -299,12 +309,6 @@ class Plan:
                 if t.native_id not in (None, tid) and t.is_alive() and _fifo(
                         t.native_id, min(self.side_priority, self.rt_priority - 1)):
                     self._side_fifo.append(t.native_id)
-        if self.gc_mode == "between_deadlines":
-            self._gc_was_enabled = gc.isenabled()
-            gc.collect()
-            gc.freeze()
-            gc.disable()
-            self.gc = GcBetweenDeadlines()
         log.debug("%s", self.describe())
         return self
 

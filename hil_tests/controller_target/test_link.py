@@ -4,9 +4,11 @@ a closed or mis-speaking peer ends the link with its code. No sleeps."""
 
 from __future__ import annotations
 
+import select
 import socket
 
 import numpy as np
+
 import pytest
 
 from controller_target.link import LinkError, LinkLost, PlantLink
@@ -89,30 +91,41 @@ def test_poll_counts_every_state_received_for_the_streams_rate(pair):
     assert link.states_received == 4 and link.states_received + link.states_missing == 6
 
 
-def test_arrival_phase_is_the_frames_phase_whatever_some_late_ones_say(pair):
+def test_arrival_phase_is_the_frames_phase_whatever_some_late_ones_say(pair, monkeypatch):
     """The moment the releases are put in step with: frames due every 1 ms arrive at
     0.3 ms past each millisecond, three of them held up (0.8 ms, the last one 0.6 ms, and
     0.5 ms later); what came before the call is dropped, the median phase on the period's
     circle is the frames' (a late one is not an early one), and fewer than half the frames
-    asked for is None."""
+    asked for is None. Simulated time: the link's blocking select moves the clock to the
+    next frame's arrival (and 10 us to wake up), or by the whole timeout."""
     a, b = pair
     late = {3: 0.8e-3, 6: 0.5e-3, 10: 0.6e-3}
     due = [k * 1e-3 + 0.3e-3 + late.get(k, 0.0) for k in range(1, 11)]
+    clock = SimClock()
+    waits = []
+    real_select = select.select
 
-    class Plant(SimClock):        # each reading moves 10 us on; a frame at each due time
-        def now(self):
-            t = self.advance(10e-6)
-            while due and due[0] <= t - 5e-6:   # sent just before this reading
-                due.pop(0)
-                b.sendall(encode(state(0, q=2.0), "raw"))
-            return t
+    def blocking_select(rl, wl, xl, timeout=None):
+        waits.append(timeout)
+        if real_select(rl, wl, xl, 0)[0]:
+            return rl, [], []
+        if due and due[0] <= clock.now() + timeout:
+            clock.sleep_until(due.pop(0) + 10e-6)
+            b.sendall(encode(state(0, q=2.0), "raw"))
+            return rl, [], []
+        clock.advance(timeout)
+        return [], [], []
 
-    link = link_on(a, wire="raw", clock=Plant())
+    monkeypatch.setattr("controller_target.link.select.select", blocking_select)
+    link = link_on(a, wire="raw", clock=clock)
     b.sendall(encode(state(0, q=1.0), "raw") * 2)          # before the call: dropped
     t = link.arrival_phase(1e-3, frames=10, timeout_s=0.05)
-    assert (t % 1e-3) == pytest.approx(0.31e-3, abs=15e-6)  # seen 10-20 us after it came
+    assert (t % 1e-3) == pytest.approx(0.31e-3, abs=1e-9)  # woken 10 us after it came
     assert link.states_received == 2 + 10
+    # it waited by blocking (a timeout each time), never by polling with a zero timeout
+    assert waits and all(w > 0 for w in waits)
     assert link.arrival_phase(1e-3, frames=10, timeout_s=0.01) is None   # no frames now
+    assert clock.now() == pytest.approx(10.91e-3 + 0.01)   # waited out its whole timeout
 
 
 def test_a_closed_peer_and_bad_bytes_end_the_link_with_their_code(pair):
