@@ -48,6 +48,9 @@ CATCH_UP_FRAMES = 200   # realtime: at most this many frame periods of catch-up 
 # cannot stall the data path; the rest waits in the socket)
 RT_MAX_FRAMES = 64
 LOCKSTEP_MAX_FRAMES = 8
+# realtime: a frame deadline released later than this is logged with its time
+# (PlantStats.late_events), for hil bench soak to pair with its probe of the CPU
+LATE_EVENT_S = 0.002
 
 
 class Realtime:
@@ -82,6 +85,8 @@ class Realtime:
             clock.spin_s = self.spin_s if body.stream is not None else self.idle_spin_s
             now = clock.sleep_until(deadline)
             lat.add(now - deadline)
+            if now - deadline > LATE_EVENT_S and k % per_frame == 0:
+                body.late(deadline, now - deadline)
             if not body.realtime_substep(h, k // per_frame if k % per_frame == 0 else None,
                                          deadline):
                 return
@@ -163,6 +168,8 @@ class OnDemand:
                 k = kf
                 continue
             lat.add(now - target)
+            if now - target > LATE_EVENT_S:
+                body.late(target, now - target)
             if not body.realtime_substep(h, kf // per_frame, target):
                 return
             k = kf + 1
@@ -283,6 +290,10 @@ class PlantLoop:
     def _seq_stats(self) -> None:
         self.stats.commands_duplicated = self.endpoint.commands_duplicated
         self.stats.commands_missing = self.endpoint.commands_missing
+
+    def late(self, deadline: float, late_s: float) -> None:
+        """Realtime: a frame deadline released ``late_s`` late (over ``LATE_EVENT_S``)."""
+        self.stats.late_events.append((round(deadline, 6), round(late_s * 1e3, 3)))
 
     def event(self, kind: str, text: str) -> None:
         if self.recorder is not None:

@@ -49,7 +49,7 @@ from protocol import (CLOSED, NEED_DATA, CommandFrame, Decoder, FrameKind, Hello
 from hil_timing.clock import RealClock, reduce_timer_slack, set_switch_interval, yield_cpu
 from hil_config.schema import Config
 from hil_timing.realtime import plan_for
-from hil_timing.stats import LatencyStats
+from hil_timing.stats import BoundedLog, LatencyStats
 
 from plant_server.core import Plant
 from plant_server.endpoint import PlantEndpoint
@@ -85,6 +85,12 @@ class PlantStats:
     # fixed-size histograms: nothing on the data path grows with the length of the run
     physics_lateness: LatencyStats = field(default_factory=LatencyStats)
     send_lateness: LatencyStats = field(default_factory=LatencyStats)
+    # realtime, when on the clock (RealClock: time.perf_counter, CLOCK_MONOTONIC, the
+    # machine's one clock, so that hil bench soak pairs them with its probe of the CPU):
+    # the frame deadlines released more than loop.LATE_EVENT_S late [deadline, late ms],
+    # and the drive watchdog's trips [when]; first 64 and newest 448 of each
+    late_events: BoundedLog = field(default_factory=BoundedLog)
+    watchdog_events: BoundedLog = field(default_factory=BoundedLog)
 
     def add_disconnect(self, entry: dict) -> None:
         if len(self.disconnects) == self.disconnects.maxlen:
@@ -105,6 +111,9 @@ class PlantStats:
             "commands_missing": self.commands_missing,
             "physics_lateness_us": self.physics_lateness.summary_us(),
             "send_lateness_us": self.send_lateness.summary_us(),
+            "physics_late_events": [list(e) for e in self.late_events],
+            "physics_late_events_total": self.late_events.total,
+            "watchdog_events": [list(e) for e in self.watchdog_events],
         }
 
 
@@ -611,6 +620,7 @@ class PlantServer:
         """The endpoint switched the drives (realtime; under the state lock)."""
         if self.endpoint.watchdog_trips != self.stats.watchdog_trips:
             self.stats.watchdog_trips = self.endpoint.watchdog_trips
+            self.stats.watchdog_events.append((round(self.clock.now(), 6),))
             self._event("watchdog", reason)
         log.info("drives %s: %s", "enabled" if enabled else "disabled", reason)
         self._event("drives", f"drives {'enabled' if enabled else 'disabled'}: {reason}")

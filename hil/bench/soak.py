@@ -343,6 +343,71 @@ def overruns_against_floor(rep: dict, op: Operator, sleepers: list[dict],
                     "the realtime CPU's sleeper (the machine's), and the rest (the program's)"}
 
 
+LATE_OVER_S = 5e-3       # the issue's bound: physics late by more than this ...
+STALL_LOOKBACK_S = 5e-3  # ... counting the CPU's stalls from this long before the deadline
+
+
+def _stalled_s(sleeper: dict, lo: float, hi: float) -> float:
+    """How long the sleeper saw its CPU taken within ``[lo, hi]`` (its gaps' overlap)."""
+    return sum(max(0.0, min(hi, a + g) - max(lo, a)) for a, g in sleeper["gaps"]
+               if a < hi and a + g > lo)
+
+
+def plant_late_against_floor(rep: dict, sleepers: list[dict],
+                             stop_t: float | None = None) -> dict | None:
+    """The plant's physics against the realtime CPU's sleeper: each frame deadline released
+    more than ``LATE_OVER_S`` late (the drive watchdog, applied at every substep in
+    simulated time, acts that late in wall-clock time), with how long the sleeper saw the
+    CPU taken from ``STALL_LOOKBACK_S`` before the deadline to the release, and the rest,
+    the program's own part; each drive-watchdog trip with the CPU's stalls in the
+    watchdog's window before it. Times are CLOCK_MONOTONIC in both processes. Those after
+    ``stop_t`` (the session's stop: the controller e-stopped on request, drives off, and
+    winds down) are only counted."""
+    t = rep.get("timing") or {}
+    events = t.get("physics_late_events")
+    if not sleepers or events is None:
+        return None
+    s = sleepers[0]
+    late = []
+    after_stop = 0
+    for deadline, late_ms in events:
+        if late_ms * 1e-3 <= LATE_OVER_S or not floor.covers(s, deadline):
+            continue
+        if stop_t is not None and deadline > stop_t:
+            after_stop += 1
+            continue
+        stalled = _stalled_s(s, deadline - STALL_LOOKBACK_S, deadline + late_ms * 1e-3)
+        late.append({"t": deadline, "late_ms": late_ms, "cpu_stalled_ms": round(stalled * 1e3, 2),
+                     "own_ms": round(max(0.0, late_ms - stalled * 1e3), 2)})
+    trips = []
+    for (when,) in t.get("watchdog_events") or []:
+        if stop_t is not None and when > stop_t:
+            after_stop += 1
+        elif floor.covers(s, when):
+            window = DRIVE_WATCHDOG_S + STALL_LOOKBACK_S
+            trips.append({"t": when, "cpu_stalled_ms_in_the_55ms_before": round(
+                _stalled_s(s, when - window, when) * 1e3, 2)})
+    beyond = [e for e in late if e["own_ms"] > LATE_OVER_S * 1e3]
+    t0 = s["t0"]
+    for e in late + trips:
+        e["t"] = round(e["t"] - t0, 4)   # from the sleeper's start
+    return {"over_5ms": len(late), "beyond_floor": len(beyond), "after_stop": after_stop,
+            "own_ms_max": max((e["own_ms"] for e in late), default=0.0),
+            "events_over_2ms_total": t.get("physics_late_events_total"),
+            "late": late[:50], "watchdog_trips": trips,
+            "note": "frame deadlines of the plant's physics released > 5 ms late; cpu_stalled_ms: "
+                    "the realtime CPU's sleeper late in [deadline - 5 ms, release] (the "
+                    "machine's), own_ms the rest (the program's); beyond_floor: own_ms > 5 ms"}
+
+
+def _stop_t(rep: dict, op: Operator) -> float | None:
+    """When the session was stopped (``hil up``'s e-stop on request at its end), on the
+    soak's clock, or None."""
+    stops = [e["t_s"] for e in rep.get("states", [])
+             if e.get("state") == "ESTOP" and e.get("event") == "estop_request"]
+    return op.anchor + stops[-1] if stops and op.anchor is not None else None
+
+
 def chance_of_stall(probes: list[dict], window: tuple[float, float], samples: int = 2000) -> float | None:
     """How often a moment picked at random (evenly over the probe's time) finds the probe
     stalled > 5 ms within ``window``: what the trips' pairing is to be compared with."""
@@ -479,6 +544,8 @@ def summarize(rep: dict, op: Operator, span: dict, probes: list[dict], *, minute
         "trips": trips,
         "realtime_cpu_floor": _sleeper_summary(sleepers, span),
         "overruns_against_floor": overruns_against_floor(rep, op, list(sleepers)),
+        "plant_late_against_floor": plant_late_against_floor(rep, list(sleepers),
+                                                             _stop_t(rep, op)),
         "trips_with_floor_stall": sum(r.get("floor") == "stalled" for r in trips),
         "stale_trips_with_floor_stall": sum(r.get("floor") == "stalled" for r in trips
                                             if r.get("event") == "stale_data"),

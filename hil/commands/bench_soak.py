@@ -65,6 +65,15 @@ def render(r: dict) -> str:
                      f"own: {of['cycles_without']:,}; {of['events']:,} overrun events"
                      + (f", the newest {of['events_listed']:,} listed" if of['events_listed']
                         < of['events'] else "") + ")"))
+    pl = r.get("plant_late_against_floor")
+    if pl:
+        trips = pl["watchdog_trips"]
+        rows.append(("plant physics late > 5 ms: with the CPU stalled / beyond it",
+                     f"{pl['over_5ms'] - pl['beyond_floor']} / {pl['beyond_floor']} (the "
+                     f"program's own part at most {pl['own_ms_max']:g} ms)"
+                     + (f"; watchdog trips with the CPU stalled " + ", ".join(
+                         f"{t['cpu_stalled_ms_in_the_55ms_before']:g}" for t in trips[:10])
+                        + " ms in the 55 ms before" if trips else "")))
     w = max(len(k) for k, _ in rows)
     lines = [f"hil bench soak: {r['minutes']:g} min realtime, scenario {r['scenario']!r} "
              f"({r['scenario_handling']}), exit: {r['exit']}", load]

@@ -114,6 +114,41 @@ def test_overrun_cycles_are_split_into_the_machines_and_the_programs():
     assert "3 of 6 (the program's own: 3; 3 overrun events)" in text
 
 
+def test_the_plants_late_physics_is_split_into_the_cpus_stall_and_its_own_part():
+    """A frame deadline of the plant released more than 5 ms late is the machine's as far
+    as the realtime CPU's sleeper saw that CPU taken from 5 ms before the deadline to the
+    release; the rest is the program's own, and over 5 ms of it is beyond the floor. Each
+    drive-watchdog trip is listed with the CPU's stalls in the 55 ms before it; what came
+    after the session's stop is only counted. The plant's times are CLOCK_MONOTONIC, as the
+    sleeper's: no anchor."""
+    op = Operator(("127.0.0.1", 1), None)
+    rep = _report([])
+    rep["timing"]["physics_late_events"] = [[110.0, 16.7],   # stalls 4.1 + 11.7 ms: the machine's
+                                            [120.0, 3.0],    # under 5 ms: not counted
+                                            [130.0, 24.0],   # a 3 ms stall: 21 ms its own
+                                            [140.0, 6.0],    # after the stop: only counted
+                                            [160.0, 9.0]]    # the sleeper not running then
+    rep["timing"]["physics_late_events_total"] = 5
+    op.anchor = 100.0
+    rep["states"] += [{"tick": 39_000, "t_s": 39.0, "from": "RUNNING", "state": "ESTOP",
+                       "event": "estop_request", "value": None}]
+    rep["timing"]["watchdog_events"] = [[130.05]]
+    sleeper = _probe(100.0, 150.0, [(109.998, 0.0041), (110.0047, 0.0117),
+                                    (130.010, 0.003)])
+    r = summarize(rep, op, {"t0": 99.0, "t1": 151.0}, [sleeper], minutes=1, floor_mode="during",
+                  record=None, hold=False, loads=([1.0] * 3, [1.0], [1.0] * 3), sleepers=[sleeper])
+    pl = r["plant_late_against_floor"]
+    assert (pl["over_5ms"], pl["beyond_floor"], pl["own_ms_max"], pl["after_stop"]) == (2, 1, 21.0, 1)
+    first, second = pl["late"]
+    assert (first["t"], first["cpu_stalled_ms"], first["own_ms"]) == (10.0, 15.8, 0.9)
+    assert (second["t"], second["cpu_stalled_ms"], second["own_ms"]) == (30.0, 3.0, 21.0)
+    assert pl["watchdog_trips"] == [{"t": 30.05, "cpu_stalled_ms_in_the_55ms_before": 3.0}]
+    text = render(r)
+    assert "plant physics late > 5 ms: with the CPU stalled / beyond it" in text
+    assert "1 / 1 (the program's own part at most 21 ms); watchdog trips with the CPU " \
+           "stalled 3 ms in the 55 ms before" in text
+
+
 def test_chance_of_a_stall_is_the_share_of_moments_that_pair_with_one():
     # stalled 6 ms out of every 20 ms: with a window of 8 ms before, 0 after, a moment pairs
     # if a stall overlaps [t - 8 ms, t]: 14 ms of every 20

@@ -160,8 +160,9 @@ def test_lockstep_step_timeout_closes_a_silent_controller():
         p.wait_for_stderr(r"no command for 0\.3 s in lockstep")
 
 
-def test_realtime_streams_at_1khz_and_the_watchdog_trips_after_50_ms():
-    with plant("--mode", "realtime", "--wire", "framed") as p:
+def test_realtime_streams_at_1khz_and_the_watchdog_trips_after_50_ms(tmp_path):
+    stats = tmp_path / "stats.json"
+    with plant("--mode", "realtime", "--wire", "framed", "--stats", str(stats)) as p:
         s = socket.create_connection(("127.0.0.1", p.port), timeout=5)
         s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         dec = Decoder(FrameKind.STATE, 6, "framed")
@@ -187,6 +188,7 @@ def test_realtime_streams_at_1khz_and_the_watchdog_trips_after_50_ms():
         assert frames[-1][1].drives_enabled
         pump(t_last + 0.4)
         s.close()
+        assert p.stop(signal.SIGTERM) == 0
     # one state frame per millisecond of simulated time; a slow reader loses frames
     # (latest-value semantics) but never sees them bunched or late-stamped
     steps = np.diff([f.sim_time_s for _, f in frames])
@@ -195,6 +197,10 @@ def test_realtime_streams_at_1khz_and_the_watchdog_trips_after_50_ms():
     off = next(t for t, f in frames if t > t_last and not f.drives_enabled)
     assert 0.045 < off - t_last < 0.25  # 50 ms watchdog (+ scheduling on a loaded CI machine)
     assert "drive watchdog: no valid command for" in p.stderr
+    # the trip is logged with its time on the machine's monotonic clock (hil bench soak pairs
+    # it with its probe of the CPU): after the last command, before the frame that showed it
+    (when,), = json.loads(stats.read_text())["watchdog_events"]
+    assert t_last + 0.045 < when <= off
 
 
 def test_sigterm_exits_cleanly_and_writes_stats(tmp_path):
