@@ -334,12 +334,11 @@ class ControllerConfig:
     rt_priority: int = _rt_priority_opt("tick thread", 10)
     gc: str = _gc_opt("tick thread")
     cpu_idle: str = _cpu_idle_opt("tick thread")
-    release_sync: str = _opt("state_frames", "realtime on the wall clock: 'state_frames' puts "
-                             "the releases release_offset_s after the state frames' arrival, "
-                             "timed once at the first connection (the two time-critical "
-                             "threads share a CPU: in step they never wait for each other, "
-                             "and the data a tick uses is always the newest); 'free': the "
-                             "period starts when the link is up, at whatever phase",
+    release_sync: str = _opt("free", "realtime on the wall clock: 'free': the period starts "
+                             "when the link is up, at whatever phase to the state frames; "
+                             "'state_frames' puts the releases release_offset_s after the "
+                             "frames' arrival, timed once at the first connection (measured "
+                             "no better on the shared CPU: docs/benchmarks.md, soak)",
                              choices=("state_frames", "free"))
     release_offset_s: float = _opt(1e-4, "release_sync = 'state_frames': the release this long "
                                    "after a state frame arrives (the plant's thread ends its "
