@@ -334,15 +334,18 @@ class ControllerConfig:
     rt_priority: int = _rt_priority_opt("tick thread", 10)
     gc: str = _gc_opt("tick thread")
     cpu_idle: str = _cpu_idle_opt("tick thread")
-    release_sync: str = _opt("free", "realtime on the wall clock: 'free': the period starts "
-                             "when the link is up, at whatever phase to the state frames; "
-                             "'state_frames' puts the releases release_offset_s after the "
-                             "frames' arrival, timed once at the first connection (measured "
-                             "no better on the shared CPU: docs/benchmarks.md, soak)",
+    release_sync: str = _opt("state_frames", "realtime on the wall clock: 'state_frames' puts "
+                             "the releases release_offset_s after the state frames' arrival, "
+                             "timed once at the first connection (the two time-critical "
+                             "threads share a CPU: a fixed phase away from the plant's frame "
+                             "work, where a free one may land on it); 'free': the period "
+                             "starts when the link is up, at whatever phase",
                              choices=("state_frames", "free"))
-    release_offset_s: float = _opt(1e-4, "release_sync = 'state_frames': the release this long "
-                                   "after a state frame arrives (the plant's thread ends its "
-                                   "frame's work meanwhile)", unit="s", ge=0.0)
+    release_offset_s: float = _opt(5e-4, "release_sync = 'state_frames': the release this long "
+                                   "after a state frame arrives (half a period: the plant's "
+                                   "thread busy-waits for and sends its frames around the "
+                                   "frame deadline; docs/benchmarks.md, soak)", unit="s",
+                                   ge=0.0)
     law: str = _opt("pd", "feedback law", choices=("pd", "pid"))
     kp: Any = _opt(None, "proportional gain (PUMA560 default: seed 000)", unit="N m/rad",
                    kind="joints", ge=0.0)
