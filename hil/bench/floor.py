@@ -20,6 +20,13 @@ stalls of the session's own CPU at that moment, measured during the session at a
 this one's stalls). A late wake of ``g`` beyond its period is recorded as a gap of ``g``: a
 lower bound of the stall (which may have begun up to a period before).
 
+The sleeper also measures how fast its CPU runs: at every wake it times one fixed unit of
+work (``WORK_LOOPS`` iterations of a Python loop, ~10 us on a polling CPU) and records each
+unit that took more than ``SLOW_FACTOR`` times the median of the last 1024 as
+``[start, ratio]`` in ``slow``. A vCPU that keeps running but slower (a busy hyperthread
+sibling or host work beside it) does not show as a late wake; on the idle 2-vCPU VM a unit
+took over 2x its median 0.9 % of the time, over 5x 0.1 % (2026-12-18, polling CPU).
+
 Times are ``time.perf_counter()`` readings; on Linux that is ``CLOCK_MONOTONIC``, the same
 clock in every process, so a gap's time compares directly with another process's
 ``perf_counter`` readings (the soak pairs them with the controller's trips).
@@ -40,6 +47,16 @@ THRESHOLD_S = 1e-3
 LEVELS_MS = (1, 2, 5, 10)
 SLEEPER_PERIOD_S = 0.5e-3
 SLEEPER_PRIORITY = 99
+WORK_LOOPS = 300          # the sleeper's unit of work at each wake (module docstring)
+SLOW_FACTOR = 2.0         # a unit slower than this many times the running median: recorded
+SLOW_KEPT = 100_000       # at most this many slow units recorded
+
+
+def _unit(n: int = WORK_LOOPS) -> int:
+    s = 0
+    for i in range(n):
+        s += i * i
+    return s
 
 
 def spin(seconds: float, threshold_s: float = THRESHOLD_S, stop=lambda: False) -> dict:
@@ -78,6 +95,13 @@ def sleeper(seconds: float, cpu: int, threshold_s: float = THRESHOLD_S, stop=lam
         fifo = False
     pc, sleep = time.perf_counter, time.sleep
     gaps: list[list[float]] = []
+    slow: list[list[float]] = []
+    recent = [0.0] * 1024
+    for i in range(len(recent)):
+        u = pc()
+        _unit()
+        recent[i] = pc() - u
+    ref = sorted(recent)[len(recent) // 2]
     wall0, t0 = time.time(), pc()
     t_end = t0 + seconds
     deadline = t0
@@ -92,9 +116,18 @@ def sleeper(seconds: float, cpu: int, threshold_s: float = THRESHOLD_S, stop=lam
         if now - deadline > threshold_s:
             gaps.append([deadline, now - deadline])
             deadline = now       # the missed wakes are not owed
+        u = pc()
+        _unit()
+        took = pc() - u
+        recent[loops & 0x3FF] = took
+        if took > SLOW_FACTOR * ref and len(slow) < SLOW_KEPT:
+            slow.append([u, round(took / ref, 2)])
         loops += 1
+        if (loops & 0x3FF) == 0:
+            ref = sorted(recent)[len(recent) // 2]
     return {"t0": t0, "t1": now, "wall_t0": wall0, "loops": loops, "threshold_s": threshold_s,
-            "gaps": gaps, "probe": "sleeper", "cpu": cpu, "fifo": fifo, "period_s": period_s}
+            "gaps": gaps, "probe": "sleeper", "cpu": cpu, "fifo": fifo, "period_s": period_s,
+            "slow": slow, "work_unit_s": ref}
 
 
 def summarize(result: dict, levels_ms=LEVELS_MS) -> dict:

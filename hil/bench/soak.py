@@ -33,6 +33,7 @@ Every figure comes with the load average (start, during, end): the machine may b
 
 from __future__ import annotations
 
+import bisect
 import json
 import os
 import shutil
@@ -329,18 +330,41 @@ def overruns_against_floor(rep: dict, op: Operator, sleepers: list[dict],
     if not sleepers or op.anchor is None or events is None:
         return None
     s = sleepers[0]
-    with_stall = cycles = 0
+    slow = [t for t, _ in s.get("slow") or []]
+    with_stall = with_slow = cycles = 0
     for t_s, skipped in events:
         t = op.anchor + t_s
         cycles += skipped
-        if floor.covers(s, t) and floor.stalls_near(s, t, period_s, (skipped + 1) * period_s,
-                                                    over_s=1e-3):
+        if not floor.covers(s, t):
+            continue
+        if floor.stalls_near(s, t, period_s, (skipped + 1) * period_s, over_s=1e-3):
             with_stall += skipped
+        elif _any_between(slow, t - period_s, t + (skipped + 1) * period_s):
+            with_slow += skipped
     total = (rep.get("timing") or {}).get("overrun_events_total", len(events))
-    return {"events": total, "events_listed": len(events), "cycles_listed": cycles,
-            "cycles_with_cpu_stall": with_stall, "cycles_without": cycles - with_stall,
-            "note": "overrun cycles of the listed events whose iteration met a stall > 1 ms of "
-                    "the realtime CPU's sleeper (the machine's), and the rest (the program's)"}
+    out = {"events": total, "events_listed": len(events), "cycles_listed": cycles,
+           "cycles_with_cpu_stall": with_stall, "cycles_without": cycles - with_stall,
+           "note": "overrun cycles of the listed events whose iteration met a stall > 1 ms of "
+                   "the realtime CPU's sleeper (the machine's), and the rest (the program's)"}
+    if "slow" in s:
+        # a window of an overrun's length (the median: most skip one cycle) put at random
+        span = s["t1"] - s["t0"]
+        n = 4000
+        hits = sum(_any_between(slow, s["t0"] + (i + 0.5) * span / n - period_s,
+                                s["t0"] + (i + 0.5) * span / n + 2 * period_s) for i in range(n))
+        out.update(cycles_with_cpu_slowed=with_slow,
+                   cycles_own=cycles - with_stall - with_slow,
+                   chance_of_slowed_window=round(hits / n, 4),
+                   note_slowed=f"of the rest, those whose iteration met a unit of the sleeper's "
+                               f"work {floor.SLOW_FACTOR:g}x slower than usual (the CPU running "
+                               "slow, not stopped); chance_of_slowed_window: how often a 3 ms "
+                               "window put at random meets one")
+    return out
+
+
+def _any_between(sorted_times: list[float], lo: float, hi: float) -> bool:
+    i = bisect.bisect_left(sorted_times, lo)
+    return i < len(sorted_times) and sorted_times[i] <= hi
 
 
 LATE_OVER_S = 5e-3       # the bound: physics late by more than this ...

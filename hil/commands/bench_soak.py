@@ -65,6 +65,11 @@ def render(r: dict) -> str:
                      f"own: {of['cycles_without']:,}; {of['events']:,} overrun events"
                      + (f", the newest {of['events_listed']:,} listed" if of['events_listed']
                         < of['events'] else "") + ")"))
+        if "cycles_with_cpu_slowed" in of:
+            rows.append((f"... of the rest, with the CPU running > 2x slow",
+                         f"{of['cycles_with_cpu_slowed']:,} (left: {of['cycles_own']:,}; a "
+                         f"window at random meets a slow unit {of['chance_of_slowed_window']:.1%}"
+                         " of the time)"))
     pl = r.get("plant_late_against_floor")
     if pl:
         trips = pl["watchdog_trips"]

@@ -8,6 +8,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from hil.bench import floor
 from hil.bench.soak import Operator, chance_of_stall, summarize
 from hil.commands.bench_soak import render
@@ -112,6 +114,40 @@ def test_overrun_cycles_are_split_into_the_machines_and_the_programs():
     text = render(r)
     assert "overrun cycles with the realtime CPU stalled > 1 ms" in text
     assert "3 of 6 (the program's own: 3; 3 overrun events)" in text
+
+
+def test_of_the_rest_the_overruns_that_met_the_cpu_running_slow_are_told_apart():
+    """The sleeper also times a unit of work at each wake: an overrun with no stall whose
+    iteration met a unit over 2x its usual time is the CPU running slow; the chance that a
+    window put at random meets one is given beside it."""
+    op = Operator(("127.0.0.1", 1), None)
+    op.anchor = 100.0
+    rep = _report([])
+    rep["timing"]["overrun_events"] = [[10.0, 3], [20.0, 1], [30.0, 2]]
+    rep["timing"]["overrun_events_total"] = 3
+    sleeper = _probe(100.0, 150.0, [(110.0005, 0.0031)])   # the first: a stall
+    sleeper["slow"] = [[110.001, 4.0],        # inside the first too: counted as the stall's
+                       [120.0012, 2.6],       # the second's iteration: the CPU slow
+                       [129.990, 3.0]] + \
+        [[140.0 + 0.1037 * i, 2.5] for i in range(50)]   # 10 ms before the third: not it; more
+    r = summarize(rep, op, {"t0": 99.0, "t1": 151.0}, [sleeper], minutes=1, floor_mode="during",
+                  record=None, hold=False, loads=([1.0] * 3, [1.0], [1.0] * 3), sleepers=[sleeper])
+    of = r["overruns_against_floor"]
+    assert (of["cycles_with_cpu_stall"], of["cycles_with_cpu_slowed"], of["cycles_own"]) == (3, 1, 2)
+    # 53 slow units in 50 s, each met by a 3 ms window in 3 ms of the 50 s: 0.32 %
+    assert of["chance_of_slowed_window"] == pytest.approx(53 * 3e-3 / 50, abs=0.0015)
+    assert "... of the rest, with the CPU running > 2x slow" in render(r)
+
+
+def test_the_sleeper_times_its_unit_of_work_and_keeps_the_slow_ones():
+    """A short real run of the sleeper on this machine's last CPU: a unit's usual time is
+    measured (a few to tens of microseconds), and every unit kept as slow is over 2x it."""
+    import os
+    cpu = max(os.sched_getaffinity(0))
+    r = floor.start(0.3, sleeper_cpu=cpu).result(timeout_s=30.0, stop=False)  # its own process
+    assert 1e-7 < r["work_unit_s"] < 1e-2 and r["loops"] > 100
+    assert all(ratio >= floor.SLOW_FACTOR for _, ratio in r["slow"])   # (ratios to 0.01)
+    assert all(r["t0"] <= t <= r["t1"] + 0.01 for t, _ in r["slow"])   # timed after each wake
 
 
 def test_the_plants_late_physics_is_split_into_the_cpus_stall_and_its_own_part():
