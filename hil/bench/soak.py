@@ -412,10 +412,16 @@ def plant_late_against_floor(rep: dict, sleepers: list[dict],
             trips.append({"t": when, "cpu_stalled_ms_in_the_55ms_before": round(
                 _stalled_s(s, when - window, when) * 1e3, 2)})
     beyond = [e for e in late if e["own_ms"] > LATE_OVER_S * 1e3]
+    slow = [t for t, _ in s.get("slow") or []]
+    for e in beyond:
+        if "slow" in s:   # the CPU running slow (not stopped) meanwhile: the sleeper's units
+            e["cpu_slowed"] = _any_between(slow, e["t"] - STALL_LOOKBACK_S,
+                                           e["t"] + e["late_ms"] * 1e-3)
     t0 = s["t0"]
     for e in late + trips:
         e["t"] = round(e["t"] - t0, 4)   # from the sleeper's start
     return {"over_5ms": len(late), "beyond_floor": len(beyond), "after_stop": after_stop,
+            "beyond_floor_with_cpu_slowed": sum(bool(e.get("cpu_slowed")) for e in beyond),
             "own_ms_max": max((e["own_ms"] for e in late), default=0.0),
             "events_over_2ms_total": t.get("physics_late_events_total"),
             "late": late[:50], "watchdog_trips": trips,

@@ -171,6 +171,7 @@ def test_the_plants_late_physics_is_split_into_the_cpus_stall_and_its_own_part()
     rep["timing"]["watchdog_events"] = [[130.05]]
     sleeper = _probe(100.0, 150.0, [(109.998, 0.0041), (110.0047, 0.0117),
                                     (130.010, 0.003)])
+    sleeper["slow"] = [[130.02, 3.1]]      # the CPU > 2x slow during the third
     r = summarize(rep, op, {"t0": 99.0, "t1": 151.0}, [sleeper], minutes=1, floor_mode="during",
                   record=None, hold=False, loads=([1.0] * 3, [1.0], [1.0] * 3), sleepers=[sleeper])
     pl = r["plant_late_against_floor"]
@@ -178,11 +179,12 @@ def test_the_plants_late_physics_is_split_into_the_cpus_stall_and_its_own_part()
     first, second = pl["late"]
     assert (first["t"], first["cpu_stalled_ms"], first["own_ms"]) == (10.0, 15.8, 0.9)
     assert (second["t"], second["cpu_stalled_ms"], second["own_ms"]) == (30.0, 3.0, 21.0)
+    assert second["cpu_slowed"] and pl["beyond_floor_with_cpu_slowed"] == 1
     assert pl["watchdog_trips"] == [{"t": 30.05, "cpu_stalled_ms_in_the_55ms_before": 3.0}]
     text = render(r)
     assert "plant physics late > 5 ms: with the CPU stalled / beyond it" in text
-    assert "1 / 1 (the program's own part at most 21 ms); watchdog trips with the CPU " \
-           "stalled 3 ms in the 55 ms before" in text
+    assert "1 / 1 (the program's own part at most 21 ms; 1 of those with the CPU > 2x slow); " \
+           "watchdog trips with the CPU stalled 3 ms in the 55 ms before" in text
 
 
 def test_chance_of_a_stall_is_the_share_of_moments_that_pair_with_one():
