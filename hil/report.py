@@ -31,7 +31,8 @@ def merge(controller: dict | None, plant: dict | None, *, mode: str, scenario: s
     t.setdefault("lateness_us", {"count": 0, "p50": None, "p99": None, "p999": None, "max": None})
     t["watchdog_trips"] = p.get("watchdog_trips", 0)
     t["physics_lateness_us"] = p.get("physics_lateness_us")
-    for key in ("physics_late_events", "physics_late_events_total", "watchdog_events"):
+    for key in ("physics_late_events", "physics_late_events_total", "watchdog_events",
+                "watchdog_events_total"):
         if key in p:
             t[key] = p[key]
     t["state_frames_dropped"] = p.get("state_frames_dropped", 0)

@@ -267,9 +267,10 @@ class Plan:
     _gc_was_enabled: bool = False
 
     def enter_critical(self) -> "Plan":
-        """Called by the time-critical thread itself, once: SCHED_FIFO (the process's other
+        """Called by the time-critical thread itself, once: the collector out of the loop
+        (a full collection first, still at normal priority), SCHED_FIFO (the process's other
         Python threads just below it), pin it (the process's other threads to the CPUs of
-        :meth:`_side`), the collector out of the loop."""
+        :meth:`_side`)."""
         tid = threading.get_native_id()
         # the full collection first, at normal priority: in a process with numba and
         # Pinocchio loaded it takes 0.1-0.2 s, which under SCHED_FIFO on the shared realtime

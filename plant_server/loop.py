@@ -48,8 +48,9 @@ CATCH_UP_FRAMES = 200   # realtime: at most this many frame periods of catch-up 
 # cannot stall the data path; the rest waits in the socket)
 RT_MAX_FRAMES = 64
 LOCKSTEP_MAX_FRAMES = 8
-# realtime: a frame deadline released later than this is logged with its time
-# (PlantStats.late_events), for hil bench soak to pair with its probe of the CPU
+# realtime: a deadline released later than this is logged with its time
+# (PlantStats.late_events), for hil bench soak to pair with its probe of the CPU (on demand
+# a frame's deadline, with the 5 kHz pacing any substep's)
 LATE_EVENT_S = 0.002
 
 
@@ -85,7 +86,7 @@ class Realtime:
             clock.spin_s = self.spin_s if body.stream is not None else self.idle_spin_s
             now = clock.sleep_until(deadline)
             lat.add(now - deadline)
-            if now - deadline > LATE_EVENT_S and k % per_frame == 0:
+            if now - deadline > LATE_EVENT_S:   # any substep: a stall may end on any
                 body.late(deadline, now - deadline)
             if not body.realtime_substep(h, k // per_frame if k % per_frame == 0 else None,
                                          deadline):

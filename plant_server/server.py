@@ -87,10 +87,10 @@ class PlantStats:
     send_lateness: LatencyStats = field(default_factory=LatencyStats)
     # realtime, when on the clock (RealClock: time.perf_counter, CLOCK_MONOTONIC, the
     # machine's one clock, so that hil bench soak pairs them with its probe of the CPU):
-    # the frame deadlines released more than loop.LATE_EVENT_S late [deadline, late ms],
-    # and the drive watchdog's trips [when]; first 64 and newest 448 of each
-    late_events: BoundedLog = field(default_factory=BoundedLog)
-    watchdog_events: BoundedLog = field(default_factory=BoundedLog)
+    # the deadlines released more than loop.LATE_EVENT_S late [deadline, late ms], and the
+    # drive watchdog's trips [when]; the first 64 and the newest 1984 of each
+    late_events: BoundedLog = field(default_factory=lambda: BoundedLog(64, 1984))
+    watchdog_events: BoundedLog = field(default_factory=lambda: BoundedLog(64, 1984))
 
     def add_disconnect(self, entry: dict) -> None:
         if len(self.disconnects) == self.disconnects.maxlen:
@@ -114,6 +114,7 @@ class PlantStats:
             "physics_late_events": [list(e) for e in self.late_events],
             "physics_late_events_total": self.late_events.total,
             "watchdog_events": [list(e) for e in self.watchdog_events],
+            "watchdog_events_total": self.watchdog_events.total,
         }
 
 

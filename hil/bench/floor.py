@@ -49,7 +49,7 @@ SLEEPER_PERIOD_S = 0.5e-3
 SLEEPER_PRIORITY = 99
 WORK_LOOPS = 300          # the sleeper's unit of work at each wake (module docstring)
 SLOW_FACTOR = 2.0         # a unit slower than this many times the running median: recorded
-SLOW_KEPT = 100_000       # at most this many slow units recorded
+SLOW_KEPT = 1_000_000     # at most this many slow units recorded (~9 h at 30 a second)
 
 
 def _unit(n: int = WORK_LOOPS) -> int:
@@ -81,21 +81,27 @@ def spin(seconds: float, threshold_s: float = THRESHOLD_S, stop=lambda: False) -
 
 
 def sleeper(seconds: float, cpu: int, threshold_s: float = THRESHOLD_S, stop=lambda: False,
-            period_s: float = SLEEPER_PERIOD_S, priority: int = SLEEPER_PRIORITY) -> dict:
+            period_s: float = SLEEPER_PERIOD_S, priority: int = SLEEPER_PRIORITY,
+            pin: bool = True) -> dict:
     """Wake every ``period_s`` on ``cpu`` at SCHED_FIFO ``priority`` for ``seconds`` (or
     until ``stop()``); the wakes more than ``threshold_s`` late as gaps ``[deadline, late]``
     (the record of :func:`spin`, plus ``cpu`` and ``fifo``: whether SCHED_FIFO was
-    permitted; without it the late wakes are the scheduler's, not the machine's)."""
+    permitted; without it the late wakes are the scheduler's, not the machine's), and the
+    slow units of work (module docstring). ``pin`` False (tests): neither pinned nor
+    SCHED_FIFO, the calling process is left as it is."""
     import os
-    os.sched_setaffinity(0, {cpu})
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        fifo = True
-    except OSError:
-        fifo = False
+    fifo = False
+    if pin:
+        os.sched_setaffinity(0, {cpu})
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            fifo = True
+        except OSError:
+            pass
     pc, sleep = time.perf_counter, time.sleep
     gaps: list[list[float]] = []
     slow: list[list[float]] = []
+    slow_total = 0
     recent = [0.0] * 1024
     for i in range(len(recent)):
         u = pc()
@@ -120,14 +126,16 @@ def sleeper(seconds: float, cpu: int, threshold_s: float = THRESHOLD_S, stop=lam
         _unit()
         took = pc() - u
         recent[loops & 0x3FF] = took
-        if took > SLOW_FACTOR * ref and len(slow) < SLOW_KEPT:
-            slow.append([u, round(took / ref, 2)])
+        if took > SLOW_FACTOR * ref:
+            slow_total += 1
+            if len(slow) < SLOW_KEPT:
+                slow.append([u, round(took / ref, 2)])
         loops += 1
         if (loops & 0x3FF) == 0:
             ref = sorted(recent)[len(recent) // 2]
     return {"t0": t0, "t1": now, "wall_t0": wall0, "loops": loops, "threshold_s": threshold_s,
             "gaps": gaps, "probe": "sleeper", "cpu": cpu, "fifo": fifo, "period_s": period_s,
-            "slow": slow, "work_unit_s": ref}
+            "slow": slow, "slow_total": slow_total, "work_unit_s": ref}
 
 
 def summarize(result: dict, levels_ms=LEVELS_MS) -> dict:

@@ -19,7 +19,8 @@ is it at a moment picked at random)?
 
 During the session, whatever the spin probe does, the sleeper of :mod:`hil.bench.floor`
 runs on the session's realtime CPU (the controller's tick CPU): a SCHED_FIFO 99 thread
-that wakes every 0.5 ms, the cyclictest of that CPU. It costs ~2 % of the CPU and sees
+that wakes every 0.5 ms, the cyclictest of that CPU, and times a ~10 us unit of work at
+each wake (the CPU running slow). It costs ~4 % of the CPU, at SCHED_FIFO 99, and sees
 the VM's stalls of the very CPU the session runs on, at the moment they happen: each
 stale-data trip is paired with it ("floor": "stalled" when it was kept more than 5 ms
 from a wake while the frames were missing).
@@ -393,7 +394,7 @@ def plant_late_against_floor(rep: dict, sleepers: list[dict],
         return None
     s = sleepers[0]
     late = []
-    after_stop = 0
+    after_stop = trips_after_stop = 0
     for deadline, late_ms in events:
         if late_ms * 1e-3 <= LATE_OVER_S or not floor.covers(s, deadline):
             continue
@@ -405,9 +406,11 @@ def plant_late_against_floor(rep: dict, sleepers: list[dict],
                      "own_ms": round(max(0.0, late_ms - stalled * 1e3), 2)})
     trips = []
     for (when,) in t.get("watchdog_events") or []:
+        if not floor.covers(s, when):
+            continue
         if stop_t is not None and when > stop_t:
-            after_stop += 1
-        elif floor.covers(s, when):
+            trips_after_stop += 1
+        else:
             window = DRIVE_WATCHDOG_S + STALL_LOOKBACK_S
             trips.append({"t": when, "cpu_stalled_ms_in_the_55ms_before": round(
                 _stalled_s(s, when - window, when) * 1e3, 2)})
@@ -421,6 +424,8 @@ def plant_late_against_floor(rep: dict, sleepers: list[dict],
     for e in late + trips:
         e["t"] = round(e["t"] - t0, 4)   # from the sleeper's start
     return {"over_5ms": len(late), "beyond_floor": len(beyond), "after_stop": after_stop,
+            "watchdog_trips_after_stop": trips_after_stop,
+            "events_listed": len(events), "slowdowns_measured": "slow" in s,
             "beyond_floor_with_cpu_slowed": sum(bool(e.get("cpu_slowed")) for e in beyond),
             "own_ms_max": max((e["own_ms"] for e in late), default=0.0),
             "events_over_2ms_total": t.get("physics_late_events_total"),

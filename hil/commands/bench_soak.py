@@ -75,8 +75,13 @@ def render(r: dict) -> str:
         trips = pl["watchdog_trips"]
         rows.append(("plant physics late > 5 ms: with the CPU stalled / beyond it",
                      f"{pl['over_5ms'] - pl['beyond_floor']} / {pl['beyond_floor']} (the "
-                     f"program's own part at most {pl['own_ms_max']:g} ms; "
-                     f"{pl['beyond_floor_with_cpu_slowed']} of those with the CPU > 2x slow)"
+                     f"program's own part at most {pl['own_ms_max']:g} ms"
+                     + (f"; {pl['beyond_floor_with_cpu_slowed']} of those with the CPU > 2x slow"
+                        if pl.get("slowdowns_measured", True) else "")
+                     + (f"; the newest {pl['events_listed']:,} of "
+                        f"{pl['events_over_2ms_total']:,} late frames listed"
+                        if (pl.get("events_over_2ms_total") or 0) > pl.get("events_listed", 0)
+                        else "") + ")"
                      + (f"; watchdog trips with the CPU stalled " + ", ".join(
                          f"{t['cpu_stalled_ms_in_the_55ms_before']:g}" for t in trips[:10])
                         + " ms in the 55 ms before" if trips else "")))

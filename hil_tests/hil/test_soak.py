@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -148,6 +149,26 @@ def test_the_sleeper_times_its_unit_of_work_and_keeps_the_slow_ones():
     assert 1e-7 < r["work_unit_s"] < 1e-2 and r["loops"] > 100
     assert all(ratio >= floor.SLOW_FACTOR for _, ratio in r["slow"])   # (ratios to 0.01)
     assert all(r["t0"] <= t <= r["t1"] + 0.01 for t, _ in r["slow"])   # timed after each wake
+
+
+def test_a_unit_of_work_that_ran_slow_is_kept_with_its_ratio(monkeypatch):
+    """Every 100th unit of the sleeper's work made 1 ms long (the others ~microseconds):
+    each of those is kept as slow, with its ratio to the running median."""
+    calls = []
+    real = floor._unit
+
+    def unit(n=floor.WORK_LOOPS):
+        calls.append(None)
+        if len(calls) > 1024 and len(calls) % 100 == 0:   # not during the calibration
+            time.sleep(1e-3)
+        return real(n)
+
+    monkeypatch.setattr(floor, "_unit", unit)
+    r = floor.sleeper(0.3, 0, pin=False)
+    slowed = (len(calls) - 1) // 100 - 1024 // 100
+    assert r["slow_total"] == len(r["slow"]) >= slowed
+    # each 1 ms unit (against microseconds) kept; a preempted ordinary one may be kept too
+    assert sum(ratio > 5 for _, ratio in r["slow"]) >= slowed > 0
 
 
 def test_the_plants_late_physics_is_split_into_the_cpus_stall_and_its_own_part():

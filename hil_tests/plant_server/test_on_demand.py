@@ -104,7 +104,8 @@ def test_a_stall_skips_whole_frame_periods_and_catches_up_in_simulated_time(puma
     assert r.endpoint.watchdog_trips == 1            # caught up: the rules at every substep
     # the one frame deadline released late is logged with its time and lateness
     (deadline, late_ms), = r.body.stats.late_events
-    assert late_ms == pytest.approx(100.0, abs=0.5) and (deadline / H_S) % PER_FRAME < 1e-6
+    assert late_ms == pytest.approx(100.0, abs=0.5)
+    assert deadline == pytest.approx(round(deadline / (PER_FRAME * H_S)) * PER_FRAME * H_S)
     # every substep either stepped or caught up; the frames stay on the grid
     assert r.plant.t_s == pytest.approx((r.body.stats.steps + skipped) * H_S)
     for t, _ in r.stream.sent:
