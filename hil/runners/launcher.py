@@ -300,8 +300,13 @@ class Launcher:
         self.controller.run(["--config", str(self.config_path), "--connect",
                              f"{target[0]}:{target[1]}", "--report", str(self.report_path),
                              *self.controller_args])
-        (self.workdir / "pids.json").write_text(json.dumps(
+        # written whole, then renamed: whoever waits for the file never reads it half written
+        # (a test read it empty once, between the open and the write)
+        pids = self.workdir / "pids.json"
+        tmp = pids.with_name(pids.name + ".tmp")
+        tmp.write_text(json.dumps(
             {"plant": self.plant.proc.pid, "controller": self.controller.proc.pid}))
+        os.replace(tmp, pids)
         try:
             line = self.controller.wait_ready()
         except UserError:
