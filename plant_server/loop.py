@@ -293,7 +293,7 @@ class PlantLoop:
         self.stats.commands_missing = self.endpoint.commands_missing
 
     def late(self, deadline: float, late_s: float) -> None:
-        """Realtime: a frame deadline released ``late_s`` late (over ``LATE_EVENT_S``)."""
+        """Realtime: a deadline released ``late_s`` late (over ``LATE_EVENT_S``)."""
         self.stats.late_events.append((round(deadline, 6), round(late_s * 1e3, 3)))
 
     def event(self, kind: str, text: str) -> None:

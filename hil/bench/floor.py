@@ -34,6 +34,7 @@ clock in every process, so a gap's time compares directly with another process's
 
 from __future__ import annotations
 
+import bisect
 import json
 import signal
 import subprocess
@@ -156,6 +157,18 @@ def stalls_near(result: dict, t: float, before_s: float, after_s: float,
     """The gaps longer than ``over_s`` overlapping ``[t - before_s, t + after_s]``."""
     lo, hi = t - before_s, t + after_s
     return [g for g in result["gaps"] if g[1] > over_s and g[0] < hi and g[0] + g[1] > lo]
+
+
+def stalled_s(sleeper: dict, lo: float, hi: float) -> float:
+    """How long the sleeper saw its CPU taken within ``[lo, hi]`` (its gaps' overlap)."""
+    return sum(max(0.0, min(hi, a + g) - max(lo, a)) for a, g in sleeper["gaps"]
+               if a < hi and a + g > lo)
+
+
+def any_between(sorted_times: list[float], lo: float, hi: float) -> bool:
+    """Whether one of ``sorted_times`` lies in ``[lo, hi]``."""
+    i = bisect.bisect_left(sorted_times, lo)
+    return i < len(sorted_times) and sorted_times[i] <= hi
 
 
 def covers(result: dict, t: float) -> bool:

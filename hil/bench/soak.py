@@ -34,7 +34,6 @@ Every figure comes with the load average (start, during, end): the machine may b
 
 from __future__ import annotations
 
-import bisect
 import json
 import os
 import shutil
@@ -340,7 +339,7 @@ def overruns_against_floor(rep: dict, op: Operator, sleepers: list[dict],
             continue
         if floor.stalls_near(s, t, period_s, (skipped + 1) * period_s, over_s=1e-3):
             with_stall += skipped
-        elif _any_between(slow, t - period_s, t + (skipped + 1) * period_s):
+        elif floor.any_between(slow, t - period_s, t + (skipped + 1) * period_s):
             with_slow += skipped
     total = (rep.get("timing") or {}).get("overrun_events_total", len(events))
     out = {"events": total, "events_listed": len(events), "cycles_listed": cycles,
@@ -351,7 +350,7 @@ def overruns_against_floor(rep: dict, op: Operator, sleepers: list[dict],
         # a window of an overrun's length (the median: most skip one cycle) put at random
         span = s["t1"] - s["t0"]
         n = 4000
-        hits = sum(_any_between(slow, s["t0"] + (i + 0.5) * span / n - period_s,
+        hits = sum(floor.any_between(slow, s["t0"] + (i + 0.5) * span / n - period_s,
                                 s["t0"] + (i + 0.5) * span / n + 2 * period_s) for i in range(n))
         out.update(cycles_with_cpu_slowed=with_slow,
                    cycles_own=cycles - with_stall - with_slow,
@@ -363,19 +362,8 @@ def overruns_against_floor(rep: dict, op: Operator, sleepers: list[dict],
     return out
 
 
-def _any_between(sorted_times: list[float], lo: float, hi: float) -> bool:
-    i = bisect.bisect_left(sorted_times, lo)
-    return i < len(sorted_times) and sorted_times[i] <= hi
-
-
 LATE_OVER_S = 5e-3       # the issue's bound: physics late by more than this ...
 STALL_LOOKBACK_S = 5e-3  # ... counting the CPU's stalls from this long before the deadline
-
-
-def _stalled_s(sleeper: dict, lo: float, hi: float) -> float:
-    """How long the sleeper saw its CPU taken within ``[lo, hi]`` (its gaps' overlap)."""
-    return sum(max(0.0, min(hi, a + g) - max(lo, a)) for a, g in sleeper["gaps"]
-               if a < hi and a + g > lo)
 
 
 def plant_late_against_floor(rep: dict, sleepers: list[dict],
@@ -401,7 +389,7 @@ def plant_late_against_floor(rep: dict, sleepers: list[dict],
         if stop_t is not None and deadline > stop_t:
             after_stop += 1
             continue
-        stalled = _stalled_s(s, deadline - STALL_LOOKBACK_S, deadline + late_ms * 1e-3)
+        stalled = floor.stalled_s(s, deadline - STALL_LOOKBACK_S, deadline + late_ms * 1e-3)
         late.append({"t": deadline, "late_ms": late_ms, "cpu_stalled_ms": round(stalled * 1e3, 2),
                      "own_ms": round(max(0.0, late_ms - stalled * 1e3), 2)})
     trips = []
@@ -413,12 +401,12 @@ def plant_late_against_floor(rep: dict, sleepers: list[dict],
         else:
             window = DRIVE_WATCHDOG_S + STALL_LOOKBACK_S
             trips.append({"t": when, "cpu_stalled_ms_in_the_55ms_before": round(
-                _stalled_s(s, when - window, when) * 1e3, 2)})
+                floor.stalled_s(s, when - window, when) * 1e3, 2)})
     beyond = [e for e in late if e["own_ms"] > LATE_OVER_S * 1e3]
     slow = [t for t, _ in s.get("slow") or []]
     for e in beyond:
         if "slow" in s:   # the CPU running slow (not stopped) meanwhile: the sleeper's units
-            e["cpu_slowed"] = _any_between(slow, e["t"] - STALL_LOOKBACK_S,
+            e["cpu_slowed"] = floor.any_between(slow, e["t"] - STALL_LOOKBACK_S,
                                            e["t"] + e["late_ms"] * 1e-3)
     t0 = s["t0"]
     for e in late + trips:
