@@ -107,13 +107,20 @@ def test_ctrl_c_stops_both_children_in_order(tmp_path, sig, said, code):
                           "--admin-port", "0", "--duration", "0", "--workdir", str(tmp_path)],
                          cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     pids_file = tmp_path / "pids.json"
-    deadline = time.monotonic() + 60
-    while not pids_file.exists() and time.monotonic() < deadline:
-        time.sleep(0.05)
-    pids = json.loads(pids_file.read_text())
-    time.sleep(2.0)  # both running
-    p.send_signal(sig)
-    out, err = p.communicate(timeout=30)
+    try:
+        deadline = time.monotonic() + 60
+        while not pids_file.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        pids = json.loads(pids_file.read_text())
+        time.sleep(2.0)  # both running
+        p.send_signal(sig)
+        out, err = p.communicate(timeout=30)
+    finally:
+        # a failure above must not leave a realtime session running at SCHED_FIFO for the
+        # rest of the suite (one did, for 26 minutes): hil up stops both children on SIGTERM
+        if p.poll() is None:
+            p.terminate()
+            p.communicate(timeout=30)
     assert p.returncode == code, err
     assert said in out
     assert not _alive(pids["plant"]) and not _alive(pids["controller"])
