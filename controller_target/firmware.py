@@ -158,6 +158,7 @@ class Firmware:
         self._clock = time.perf_counter                  # task accounting only
         d = model.drive
         self.enc = EncoderParams.from_config(c.encoder, d)
+        self._offset = self.enc.offset_counts.copy()   # writable, for the kernels (as _tp)
         self.reader = EncoderReader(self.enc)
         self.vel_p = VelocityParams.from_config(c.velocity)
         self.pwm = PwmParams.from_config(c.pwm, cfg.plant.actuator, d)
@@ -253,10 +254,11 @@ class Firmware:
             mode |= K.FRICTION
             p[K.VISCOUS], p[K.TC_POS], p[K.TC_NEG] = (fp.viscous_nms_rad, fp.coulomb_nm[:, 0],
                                                       fp.coulomb_nm[:, 1])
-            self._tp, self._gp = fp.temp_points_c, fp.gain_points
+            # writable copies: numba types a read-only array argument in Python, ~0.45 us
+            # per argument per call (its C fast path takes writable arrays only)
+            self._tp, self._gp = fp.temp_points_c.copy(), fp.gain_points.copy()
         else:
             self._tp = self._gp = np.zeros(1)
-            self._tp.flags.writeable = False
         self._mode = mode
         self._ct = c.computed_torque_ff
         # rows the tick passes to Pinocchio and numpy (views made once)
@@ -613,10 +615,10 @@ class Firmware:
                     self._alphas.clear()
                 alpha = self._alphas[dt] = self.vel_p.alpha(dt)
         r = self.reader
-        if not K.sense(self.w, self.p, q_frame, r._pos, r._prev, self.enc.offset_counts, counts,
+        if not K.sense(self.w, self.p, q_frame, r._pos, r._prev, self._offset, counts,
                        q, qd, not r.started, first, dt, alpha):
             counts = counter_value(q_frame, self.enc)   # beyond 2^62 counts: numpy wraps it
-            K.decode(self.w, self.p, r._pos, r._prev, self.enc.offset_counts, counts, q, qd,
+            K.decode(self.w, self.p, r._pos, r._prev, self._offset, counts, q, qd,
                      not r.started, first, dt, alpha)
         r.started = True
         self._vel_on = True

@@ -206,12 +206,12 @@ _L = numba.int64[::1]
 _RL = numba.types.Array(numba.int64, 1, "C", readonly=True)     # EncoderParams.offset_counts
 _C32 = numba.int32[::1]
 SIGNATURES = {
-    sense: [(_W, _W, _RA, _L, _L, _RL, _C32, _A, _A, _B, _B, _F, _F)],   # frames are read-only
-    decode: [(_W, _W, _L, _L, _RL, _C32, _A, _A, _B, _B, _F, _F)],
+    sense: [(_W, _W, _RA, _L, _L, _L, _C32, _A, _A, _B, _B, _F, _F)],   # frames are read-only
+    decode: [(_W, _W, _L, _L, _L, _C32, _A, _A, _B, _B, _F, _F)],
     counts_into: [(_A, _RA, _RA, _RL, _C32)],         # counter_value, when sense declines
     jerk_hold: [(_A, _A, _A, _A, _F, _A, _A, _A)],
     _velocity_into: [(_A, _A, _A, _F, _F, _A, _A)],     # v_c and v_c / v_s into w rows
-    law: [(_W, _W, _A, _RA, _RA, _A, _A, _A, _A, _A, _A, _A, _A, _A, _I)],
+    law: [(_W, _W, _A, _A, _A, _A, _A, _A, _A, _A, _A, _A, _A, _A, _I)],
     finish: [(_W, _W, _A, _A, _A, _A, _A)],
     put_row: [(_W, _I, _F, _A, _A)],
     any_nonzero: [(_A,), (_RA,)],                      # duties; a frame's torques
