@@ -34,7 +34,7 @@ import tempfile
 import threading
 from pathlib import Path
 
-NOTICE_PREFIXES = ("compiling ", "loading ", "kernel cache: ")
+NOTICE_PREFIXES = ("compiling ", "loading ", "kernel cache: ", "pinocchio shim: ")
 
 
 def _notice_after_s() -> float:
@@ -160,10 +160,11 @@ def _all_cached() -> bool:
 
 
 @contextlib.contextmanager
-def compiling_notice(what: str, typical_s: float, stream=None, after_s: float | None = None):
+def compiling_notice(what: str, typical_s: float, stream=None, after_s: float | None = None,
+                     compiling: bool = False):
     """Print one line if the block is still running after ``after_s`` (default
-    ``NOTICE_AFTER_S``): ``compiling WHAT ...`` or, if the cache holds every kernel, ``loading
-    WHAT from the cache ...``."""
+    ``NOTICE_AFTER_S``): ``compiling WHAT ...`` or, if the cache holds every kernel (and not
+    ``compiling``: the caller knows it builds), ``loading WHAT from the cache ...``."""
     out = stream if stream is not None else sys.stderr
     after_s = NOTICE_AFTER_S if after_s is None else after_s
 
@@ -171,7 +172,7 @@ def compiling_notice(what: str, typical_s: float, stream=None, after_s: float | 
         d = cache_dir()
         if d is None:
             line = f"compiling {what} (~{typical_s:.0f} s; caching off: every start compiles)"
-        elif _all_cached():
+        elif not compiling and _all_cached():
             line = f"loading {what} from the cache in {d} (compiled on an earlier run)"
         else:
             line = f"compiling {what} (first run, ~{typical_s:.0f} s; cached in {d})"

@@ -34,6 +34,7 @@ import pinocchio as pin
 from hil_config.schema import Config, joint_vector
 from robot_model import RobotModel
 
+from hil_jit.pinocchio import aba_for
 from plant_server import kernels as K
 from plant_server.actuator import Actuator, ActuatorParams
 from plant_server.friction import Friction, FrictionParams
@@ -199,6 +200,8 @@ class Plant:
         self._duty = np.zeros(self.n)
         self._last: PlantState | None = None
         K.compile_kernels(numpy_path=not self._compiled)
+        # Pinocchio's ABA for the compiled substep (hil_jit.pinocchio); None: the binding's
+        self._aba = aba_for(self._pm) if self._compiled else None
 
     # ------------------------------------------------------------------ API
     def reset(self, q0, qd0=None, seed: int = 0) -> PlantState:
@@ -309,11 +312,19 @@ class Plant:
         tanh, forces, update = np.tanh, K.substep_forces, K.euler_update
         q, v, u, th, tnet = self.q, self.v, self._u, self._th, self._tnet
         fr = self._friction_on
-        for s in range(n_sub):
-            if fr:
-                tanh(u, out=th)
-            forces(w, p, q, v, tnet, K.TAU_OLD if s < sw else K.TAU_NEW, fr, False)
-            update(w, q, v, aba(pm, pd, q, v, tnet), h, inv_eps)
+        if self._aba is not None:
+            one, fn, hd = K.substep_shim, self._aba.address, self._aba.handle
+            for s in range(n_sub):
+                if fr:
+                    tanh(u, out=th)
+                one(w, p, q, v, K.TAU_OLD if s < sw else K.TAU_NEW, fr, False, h, inv_eps, fn,
+                    hd)
+        else:
+            for s in range(n_sub):
+                if fr:
+                    tanh(u, out=th)
+                forces(w, p, q, v, tnet, K.TAU_OLD if s < sw else K.TAU_NEW, fr, False)
+                update(w, q, v, aba(pm, pd, q, v, tnet), h, inv_eps)
         self.t_s += dt_s
         if not K.fast_end(w, p, q, v, n_sub, sw, self.p.thermal.ambient_c):
             self._diverged()
@@ -329,6 +340,7 @@ class Plant:
         enabled, fr = self.drives_enabled, self._friction_on
         aba, pm, pd = pin.aba, self._pm, self._pd
         q, v, u, th, tnet = self.q, self.v, self._u, self._th, self._tnet
+        shim = self._aba
         K.general_begin(w, p, v, lag, inv_eps)
         for s in range(n_sub):
             if s == switch:
@@ -338,6 +350,10 @@ class Plant:
                 continue
             if fr:
                 np.tanh(u, out=th)
+            if shim is not None:
+                K.substep_shim(w, p, q, v, K.TAU, fr, stops, h, inv_eps, shim.address,
+                               shim.handle)
+                continue
             K.substep_forces(w, p, q, v, tnet, K.TAU, fr, stops)
             K.euler_update(w, q, v, aba(pm, pd, q, v, tnet), h, inv_eps)
         self.t_s += dt_s

@@ -33,6 +33,7 @@ import math
 import numpy as np
 
 from hil_jit import compiling_notice, jit, numba
+from hil_jit.pinocchio import call_aba
 from plant_server import actuator as _actuator, friction as _friction, stops as _stops
 from plant_server.actuator import current_command, lag_step
 from plant_server.friction import viscous_coulomb_nm
@@ -42,9 +43,9 @@ from plant_server.stops import joint_stop_nm
 Q, V, TAU_OUT, FRIC_OUT, CUR, TEMP = range(6)
 STATE_ROWS = 6
 (ICMD, TAU_OLD, TAU_NEW, I2_OLD, FSUM, F, TNET, U, TH, TAU_SUM, I2_SUM,
- DECAY_T) = range(6, 18)
+ DECAY_T, ACC) = range(6, 19)
 TAU = TAU_OLD            # the general path's torque over the current substep
-ROWS = 18
+ROWS = 19
 
 # parameter rows
 (I_PEAK, I_LIM, NM_PER_A, VISCOUS, COULOMB_POS, COULOMB_NEG, Q_MIN, Q_MAX, K_STOP, D_STOP,
@@ -187,6 +188,19 @@ def euler_update(w, q, v, a, h: float, inv_eps: float) -> None:
 
 
 @jit
+def substep_shim(w, p, q, v, tau_row: int, friction: bool, stops: bool, h: float,
+                 inv_eps: float, aba_fn: int, aba_handle: int) -> None:
+    """One substep after ``np.tanh`` in one call: :func:`substep_forces` into ``TNET``,
+    Pinocchio's ABA through the shim (hil_jit.pinocchio: the binding's function, its
+    results bit for bit) into ``ACC``, :func:`euler_update`."""
+    tnet = w[TNET]
+    a = w[ACC]
+    substep_forces(w, p, q, v, tnet, tau_row, friction, stops)
+    call_aba(aba_fn, aba_handle, q.ctypes.data, v.ctypes.data, tnet.ctypes.data, a.ctypes.data)
+    euler_update(w, q, v, a, h, inv_eps)
+
+
+@jit
 def fast_end(w, p, q, v, n_sub: int, switch: int, ambient: float) -> bool:
     """The fast path's step: False if diverged (nothing else done), else the means (weights
     ``switch / n_sub`` and the rest), the winding temperature and the state rows."""
@@ -236,6 +250,8 @@ SIGNATURES = {
                      numba.boolean)],
     substep_forces: [(_W, _W, _A, _A, _A, numba.int64, numba.boolean, numba.boolean)],
     euler_update: [(_W, _A, _A, _A, _F, _F)],
+    substep_shim: [(_W, _W, _A, _A, numba.int64, numba.boolean, numba.boolean, _F, _F,
+                    numba.int64, numba.int64)],
     fast_end: [(_W, _W, _A, _A, numba.int64, numba.int64, _F)],
     general_end: [(_W, _W, _A, _A, numba.int64, _F)],
     command: [(_W, _W, _A, numba.boolean), (_W, _W, _D, numba.boolean)],

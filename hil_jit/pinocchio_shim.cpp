@@ -1,0 +1,74 @@
+// Pinocchio's ABA for compiled code: hil_jit/pinocchio.py builds this on first use (g++,
+// against the installed pin wheel's headers and libpinocchio_default.so) and numba kernels
+// call hil_aba through its address (plant_server/kernels.py: substep_shim).
+//
+// With PINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION the headers declare the library's explicit
+// instantiations extern: pinocchio::aba below is the very function the Python binding
+// pinocchio.aba calls (the same symbol in libpinocchio_default.so), so the results are
+// the binding's bit for bit (hil_tests/hil_jit/test_pinocchio_shim.py), without the
+// binding's argument conversion.
+#include <Python.h>
+#include <boost/python.hpp>
+#include <pinocchio/multibody.hpp>
+#include <pinocchio/algorithm/aba.hpp>
+#include <cstring>
+
+namespace bp = boost::python;
+typedef Eigen::Ref<const Eigen::VectorXd> ConstRef;
+
+struct Handle {
+  const pinocchio::Model* model;   // the Python object's model: the caller keeps it alive
+  pinocchio::Data* data;           // private to the handle
+  int nv;
+};
+
+extern "C" void hil_aba(Handle* h, const double* q, const double* v, const double* tau,
+                        double* out) {
+  Eigen::Map<const Eigen::VectorXd> mq(q, h->nv), mv(v, h->nv), mt(tau, h->nv);
+  ConstRef rq(mq), rv(mv), rt(mt);
+  const Eigen::VectorXd& a =
+      pinocchio::aba(*h->model, *h->data, rq, rv, rt, pinocchio::Convention::LOCAL);
+  std::memcpy(out, a.data(), sizeof(double) * h->nv);
+}
+
+static PyObject* make(PyObject*, PyObject* arg) {
+  try {
+    bp::object o(bp::handle<>(bp::borrowed(arg)));
+    bp::extract<const pinocchio::Model&> e(o);
+    if (!e.check()) {
+      PyErr_SetString(PyExc_TypeError, "expected a pinocchio.Model");
+      return nullptr;
+    }
+    const pinocchio::Model& m = e();
+    Handle* h = new Handle{&m, new pinocchio::Data(m), static_cast<int>(m.nv)};
+    return PyLong_FromVoidPtr(h);
+  } catch (const std::exception& exc) {
+    PyErr_SetString(PyExc_RuntimeError, exc.what());
+    return nullptr;
+  }
+}
+
+static PyObject* release(PyObject*, PyObject* arg) {
+  Handle* h = static_cast<Handle*>(PyLong_AsVoidPtr(arg));
+  if (h == nullptr && PyErr_Occurred()) return nullptr;
+  if (h != nullptr) {
+    delete h->data;
+    delete h;
+  }
+  Py_RETURN_NONE;
+}
+
+static PyObject* aba_address(PyObject*, PyObject*) {
+  return PyLong_FromVoidPtr(reinterpret_cast<void*>(&hil_aba));
+}
+
+static PyMethodDef methods[] = {
+    {"make", make, METH_O, "make(model) -> handle: a private Data for the model (an int)"},
+    {"release", release, METH_O, "release(handle): free what make allocated"},
+    {"aba_address", aba_address, METH_NOARGS, "the address of hil_aba(h, q, v, tau, out)"},
+    {nullptr, nullptr, 0, nullptr}};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "hil_pinocchio_shim", nullptr, -1,
+                                    methods};
+
+PyMODINIT_FUNC PyInit_hil_pinocchio_shim(void) { return PyModule_Create(&module); }

@@ -1,0 +1,103 @@
+"""The Pinocchio shim (hil_jit/pinocchio.py): it builds where a C++ compiler is, its ABA is
+the binding's bit for bit, the plant steps the same with and without it, and where it cannot
+be built the programs say so in one line and use the bindings."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from hil_config.schema import from_dict
+from hil.runners.inprocess import make_cores, run_lockstep
+from hil_jit import pinocchio as P
+from hil_tests.programs import REPO
+import plant_server.kernels as K
+
+needs_gxx = pytest.mark.skipif(shutil.which("g++") is None, reason="no g++ on PATH")
+
+
+def _bits(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64).view(np.uint64)
+
+
+@needs_gxx
+def test_the_shim_builds_where_a_compiler_is():
+    assert P.shim() is not None
+
+
+@needs_gxx
+def test_the_shim_aba_is_the_bindings_bit_for_bit():
+    """The oracle is pinocchio.aba itself, on random states and torques of the plant's model
+    (payload, armature) and on the default run's own: the shim calls the same instantiation."""
+    plant = make_cores(from_dict({})).plant
+    pm, pd = plant._pm, plant._pd
+    aba = P.aba_for(pm)
+    w, p = np.zeros((K.ROWS, plant.n)), plant._params
+    rng = np.random.default_rng(7)
+    for _ in range(2000):
+        q, v = rng.normal(0.0, 1.5, plant.n), rng.normal(0.0, 2.0, plant.n)
+        w[K.TAU_NEW] = rng.normal(0.0, 40.0, plant.n)
+        want_tnet = w[K.TAU_NEW].copy()          # no friction, no stops: tnet = tau
+        want_a = pin.aba(pm, pd, q, v, want_tnet).copy()
+        q1, v1 = q.copy(), v.copy()
+        K.substep_shim(w, p, q1, v1, K.TAU_NEW, False, False, 0.0, 1.0, aba.address, aba.handle)
+        assert np.array_equal(_bits(w[K.ACC]), _bits(want_a))
+        assert np.array_equal(q1, q) and np.array_equal(v1, v)   # h = 0: unchanged
+
+
+def _plant_run(shim: bool) -> np.ndarray:
+    cfg = from_dict({})
+    duties: list[np.ndarray] = []
+    run_lockstep(cfg, 0.5, on_step=lambda k, frame, cmd: duties.append(cmd.duty))
+    plant = make_cores(cfg).plant
+    if not shim:
+        plant._aba = None
+    plant.set_drives(True)
+    rows = []
+    for i, d in enumerate(duties):
+        s = plant.step(d, cfg.controller.period_s, switch_substeps=i % 3)
+        rows.append(np.concatenate((s.q_rad, s.qd_rad_s, s.tau_nm, s.friction_nm)))
+    return np.array(rows)
+
+
+@needs_gxx
+def test_the_plant_steps_the_same_with_and_without_the_shim():
+    assert make_cores(from_dict({})).plant._aba is not None
+    assert np.array_equal(_bits(_plant_run(True)), _bits(_plant_run(False)))
+
+
+def _python(code: str, env: dict) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
+                          timeout=120, env={**os.environ, **env})
+
+
+_PROBE = ("from hil_config.schema import from_dict\n"
+          "from hil.runners.inprocess import make_cores\n"
+          "print(make_cores(from_dict({})).plant._aba is None)\n")
+
+
+def test_turned_off_the_plant_uses_the_bindings_quietly():
+    r = _python(_PROBE, {P.DISABLE_ENV: "0"})
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "True"
+    assert "pinocchio shim" not in r.stderr
+
+
+def test_a_shim_that_cannot_be_built_is_one_line_and_the_bindings():
+    """No compiler on PATH and no shim built for this source (a key of its own, so that the
+    kernel cache stays warm): one line names why, and the plant still runs."""
+    code = ("import shutil; shutil.which = lambda name, *a, **k: None\n"
+            "import hil_jit.pinocchio as P; P._key = lambda: 'test-never-built'\n" + _PROBE)
+    r = _python(code, {})
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "True"
+    said = [line for line in r.stderr.splitlines() if line.startswith("pinocchio shim: ")]
+    assert said == ["pinocchio shim: not available (no C++ compiler (g++) on PATH); the plant "
+                    "calls Pinocchio through its Python bindings (slower, the same results)"]
+    assert "Traceback" not in r.stderr
