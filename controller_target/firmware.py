@@ -32,6 +32,7 @@ from hil_timing.ticks import nearest_ticks
 from robot_model import RobotModel
 
 from controller_target import kernels as K
+from hil_jit.pinocchio import dynamics_for
 from controller_target.control.feedforward import COULOMB_FF_THRESHOLD_RAD_S, rne_nominal
 from controller_target.control.friction import FrictionCompParams, _velocity_into
 from controller_target.hal import ParameterError
@@ -185,6 +186,13 @@ class Firmware:
         dl = c.delays
         self.loop_delay_s = 2 * cfg.link.delay_ms * 1e-3 + (dl.sensor_us + dl.compute_us + dl.actuation_us) * 1e-6
         self._dyn = NominalDynamics.from_model(model, cfg.plant.coulomb_smoothing_rad_s)
+        # the law's Pinocchio terms inside its kernel (kernels.law_dynamics), through the
+        # shim (hil_jit.pinocchio) on the nominal model; None: through the bindings
+        pm = getattr(model, "pin_model", None)
+        shim = dynamics_for(pm) if pm is not None else None
+        self._shim = shim
+        self._dynk = None if shim is None else np.array([shim.handle, shim.rnea, shim.gravity],
+                                                        dtype=np.int64)
         # tracking metrics as running sums (bounded, whatever the run length); the whole
         # per-tick series only when asked for (tests, offline analysis)
         self.tracking = TrackingAccumulator(n, self.T)
@@ -693,13 +701,9 @@ class Firmware:
         # + Kf sign(qd_ref) + friction_compensation; limit = torque_limit x derating_factor;
         # tau = clip(pd_gravity(...), -limit, limit); the checks; torque_to_duty
         mode = self._mode
-        ct_ff = g_fb = self._zero
-        if self._ct and qdd_ref is not None:
+        ct = self._ct and qdd_ref is not None
+        if ct:
             mode |= K.CT
-            ct_ff = rne_nominal(self._dyn, q_ref, qd_ref, qdd_ref,   # the nominal model's
-                                include_gravity=not mode & K.GRAVITY)
-        if mode & K.GRAVITY:
-            g_fb = self._dyn.gravload(q_fb)
         if self._kf_on:
             mode |= K.COULOMB
         if mode & K.FRICTION:
@@ -708,8 +712,19 @@ class Firmware:
                            self._u)
             np.tanh(self._u, out=self._th)   # numpy's tanh (kernels.py)
         tau, duty = np.empty(n), np.empty(n)
-        status = K.law(self.w, self.p, self.s, self._tp, self._gp, self.q, q_ref, qd_ref, q_fb,
-                       qd_fb, ct_ff, g_fb, tau, duty, mode)
+        if self._dynk is not None:   # the Pinocchio terms in the kernel, as below
+            status = K.law_dynamics(self.w, self.p, self.s, self._tp, self._gp, self.q, q_ref,
+                                    qd_ref, qdd_ref if ct else self._zero, q_fb, qd_fb, tau,
+                                    duty, mode, self._dynk)
+        else:
+            ct_ff = g_fb = self._zero
+            if ct:
+                ct_ff = rne_nominal(self._dyn, q_ref, qd_ref, qdd_ref,   # the nominal model's
+                                    include_gravity=not mode & K.GRAVITY)
+            if mode & K.GRAVITY:
+                g_fb = self._dyn.gravload(q_fb)
+            status = K.law(self.w, self.p, self.s, self._tp, self._gp, self.q, q_ref, qd_ref,
+                           q_fb, qd_fb, ct_ff, g_fb, tau, duty, mode)
         tau_unsat = self._tau_unsat
         if status < 0:   # PID (numpy) on the kernel's feed-forward and limit
             self.integral, tau_unsat, tau = pid_step(self.integral, q_ref - q_fb, qd_ref - qd_fb,

@@ -45,6 +45,7 @@ from __future__ import annotations
 import math
 
 from hil_jit import compiling_notice, jit, numba
+from hil_jit.pinocchio import call_gravity, call_rnea
 from controller_target.control.feedforward import coulomb_nm
 from controller_target.control.friction import _velocity_into, compensation_nm, table_gain
 from controller_target.control.pd import pd_torque
@@ -58,7 +59,9 @@ from controller_target.thermal import derating, winding_estimate_c
 
 # work array rows
 QPREV, V, TEMP, TAU_SENT, VC, U, TH, FF, LIMIT, TAU_UNSAT, QDD_REF, ZERO = range(12)
-ROWS = 12      # ZERO stays zero: the law's input for a term that is off
+# law_dynamics: the computed-torque and gravity terms, g(q_ref), its contiguous inputs
+CT_FF, G_FB, G_REF, IN_Q, IN_QD, IN_QDD, IN_QFB = range(12, 19)
+ROWS = 19      # ZERO stays zero: the law's input for a term that is off
 
 # parameter rows
 (CPR, OFF_F, KP, KD, KF, VISCOUS, TC_POS, TC_NEG, TORQUE_LIMIT, ASSERT, SOFT_LO, SOFT_HI,
@@ -168,6 +171,35 @@ def law(w, p, s, tp, gp, q, q_ref, qd_ref, q_fb, qd_fb, ct_ff, g_fb, tau, duty,
 
 
 @jit
+def law_dynamics(w, p, s, tp, gp, q, q_ref, qd_ref, qdd_ref, q_fb, qd_fb, tau, duty,
+                 mode: int, dyn) -> int:
+    """:func:`law` with its Pinocchio terms computed here, through the shim
+    (hil_jit.pinocchio: the bindings' functions, their results bit for bit): with ``CT`` the
+    feed-forward ``rnea(q_ref, qd_ref, qdd_ref)`` (minus ``g(q_ref)`` with ``GRAVITY``, as
+    ``rne_nominal(include_gravity=False)``), with ``GRAVITY`` ``g(q_fb)``. ``dyn``: the
+    shim's handle and the addresses of its rnea and gravity (int64, 3)."""
+    n = q.shape[0]
+    for j in range(n):   # contiguous copies: the shim reads plain arrays
+        w[IN_Q, j] = q_ref[j]
+        w[IN_QD, j] = qd_ref[j]
+        w[IN_QDD, j] = qdd_ref[j]
+        w[IN_QFB, j] = q_fb[j]
+    ct = w[CT_FF]
+    g_fb = w[G_FB]
+    if mode & CT:
+        call_rnea(dyn[1], dyn[0], w[IN_Q].ctypes.data, w[IN_QD].ctypes.data,
+                  w[IN_QDD].ctypes.data, ct.ctypes.data)
+        if mode & GRAVITY:
+            g = w[G_REF]
+            call_gravity(dyn[2], dyn[0], w[IN_Q].ctypes.data, g.ctypes.data)
+            for j in range(n):
+                ct[j] = ct[j] - g[j]
+    if mode & GRAVITY:
+        call_gravity(dyn[2], dyn[0], w[IN_QFB].ctypes.data, g_fb.ctypes.data)
+    return law(w, p, s, tp, gp, q, q_ref, qd_ref, q_fb, qd_fb, ct, g_fb, tau, duty, mode)
+
+
+@jit
 def put_row(a, i: int, t: float, x, y) -> None:
     """Row ``i`` of ``a`` = ``(t, x, y)`` (the firmware's per-tick series)."""
     m = x.shape[0]
@@ -213,6 +245,7 @@ SIGNATURES = {
     _velocity_into: [(_A, _A, _A, _F, _F, _A, _A)],     # v_c and v_c / v_s into w rows
     law: [(_W, _W, _A, _A, _A, _A, _A, _A, _A, _A, _A, _A, _A, _A, _I)],
     finish: [(_W, _W, _A, _A, _A, _A, _A)],
+    law_dynamics: [(_W, _W, _A, _A, _A, _A, _A, _A, _A, _A, _A, _A, _A, _I, _L)],
     put_row: [(_W, _I, _F, _A, _A)],
     any_nonzero: [(_A,), (_RA,)],                      # duties; a frame's torques
     actuate: [(_W, _W, _A, _A, _B)],

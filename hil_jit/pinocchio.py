@@ -1,4 +1,5 @@
-"""Pinocchio's ABA callable from numba kernels: a small C++ shim, built on first use.
+"""Pinocchio's ABA, RNEA and gravity callable from numba kernels: a small C++ shim, built on
+first use.
 
 numba cannot call Pinocchio's Python bindings, so a kernel that needs the ABA ends where
 the ABA begins, and the plant's substep loop stays Python (two kernel calls, ``np.tanh``
@@ -15,8 +16,9 @@ integration of a substep in one call, with the binding's results bit for bit.
   line on stderr saying why (``pinocchio shim: ...``), where it cannot be built or loaded
   (no compiler, no headers, caching off and no temp dir, ``HIL_PINOCCHIO_SHIM=0``): the
   callers then use the bindings, slower, with the same results.
-* :class:`Aba`: a handle on one model (a private ``Data``), freed with the object; the
-  kernels take ``(aba.address, aba.handle)`` as two integers and call :func:`call_aba`.
+* :class:`Dynamics`: a handle on one model (a private ``Data``), freed with the object; the
+  kernels take the handle and the functions' addresses as integers and call
+  :func:`call_aba`, :func:`call_rnea`, :func:`call_gravity`.
 """
 
 from __future__ import annotations
@@ -155,21 +157,22 @@ def shim():
     return _loaded
 
 
-class Aba:
-    """The shim's ABA on ``model`` (a ``pinocchio.Model``; kept alive here) with a private
-    Data: ``address`` and ``handle`` for :func:`call_aba` in a kernel."""
+class Dynamics:
+    """The shim's functions on ``model`` (a ``pinocchio.Model``; kept alive here) with a
+    private Data: ``handle`` and the functions' addresses (``address``: the ABA's, ``rnea``,
+    ``gravity``) for :func:`call_aba`, :func:`call_rnea`, :func:`call_gravity` in a kernel."""
 
     def __init__(self, mod, model) -> None:
         self.model = model
         self.handle = mod.make(model)
-        self.address = mod.aba_address()
+        self.address, self.rnea, self.gravity = mod.addresses()
         self._free = weakref.finalize(self, mod.release, self.handle)
 
 
-def aba_for(model) -> "Aba | None":
-    """An :class:`Aba` on ``model``, or None if the shim is not available."""
+def dynamics_for(model) -> "Dynamics | None":
+    """A :class:`Dynamics` on ``model``, or None if the shim is not available."""
     mod = shim()
-    return None if mod is None else Aba(mod, model)
+    return None if mod is None else Dynamics(mod, model)
 
 
 from numba.extending import intrinsic  # noqa: E402  (numba imported through hil_jit above)
@@ -177,19 +180,38 @@ from numba.extending import intrinsic  # noqa: E402  (numba imported through hil
 _types = numba.types
 
 
+def _pointers_call(fn, *args):
+    """The (signature, codegen) of an intrinsic that calls the C function at address ``fn``
+    with ``args`` (integers: a handle and arrays' ``.ctypes.data``) as pointers."""
+    sig = _types.void(fn, *args)
+
+    def codegen(context, builder, signature, values):
+        from llvmlite import ir
+        ptr = ir.IntType(8).as_pointer()
+        fnty = ir.FunctionType(ir.VoidType(), [ptr] * len(args))
+        target = builder.inttoptr(values[0], fnty.as_pointer())
+        builder.call(target, [builder.inttoptr(a, ptr) for a in values[1:]])
+    return sig, codegen
+
+
 @intrinsic
 def call_aba(typingctx, fn, handle, q, v, tau, out):
     """In a kernel: ``hil_aba(handle, q, v, tau, out)`` at address ``fn`` (all six are
     integers: the function's and the handle's address, the arrays' ``.ctypes.data``)."""
-    sig = _types.void(fn, handle, q, v, tau, out)
-
-    def codegen(context, builder, signature, args):
-        from llvmlite import ir
-        ptr = ir.IntType(8).as_pointer()
-        fnty = ir.FunctionType(ir.VoidType(), [ptr] * 5)
-        target = builder.inttoptr(args[0], fnty.as_pointer())
-        builder.call(target, [builder.inttoptr(a, ptr) for a in args[1:]])
-    return sig, codegen
+    return _pointers_call(fn, handle, q, v, tau, out)
 
 
-__all__ = ["Aba", "aba_for", "build_command", "call_aba", "shim"]
+@intrinsic
+def call_rnea(typingctx, fn, handle, q, v, a, out):
+    """In a kernel: ``hil_rnea(handle, q, v, a, out)`` at address ``fn`` (as call_aba)."""
+    return _pointers_call(fn, handle, q, v, a, out)
+
+
+@intrinsic
+def call_gravity(typingctx, fn, handle, q, out):
+    """In a kernel: ``hil_gravity(handle, q, out)`` at address ``fn`` (as call_aba)."""
+    return _pointers_call(fn, handle, q, out)
+
+
+__all__ = ["Dynamics", "build_command", "call_aba", "call_gravity", "call_rnea",
+           "dynamics_for", "shim"]

@@ -1,16 +1,18 @@
-// Pinocchio's ABA for compiled code: hil_jit/pinocchio.py builds this on first use (g++,
-// against the installed pin wheel's headers and libpinocchio_default.so) and numba kernels
-// call hil_aba through its address (plant_server/kernels.py: substep_shim).
+// Pinocchio's ABA, RNEA and gravity for compiled code: hil_jit/pinocchio.py builds this on
+// first use (g++, against the installed pin wheel's headers and libpinocchio_default.so) and
+// numba kernels call hil_aba, hil_rnea, hil_gravity through their addresses
+// (plant_server/kernels.py: substep_shim; controller_target/kernels.py: law_dynamics).
 //
 // With PINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION the headers declare the library's explicit
 // instantiations extern: pinocchio::aba below is the very function the Python binding
-// pinocchio.aba calls (the same symbol in libpinocchio_default.so), so the results are
+// pinocchio.aba calls (and so for rnea and computeGeneralizedGravity) (the same symbol in libpinocchio_default.so), so the results are
 // the binding's bit for bit (hil_tests/hil_jit/test_pinocchio_shim.py), without the
 // binding's argument conversion.
 #include <Python.h>
 #include <boost/python.hpp>
 #include <pinocchio/multibody.hpp>
 #include <pinocchio/algorithm/aba.hpp>
+#include <pinocchio/algorithm/rnea.hpp>
 #include <cstring>
 
 namespace bp = boost::python;
@@ -29,6 +31,21 @@ extern "C" void hil_aba(Handle* h, const double* q, const double* v, const doubl
   const Eigen::VectorXd& a =
       pinocchio::aba(*h->model, *h->data, rq, rv, rt, pinocchio::Convention::LOCAL);
   std::memcpy(out, a.data(), sizeof(double) * h->nv);
+}
+
+extern "C" void hil_rnea(Handle* h, const double* q, const double* v, const double* a,
+                         double* out) {
+  Eigen::Map<const Eigen::VectorXd> mq(q, h->nv), mv(v, h->nv), ma(a, h->nv);
+  ConstRef rq(mq), rv(mv), ra(ma);
+  const Eigen::VectorXd& tau = pinocchio::rnea(*h->model, *h->data, rq, rv, ra);
+  std::memcpy(out, tau.data(), sizeof(double) * h->nv);
+}
+
+extern "C" void hil_gravity(Handle* h, const double* q, double* out) {
+  Eigen::Map<const Eigen::VectorXd> mq(q, h->nv);
+  ConstRef rq(mq);
+  const Eigen::VectorXd& g = pinocchio::computeGeneralizedGravity(*h->model, *h->data, rq);
+  std::memcpy(out, g.data(), sizeof(double) * h->nv);
 }
 
 static PyObject* make(PyObject*, PyObject* arg) {
@@ -58,14 +75,18 @@ static PyObject* release(PyObject*, PyObject* arg) {
   Py_RETURN_NONE;
 }
 
-static PyObject* aba_address(PyObject*, PyObject*) {
-  return PyLong_FromVoidPtr(reinterpret_cast<void*>(&hil_aba));
+static PyObject* addresses(PyObject*, PyObject*) {
+  return Py_BuildValue("(NNN)", PyLong_FromVoidPtr(reinterpret_cast<void*>(&hil_aba)),
+                       PyLong_FromVoidPtr(reinterpret_cast<void*>(&hil_rnea)),
+                       PyLong_FromVoidPtr(reinterpret_cast<void*>(&hil_gravity)));
 }
 
 static PyMethodDef methods[] = {
     {"make", make, METH_O, "make(model) -> handle: a private Data for the model (an int)"},
     {"release", release, METH_O, "release(handle): free what make allocated"},
-    {"aba_address", aba_address, METH_NOARGS, "the address of hil_aba(h, q, v, tau, out)"},
+    {"addresses", addresses, METH_NOARGS,
+     "the addresses of hil_aba(h, q, v, tau, out), hil_rnea(h, q, v, a, out), "
+     "hil_gravity(h, q, out)"},
     {nullptr, nullptr, 0, nullptr}};
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "hil_pinocchio_shim", nullptr, -1,

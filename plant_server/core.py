@@ -34,7 +34,7 @@ import pinocchio as pin
 from hil_config.schema import Config, joint_vector
 from robot_model import RobotModel
 
-from hil_jit.pinocchio import aba_for
+from hil_jit.pinocchio import dynamics_for
 from plant_server import kernels as K
 from plant_server.actuator import Actuator, ActuatorParams
 from plant_server.friction import Friction, FrictionParams
@@ -201,7 +201,7 @@ class Plant:
         self._last: PlantState | None = None
         K.compile_kernels(numpy_path=not self._compiled)
         # Pinocchio's ABA for the compiled substep (hil_jit.pinocchio); None: the binding's
-        self._aba = aba_for(self._pm) if self._compiled else None
+        self._aba = dynamics_for(self._pm) if self._compiled else None
 
     # ------------------------------------------------------------------ API
     def reset(self, q0, qd0=None, seed: int = 0) -> PlantState:

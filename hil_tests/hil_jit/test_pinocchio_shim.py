@@ -37,7 +37,7 @@ def test_the_shim_aba_is_the_bindings_bit_for_bit():
     (payload, armature) and on the default run's own: the shim calls the same instantiation."""
     plant = make_cores(from_dict({})).plant
     pm, pd = plant._pm, plant._pd
-    aba = P.aba_for(pm)
+    aba = P.dynamics_for(pm)
     w, p = np.zeros((K.ROWS, plant.n)), plant._params
     rng = np.random.default_rng(7)
     for _ in range(2000):
@@ -101,3 +101,25 @@ def test_a_shim_that_cannot_be_built_is_one_line_and_the_bindings():
     assert said == ["pinocchio shim: not available (no C++ compiler (g++) on PATH); the plant "
                     "calls Pinocchio through its Python bindings (slower, the same results)"]
     assert "Traceback" not in r.stderr
+
+
+@needs_gxx
+def test_a_session_is_the_same_with_and_without_the_shim(monkeypatch):
+    """The default law (computed torque with gravity: rnea, g(q_ref), g(q_fb) in the
+    firmware's kernel) and the plant's substeps through the shim against both through the
+    bindings: every command and every state frame equal, bit for bit."""
+    cfg = from_dict({})
+
+    def run() -> np.ndarray:
+        rows: list[np.ndarray] = []
+        cores = run_lockstep(cfg, 1.0, on_step=lambda k, frame, cmd: rows.append(
+            np.concatenate((cmd.duty, frame.q_rad, frame.tau_nm))))
+        return cores, np.array(rows)
+
+    shim_cores, with_shim = run()
+    assert shim_cores.firmware._dynk is not None and shim_cores.plant._aba is not None
+    monkeypatch.setattr(P, "_loaded", None)      # as where the shim cannot be built
+    plain_cores, without = run()
+    assert plain_cores.firmware._dynk is None and plain_cores.plant._aba is None
+    assert with_shim.shape == without.shape == (1000, 18)
+    assert np.array_equal(_bits(with_shim), _bits(without))
