@@ -6,7 +6,7 @@
 // With PINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION the headers declare the library's explicit
 // instantiations extern: pinocchio::aba below is the very function the Python binding
 // pinocchio.aba calls (and so for rnea and computeGeneralizedGravity) (the same symbol in libpinocchio_default.so), so the results are
-// the binding's bit for bit (hil_tests/hil_jit/test_pinocchio_shim.py), without the
+// the binding's bit for bit (hil_tests/test_pinocchio_shim.py), without the
 // binding's argument conversion.
 #include <Python.h>
 #include <boost/python.hpp>
