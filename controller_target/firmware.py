@@ -32,7 +32,6 @@ from hil_timing.ticks import nearest_ticks
 from robot_model import RobotModel
 
 from controller_target import kernels as K
-from hil_jit.pinocchio import dynamics_for
 from controller_target.control.feedforward import COULOMB_FF_THRESHOLD_RAD_S, rne_nominal
 from controller_target.control.friction import FrictionCompParams, _velocity_into
 from controller_target.hal import ParameterError
@@ -188,11 +187,7 @@ class Firmware:
         self._dyn = NominalDynamics.from_model(model, cfg.plant.coulomb_smoothing_rad_s)
         # the law's Pinocchio terms inside its kernel (kernels.law_dynamics), through the
         # shim (hil_jit.pinocchio) on the nominal model; None: through the bindings
-        pm = getattr(model, "pin_model", None)
-        shim = dynamics_for(pm) if pm is not None else None
-        self._shim = shim
-        self._dynk = None if shim is None else np.array([shim.handle, shim.rnea, shim.gravity],
-                                                        dtype=np.int64)
+        self._dynk = None if self._dyn.shim is None else self._dyn.shim.table
         # tracking metrics as running sums (bounded, whatever the run length); the whole
         # per-tick series only when asked for (tests, offline analysis)
         self.tracking = TrackingAccumulator(n, self.T)

@@ -45,11 +45,11 @@ from __future__ import annotations
 import math
 
 from hil_jit import compiling_notice, jit, numba
-from hil_jit.pinocchio import call_gravity, call_rnea
+from hil_jit.pinocchio import GRAVITY_FN, HANDLE, RNEA_FN, call_gravity, call_rnea
 from controller_target.control.feedforward import coulomb_nm
 from controller_target.control.friction import _velocity_into, compensation_nm, table_gain
 from controller_target.control.pd import pd_torque
-from controller_target.control.smith import _euler_into, _net_torque_into, _predict
+from controller_target.control.smith import _euler_into, _net_torque_into, _predict, _substep_shim
 from controller_target.reference import _lerp_into
 from controller_target.hal.encoder import counts_into, unwrap_into
 from controller_target.hal.pwm import timer_count
@@ -177,7 +177,7 @@ def law_dynamics(w, p, s, tp, gp, q, q_ref, qd_ref, qdd_ref, q_fb, qd_fb, tau, d
     (hil_jit.pinocchio: the bindings' functions, their results bit for bit): with ``CT`` the
     feed-forward ``rnea(q_ref, qd_ref, qdd_ref)`` (minus ``g(q_ref)`` with ``GRAVITY``, as
     ``rne_nominal(include_gravity=False)``), with ``GRAVITY`` ``g(q_fb)``. ``dyn``: the
-    shim's handle and the addresses of its rnea and gravity (int64, 3)."""
+    shim's table (hil_jit.pinocchio.Dynamics.table: its handle and functions)."""
     n = q.shape[0]
     for j in range(n):   # contiguous copies: the shim reads plain arrays
         w[IN_Q, j] = q_ref[j]
@@ -187,15 +187,15 @@ def law_dynamics(w, p, s, tp, gp, q, q_ref, qd_ref, qdd_ref, q_fb, qd_fb, tau, d
     ct = w[CT_FF]
     g_fb = w[G_FB]
     if mode & CT:
-        call_rnea(dyn[1], dyn[0], w[IN_Q].ctypes.data, w[IN_QD].ctypes.data,
+        call_rnea(dyn[RNEA_FN], dyn[HANDLE], w[IN_Q].ctypes.data, w[IN_QD].ctypes.data,
                   w[IN_QDD].ctypes.data, ct.ctypes.data)
         if mode & GRAVITY:
             g = w[G_REF]
-            call_gravity(dyn[2], dyn[0], w[IN_Q].ctypes.data, g.ctypes.data)
+            call_gravity(dyn[GRAVITY_FN], dyn[HANDLE], w[IN_Q].ctypes.data, g.ctypes.data)
             for j in range(n):
                 ct[j] = ct[j] - g[j]
     if mode & GRAVITY:
-        call_gravity(dyn[2], dyn[0], w[IN_QFB].ctypes.data, g_fb.ctypes.data)
+        call_gravity(dyn[GRAVITY_FN], dyn[HANDLE], w[IN_QFB].ctypes.data, g_fb.ctypes.data)
     return law(w, p, s, tp, gp, q, q_ref, qd_ref, q_fb, qd_fb, ct, g_fb, tau, duty, mode)
 
 
@@ -252,6 +252,7 @@ SIGNATURES = {
     # the Smith predictor's (control/smith.py): its model's substep, its bookkeeping
     _net_torque_into: [(_A, _A, _RA, _A, _A, _A, _A)],
     _euler_into: [(_A, _A, _A, _F, _F, _A)],
+    _substep_shim: [(_A, _A, _A, _RA, _A, _A, _A, _A, _A, _F, _F, _L)],
     _predict: [(_A, _A, _W, _W, _I, _I, _F, _F, _A, _A, _A, _A)],
     # the plan's samples (reference.py), jtraj's (C) and a Cartesian move's (any layout)
     _lerp_into: [(_W, _W, _W, _I, _F, _A, _A, _A), (_W2, _W2, _W2, _I, _F, _A, _A, _A)],

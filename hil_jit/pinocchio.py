@@ -157,15 +157,23 @@ def shim():
     return _loaded
 
 
+HANDLE, ABA_FN, RNEA_FN, GRAVITY_FN = range(4)   # Dynamics.table
+
+
 class Dynamics:
     """The shim's functions on ``model`` (a ``pinocchio.Model``; kept alive here) with a
     private Data: ``handle`` and the functions' addresses (``address``: the ABA's, ``rnea``,
     ``gravity``) for :func:`call_aba`, :func:`call_rnea`, :func:`call_gravity` in a kernel."""
 
     def __init__(self, mod, model) -> None:
+        import numpy as np
         self.model = model
         self.handle = mod.make(model)
         self.address, self.rnea, self.gravity = mod.addresses()
+        #: the same as one int64 array for a kernel: ``table[HANDLE]``, ``[ABA_FN]``, ``[RNEA_FN]``,
+        #: ``[GRAVITY_FN]``
+        self.table = np.array([self.handle, self.address, self.rnea, self.gravity],
+                              dtype=np.int64)
         self._free = weakref.finalize(self, mod.release, self.handle)
 
 
@@ -213,5 +221,5 @@ def call_gravity(typingctx, fn, handle, q, out):
     return _pointers_call(fn, handle, q, out)
 
 
-__all__ = ["Dynamics", "build_command", "call_aba", "call_gravity", "call_rnea",
+__all__ = ["ABA_FN", "Dynamics", "GRAVITY_FN", "HANDLE", "RNEA_FN", "build_command", "call_aba", "call_gravity", "call_rnea",
            "dynamics_for", "shim"]

@@ -123,3 +123,22 @@ def test_a_session_is_the_same_with_and_without_the_shim(monkeypatch):
     assert plain_cores.firmware._dynk is None and plain_cores.plant._aba is None
     assert with_shim.shape == without.shape == (1000, 18)
     assert np.array_equal(_bits(with_shim), _bits(without))
+
+
+@needs_gxx
+def test_a_smith_session_is_the_same_with_and_without_the_shim(monkeypatch):
+    """The Smith predictor's model substeps (their ABA through the shim) as well."""
+    cfg = from_dict({"controller": {"smith": {"enabled": True, "delay_s": 0.02}}})
+
+    def run() -> np.ndarray:
+        rows: list[np.ndarray] = []
+        cores = run_lockstep(cfg, 0.5, on_step=lambda k, frame, cmd: rows.append(
+            np.concatenate((cmd.duty, frame.q_rad))))
+        return cores, np.array(rows)
+
+    shim_cores, with_shim = run()
+    assert shim_cores.firmware.smith is not None and shim_cores.firmware._dyn.shim is not None
+    monkeypatch.setattr(P, "_loaded", None)
+    plain_cores, without = run()
+    assert plain_cores.firmware._dyn.shim is None
+    assert np.array_equal(_bits(with_shim), _bits(without))

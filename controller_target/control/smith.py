@@ -66,6 +66,7 @@ from typing import Any
 import numpy as np
 
 from hil_jit import jit
+from hil_jit.pinocchio import ABA_FN, HANDLE, call_aba, dynamics_for
 
 from controller_target.hal import ParameterError, joint_array, set_frozen, whole_number
 
@@ -150,6 +151,18 @@ def _euler_into(q, qd, a, h: float, inv_eps: float, u) -> None:
 
 
 @jit
+def _substep_shim(q, qd, u, b, c_pos, c_neg, tau, net, a, h: float, inv_eps: float,
+                  dyn) -> None:
+    """One model substep after ``np.tanh(u)`` in one call: :func:`_net_torque_into`,
+    Pinocchio's ABA through the shim (hil_jit.pinocchio: the binding's, bit for bit) into
+    ``a``, :func:`_euler_into`. ``dyn``: the shim's table."""
+    _net_torque_into(qd, u, b, c_pos, c_neg, tau, net)
+    call_aba(dyn[ABA_FN], dyn[HANDLE], q.ctypes.data, qd.ctypes.data, net.ctypes.data,
+             a.ctypes.data)
+    _euler_into(q, qd, a, h, inv_eps, u)
+
+
+@jit
 def _predict(q, qd, hist_q, hist_qd, i: int, whole: int, frac: float, drift: float, q_m, qd_m,
              q_fb, qd_fb) -> None:
     """SmithPredictor.update's bookkeeping after the model's step (``q``, ``qd`` its state,
@@ -212,6 +225,9 @@ class NominalDynamics:
         # The same for the firmware's law: ``rne`` and ``gravload`` (the RobotModel methods'
         # Pinocchio calls on the same model: the same results, bit for bit).
         pin_model = getattr(model, "pin_model", None)
+        #: the shim (hil_jit.pinocchio) on the same model, None without it: ``advance`` and
+        #: the firmware's law kernel call Pinocchio through it
+        self.shim = dynamics_for(pin_model) if pin_model is not None else None
         if pin_model is not None:
             import pinocchio as pin
 
@@ -255,6 +271,12 @@ class NominalDynamics:
         b, c_pos, c_neg = self.viscous_nms_rad, self.coulomb_pos_nm, self.coulomb_neg_nm
         u = qd * inv_eps
         net = np.empty(qd.shape)
+        if self.shim is not None:
+            a, dyn = np.empty(qd.shape), self.shim.table
+            for _ in range(substeps):
+                np.tanh(u, out=u)    # numpy's tanh (controller_target/kernels.py)
+                _substep_shim(q, qd, u, b, c_pos, c_neg, tau, net, a, h, inv_eps, dyn)
+            return q, qd
         for _ in range(substeps):
             np.tanh(u, out=u)        # numpy's tanh (controller_target/kernels.py)
             _net_torque_into(qd, u, b, c_pos, c_neg, tau, net)
