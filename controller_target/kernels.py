@@ -45,7 +45,7 @@ from __future__ import annotations
 import math
 
 from hil_jit import compiling_notice, jit, numba
-from hil_jit.pinocchio import GRAVITY_FN, HANDLE, RNEA_FN, call_gravity, call_rnea
+from hil_jit.pinocchio import shim_gravity, shim_rnea
 from controller_target.control.feedforward import coulomb_nm
 from controller_target.control.friction import _velocity_into, compensation_nm, table_gain
 from controller_target.control.pd import pd_torque
@@ -187,15 +187,14 @@ def law_dynamics(w, p, s, tp, gp, q, q_ref, qd_ref, qdd_ref, q_fb, qd_fb, tau, d
     ct = w[CT_FF]
     g_fb = w[G_FB]
     if mode & CT:
-        call_rnea(dyn[RNEA_FN], dyn[HANDLE], w[IN_Q].ctypes.data, w[IN_QD].ctypes.data,
-                  w[IN_QDD].ctypes.data, ct.ctypes.data)
+        shim_rnea(dyn, w[IN_Q], w[IN_QD], w[IN_QDD], ct)
         if mode & GRAVITY:
             g = w[G_REF]
-            call_gravity(dyn[GRAVITY_FN], dyn[HANDLE], w[IN_Q].ctypes.data, g.ctypes.data)
+            shim_gravity(dyn, w[IN_Q], g)
             for j in range(n):
                 ct[j] = ct[j] - g[j]
     if mode & GRAVITY:
-        call_gravity(dyn[GRAVITY_FN], dyn[HANDLE], w[IN_QFB].ctypes.data, g_fb.ctypes.data)
+        shim_gravity(dyn, w[IN_QFB], g_fb)
     return law(w, p, s, tp, gp, q, q_ref, qd_ref, q_fb, qd_fb, ct, g_fb, tau, duty, mode)
 
 

@@ -4,16 +4,20 @@
 // (plant_server/kernels.py: substep_shim; controller_target/kernels.py: law_dynamics).
 //
 // With PINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION the headers declare the library's explicit
-// instantiations extern: pinocchio::aba below is the very function the Python binding
-// pinocchio.aba calls (and so for rnea and computeGeneralizedGravity) (the same symbol in libpinocchio_default.so), so the results are
-// the binding's bit for bit (hil_tests/test_pinocchio_shim.py), without the
-// binding's argument conversion.
+// instantiations extern: rnea and computeGeneralizedGravity below are the library's
+// exported functions, the ones the Python bindings call; aba resolves to the library's
+// instantiation too, while the bindings carry their own copy of it, compiled from the same
+// source (pin 4.1). hil_jit/pinocchio.py checks all three against the bindings, bit for
+// bit, before using them (hil_tests/test_pinocchio_shim.py: whole sessions). Any C++
+// exception fills the output with NaN (the firmware's checks and the plant's divergence
+// check then stop the loop) instead of unwinding into numba's code.
 #include <Python.h>
 #include <boost/python.hpp>
 #include <pinocchio/multibody.hpp>
 #include <pinocchio/algorithm/aba.hpp>
 #include <pinocchio/algorithm/rnea.hpp>
 #include <cstring>
+#include <limits>
 
 namespace bp = boost::python;
 typedef Eigen::Ref<const Eigen::VectorXd> ConstRef;
@@ -24,28 +28,44 @@ struct Handle {
   int nv;
 };
 
+static void fill_nan(double* out, int n) {
+  for (int j = 0; j < n; ++j) out[j] = std::numeric_limits<double>::quiet_NaN();
+}
+
 extern "C" void hil_aba(Handle* h, const double* q, const double* v, const double* tau,
                         double* out) {
-  Eigen::Map<const Eigen::VectorXd> mq(q, h->nv), mv(v, h->nv), mt(tau, h->nv);
-  ConstRef rq(mq), rv(mv), rt(mt);
-  const Eigen::VectorXd& a =
-      pinocchio::aba(*h->model, *h->data, rq, rv, rt, pinocchio::Convention::LOCAL);
-  std::memcpy(out, a.data(), sizeof(double) * h->nv);
+  try {
+    Eigen::Map<const Eigen::VectorXd> mq(q, h->nv), mv(v, h->nv), mt(tau, h->nv);
+    ConstRef rq(mq), rv(mv), rt(mt);
+    const Eigen::VectorXd& a =
+        pinocchio::aba(*h->model, *h->data, rq, rv, rt, pinocchio::Convention::LOCAL);
+    std::memcpy(out, a.data(), sizeof(double) * h->nv);
+  } catch (...) {
+    fill_nan(out, h->nv);
+  }
 }
 
 extern "C" void hil_rnea(Handle* h, const double* q, const double* v, const double* a,
                          double* out) {
-  Eigen::Map<const Eigen::VectorXd> mq(q, h->nv), mv(v, h->nv), ma(a, h->nv);
-  ConstRef rq(mq), rv(mv), ra(ma);
-  const Eigen::VectorXd& tau = pinocchio::rnea(*h->model, *h->data, rq, rv, ra);
-  std::memcpy(out, tau.data(), sizeof(double) * h->nv);
+  try {
+    Eigen::Map<const Eigen::VectorXd> mq(q, h->nv), mv(v, h->nv), ma(a, h->nv);
+    ConstRef rq(mq), rv(mv), ra(ma);
+    const Eigen::VectorXd& tau = pinocchio::rnea(*h->model, *h->data, rq, rv, ra);
+    std::memcpy(out, tau.data(), sizeof(double) * h->nv);
+  } catch (...) {
+    fill_nan(out, h->nv);
+  }
 }
 
 extern "C" void hil_gravity(Handle* h, const double* q, double* out) {
-  Eigen::Map<const Eigen::VectorXd> mq(q, h->nv);
-  ConstRef rq(mq);
-  const Eigen::VectorXd& g = pinocchio::computeGeneralizedGravity(*h->model, *h->data, rq);
-  std::memcpy(out, g.data(), sizeof(double) * h->nv);
+  try {
+    Eigen::Map<const Eigen::VectorXd> mq(q, h->nv);
+    ConstRef rq(mq);
+    const Eigen::VectorXd& g = pinocchio::computeGeneralizedGravity(*h->model, *h->data, rq);
+    std::memcpy(out, g.data(), sizeof(double) * h->nv);
+  } catch (...) {
+    fill_nan(out, h->nv);
+  }
 }
 
 static PyObject* make(PyObject*, PyObject* arg) {

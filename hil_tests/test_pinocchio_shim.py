@@ -17,7 +17,9 @@ from hil_config.schema import from_dict
 from hil.runners.inprocess import make_cores, run_lockstep
 from hil_jit import pinocchio as P
 from hil_tests.programs import REPO
+import controller_target.kernels as CK
 import plant_server.kernels as K
+from controller_target.control.feedforward import rne_nominal
 
 needs_gxx = pytest.mark.skipif(shutil.which("g++") is None, reason="no g++ on PATH")
 
@@ -46,13 +48,13 @@ def test_the_shim_aba_is_the_bindings_bit_for_bit():
         want_tnet = w[K.TAU_NEW].copy()          # no friction, no stops: tnet = tau
         want_a = pin.aba(pm, pd, q, v, want_tnet).copy()
         q1, v1 = q.copy(), v.copy()
-        K.substep_shim(w, p, q1, v1, K.TAU_NEW, False, False, 0.0, 1.0, aba.address, aba.handle)
+        K.substep_shim(w, p, q1, v1, K.TAU_NEW, False, False, 0.0, 1.0, aba.table)
         assert np.array_equal(_bits(w[K.ACC]), _bits(want_a))
         assert np.array_equal(q1, q) and np.array_equal(v1, v)   # h = 0: unchanged
 
 
-def _plant_run(shim: bool) -> np.ndarray:
-    cfg = from_dict({})
+def _plant_run(shim: bool, overrides: dict | None = None) -> np.ndarray:
+    cfg = from_dict(overrides or {})
     duties: list[np.ndarray] = []
     run_lockstep(cfg, 0.5, on_step=lambda k, frame, cmd: duties.append(cmd.duty))
     plant = make_cores(cfg).plant
@@ -67,9 +69,14 @@ def _plant_run(shim: bool) -> np.ndarray:
 
 
 @needs_gxx
-def test_the_plant_steps_the_same_with_and_without_the_shim():
-    assert make_cores(from_dict({})).plant._aba is not None
-    assert np.array_equal(_bits(_plant_run(True)), _bits(_plant_run(False)))
+@pytest.mark.parametrize("overrides", [
+    {},                                                     # the fast path
+    {"plant": {"actuator": {"electrical_lag_s": 0.002}}},   # the general path, every substep
+    {"scenario": {"q0": [0.0, 0.0, 2.5, 0.0, 0.0, 0.0]}},  # toward a stop: the general path's
+], ids=["fast", "lag", "stops"])                            # stop torque
+def test_the_plant_steps_the_same_with_and_without_the_shim(overrides):
+    assert make_cores(from_dict(overrides)).plant._aba is not None
+    assert np.array_equal(_bits(_plant_run(True, overrides)), _bits(_plant_run(False, overrides)))
 
 
 def _python(code: str, env: dict) -> subprocess.CompletedProcess:
@@ -98,8 +105,9 @@ def test_a_shim_that_cannot_be_built_is_one_line_and_the_bindings():
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "True"
     said = [line for line in r.stderr.splitlines() if line.startswith("pinocchio shim: ")]
-    assert said == ["pinocchio shim: not available (no C++ compiler (g++) on PATH); the plant "
-                    "calls Pinocchio through its Python bindings (slower, the same results)"]
+    assert said == ["pinocchio shim: not available (no C++ compiler (g++) on PATH); the "
+                    "kernels call Pinocchio through its Python bindings (slower, the same "
+                    "results)"]
     assert "Traceback" not in r.stderr
 
 
@@ -142,3 +150,57 @@ def test_a_smith_session_is_the_same_with_and_without_the_shim(monkeypatch):
     plain_cores, without = run()
     assert plain_cores.firmware._dyn.shim is None
     assert np.array_equal(_bits(with_shim), _bits(without))
+
+
+@needs_gxx
+@pytest.mark.parametrize("mode", [0, CK.GRAVITY, CK.CT, CK.CT | CK.GRAVITY],
+                         ids=["none", "gravity", "ct", "ct+gravity"])
+def test_law_dynamics_is_the_law_with_the_bindings_terms(mode):
+    """law_dynamics against law given rne_nominal's and gravload's results through the
+    bindings (the firmware's old path), on random states, in each combination of its terms;
+    a tick without CT after one with it (the stale CT row) included."""
+    fw = make_cores(from_dict({})).firmware
+    n, dyn = fw.n, fw._dyn
+    rng = np.random.default_rng(11)
+    for i in range(300):
+        q, q_ref, qd_ref, qdd_ref, q_fb, qd_fb = (rng.normal(0.0, s, n)
+                                                  for s in (1.0, 1.0, 1.5, 4.0, 1.0, 1.5))
+        m = mode | CK.PD if i % 7 else (mode & ~CK.CT) | CK.PD
+        ct_ff = g_fb = fw._zero
+        if m & CK.CT:
+            ct_ff = rne_nominal(dyn, q_ref, qd_ref, qdd_ref, include_gravity=not m & CK.GRAVITY)
+        if m & CK.GRAVITY:
+            g_fb = dyn.gravload(q_fb)
+        w0 = fw.w.copy()
+        tau0, duty0 = np.empty(n), np.empty(n)
+        s0 = CK.law(fw.w, fw.p, fw.s, fw._tp, fw._gp, q, q_ref, qd_ref, q_fb, qd_fb, ct_ff, g_fb,
+                    tau0, duty0, m)
+        ff0 = fw.w[CK.FF].copy()
+        fw.w[:] = w0
+        tau1, duty1 = np.empty(n), np.empty(n)
+        s1 = CK.law_dynamics(fw.w, fw.p, fw.s, fw._tp, fw._gp, q, q_ref, qd_ref, qdd_ref, q_fb,
+                             qd_fb, tau1, duty1, m, fw._dynk)
+        assert s0 == s1
+        assert np.array_equal(_bits(fw.w[CK.FF]), _bits(ff0))
+        assert np.array_equal(_bits(tau1), _bits(tau0)) and np.array_equal(_bits(duty1),
+                                                                          _bits(duty0))
+
+
+@needs_gxx
+def test_a_failed_build_says_why_and_is_not_retried_at_every_start(tmp_path):
+    """A source that does not compile: the line names g++'s error; the next start reads the
+    remembered failure instead of compiling again."""
+    bad = tmp_path / "bad.cpp"
+    bad.write_text("this is not C++\n")
+    code = (f"import hil_jit.pinocchio as P, pathlib; P.SOURCE = pathlib.Path({str(bad)!r})\n"
+            "print(P.shim())\n")
+    env = {"NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    first, second = _python(code, env), _python(code, env)
+    for r in (first, second):
+        assert r.returncode == 0 and r.stdout.strip() == "None", r.stderr
+        assert "Traceback" not in r.stderr
+    said = [x for x in first.stderr.splitlines() if x.startswith("pinocchio shim: ")]
+    assert len(said) == 1 and "g++ failed (exit 1): " in said[0] and "error" in said[0], said
+    again = [x for x in second.stderr.splitlines() if x.startswith("pinocchio shim: ")]
+    assert len(again) == 1 and "(an earlier build; remove " in again[0], again
+    assert not any(x.startswith("compiling") for x in second.stderr.splitlines())

@@ -313,12 +313,11 @@ class Plant:
         q, v, u, th, tnet = self.q, self.v, self._u, self._th, self._tnet
         fr = self._friction_on
         if self._aba is not None:
-            one, fn, hd = K.substep_shim, self._aba.address, self._aba.handle
+            one, dyn = K.substep_shim, self._aba.table
             for s in range(n_sub):
                 if fr:
                     tanh(u, out=th)
-                one(w, p, q, v, K.TAU_OLD if s < sw else K.TAU_NEW, fr, False, h, inv_eps, fn,
-                    hd)
+                one(w, p, q, v, K.TAU_OLD if s < sw else K.TAU_NEW, fr, False, h, inv_eps, dyn)
         else:
             for s in range(n_sub):
                 if fr:
@@ -351,8 +350,7 @@ class Plant:
             if fr:
                 np.tanh(u, out=th)
             if shim is not None:
-                K.substep_shim(w, p, q, v, K.TAU, fr, stops, h, inv_eps, shim.address,
-                               shim.handle)
+                K.substep_shim(w, p, q, v, K.TAU, fr, stops, h, inv_eps, shim.table)
                 continue
             K.substep_forces(w, p, q, v, tnet, K.TAU, fr, stops)
             K.euler_update(w, q, v, aba(pm, pd, q, v, tnet), h, inv_eps)

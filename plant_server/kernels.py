@@ -33,7 +33,7 @@ import math
 import numpy as np
 
 from hil_jit import compiling_notice, jit, numba
-from hil_jit.pinocchio import call_aba
+from hil_jit.pinocchio import shim_aba
 from plant_server import actuator as _actuator, friction as _friction, stops as _stops
 from plant_server.actuator import current_command, lag_step
 from plant_server.friction import viscous_coulomb_nm
@@ -189,14 +189,15 @@ def euler_update(w, q, v, a, h: float, inv_eps: float) -> None:
 
 @jit
 def substep_shim(w, p, q, v, tau_row: int, friction: bool, stops: bool, h: float,
-                 inv_eps: float, aba_fn: int, aba_handle: int) -> None:
+                 inv_eps: float, dyn) -> None:
     """One substep after ``np.tanh`` in one call: :func:`substep_forces` into ``TNET``,
-    Pinocchio's ABA through the shim (hil_jit.pinocchio: the binding's function, its
-    results bit for bit) into ``ACC``, :func:`euler_update`."""
+    Pinocchio's ABA through the shim (hil_jit.pinocchio; ``dyn`` its table: the bindings'
+    results bit for bit) into ``ACC``, :func:`euler_update`. ``q``, ``v``: the plant's own
+    arrays (contiguous, ``nv`` long)."""
     tnet = w[TNET]
     a = w[ACC]
     substep_forces(w, p, q, v, tnet, tau_row, friction, stops)
-    call_aba(aba_fn, aba_handle, q.ctypes.data, v.ctypes.data, tnet.ctypes.data, a.ctypes.data)
+    shim_aba(dyn, q, v, tnet, a)
     euler_update(w, q, v, a, h, inv_eps)
 
 
@@ -251,7 +252,7 @@ SIGNATURES = {
     substep_forces: [(_W, _W, _A, _A, _A, numba.int64, numba.boolean, numba.boolean)],
     euler_update: [(_W, _A, _A, _A, _F, _F)],
     substep_shim: [(_W, _W, _A, _A, numba.int64, numba.boolean, numba.boolean, _F, _F,
-                    numba.int64, numba.int64)],
+                    numba.int64[::1])],
     fast_end: [(_W, _W, _A, _A, numba.int64, numba.int64, _F)],
     general_end: [(_W, _W, _A, _A, numba.int64, _F)],
     command: [(_W, _W, _A, numba.boolean), (_W, _W, _D, numba.boolean)],

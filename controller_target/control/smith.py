@@ -66,7 +66,7 @@ from typing import Any
 import numpy as np
 
 from hil_jit import jit
-from hil_jit.pinocchio import ABA_FN, HANDLE, call_aba, dynamics_for
+from hil_jit.pinocchio import dynamics_for, shim_aba
 
 from controller_target.hal import ParameterError, joint_array, set_frozen, whole_number
 
@@ -154,11 +154,11 @@ def _euler_into(q, qd, a, h: float, inv_eps: float, u) -> None:
 def _substep_shim(q, qd, u, b, c_pos, c_neg, tau, net, a, h: float, inv_eps: float,
                   dyn) -> None:
     """One model substep after ``np.tanh(u)`` in one call: :func:`_net_torque_into`,
-    Pinocchio's ABA through the shim (hil_jit.pinocchio: the binding's, bit for bit) into
-    ``a``, :func:`_euler_into`. ``dyn``: the shim's table."""
+    Pinocchio's ABA through the shim (hil_jit.pinocchio: the bindings' results, bit for
+    bit) into ``a``, :func:`_euler_into`. ``dyn``: the shim's table; ``q``, ``qd``,
+    ``net``, ``a``: contiguous, ``n`` long (``advance`` makes them)."""
     _net_torque_into(qd, u, b, c_pos, c_neg, tau, net)
-    call_aba(dyn[ABA_FN], dyn[HANDLE], q.ctypes.data, qd.ctypes.data, net.ctypes.data,
-             a.ctypes.data)
+    shim_aba(dyn, q, qd, net, a)
     _euler_into(q, qd, a, h, inv_eps, u)
 
 
@@ -267,6 +267,9 @@ class NominalDynamics:
         q = np.array(q_rad, dtype=np.float64)
         qd = np.array(qd_rad_s, dtype=np.float64)
         tau = np.asarray(tau_nm, dtype=np.float64)
+        if q.shape != (self.n,) or qd.shape != (self.n,) or tau.shape != (self.n,):
+            raise ValueError(f"advance: q, qd and tau must have shape ({self.n},), got "
+                             f"{q.shape}, {qd.shape}, {tau.shape}")
         accel, inv_eps = self._accel, self._inv_eps
         b, c_pos, c_neg = self.viscous_nms_rad, self.coulomb_pos_nm, self.coulomb_neg_nm
         u = qd * inv_eps

@@ -7,6 +7,7 @@ from __future__ import annotations
 import ctypes
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -61,11 +62,11 @@ def test_a_cold_start_with_a_read_only_cache_home_runs_and_says_what_it_does(tmp
     assert said == [f"plant: kernel cache: cannot write {ro}/hil-workbench/numba (Permission "
                     f"denied); caching in {fallback} instead"], r.stderr
     compiling = [line for line in lines if line.startswith("plant: compiling")]
+    shim = ([f"plant: compiling the Pinocchio shim (first run, ~6 s; cached in {fallback})"]
+            if shutil.which("g++") else [])   # (without g++: its own line, tested elsewhere)
     assert compiling == [f"plant: compiling the plant kernels (first run, ~3 s; cached in "
-                         f"{fallback})",
-                         f"plant: compiling the Pinocchio shim (first run, ~6 s; cached in "
-                         f"{fallback})"], r.stderr
-    assert any(fallback.glob("hil_pinocchio_shim-*.so")), "the shim was not built there"
+                         f"{fallback})"] + shim, r.stderr
+    assert any(fallback.glob("hil_pinocchio_shim-*.so")) == bool(shim)
     notices = [line for line in lines if line.startswith(("plant: ", "controller: "))]
     assert len(notices) == len(set(notices)), r.stderr   # each program says each thing once
     assert any(fallback.rglob("*.nbi")), "the kernels were not cached in the fallback"
