@@ -6,11 +6,17 @@
 * ``plant_step_us``: one ``Plant.step`` (the first 250 ms from the default pose: the arm
   sags onto a stop after 0.7 s);
 * ``plant_step_stop_us``: the same on the general path (a joint resting on its stop);
-* ``aba_us``: one ``pinocchio.aba`` call as the step makes it (5 per step);
-* ``tanh_us``, ``substep_forces_us``, ``euler_update_us``: the rest of a substep (np.tanh
-  and the two kernels around the ABA);
-* ``step_overhead_us``: the step's other calls (reach check, drives, means, state copy);
-* ``aba_share_pct``: the part of the step that is Pinocchio's.
+* ``path``: ``"shim"`` (a substep is ``np.tanh`` and one ``substep_shim`` call, the ABA
+  through hil_jit.pinocchio) or ``"bindings"`` (the shim not available: ``np.tanh``,
+  ``substep_forces``, ``pinocchio.aba``, ``euler_update``);
+* ``aba_us``: one ``pinocchio.aba`` call through the bindings; ``shim_aba_us``: one through
+  the shim from compiled code (Pinocchio's own work; shim path only);
+* ``tanh_us``, ``substep_shim_us`` (shim path), ``substep_forces_us``, ``euler_update_us``:
+  the other calls of a substep;
+* ``step_overhead_us``: the step's other calls (reach check, drives, means, state copy):
+  the step minus five substeps of its path;
+* ``aba_share_pct``: the part of the step that is Pinocchio's own ABA (the shim's, or the
+  bindings' call on the bindings path).
 
 Each figure is the median (min, max) over several runs of the best of a few timing loops,
 in CPU time of the process (``time.process_time``): on a shared, loaded machine the wall
@@ -30,9 +36,9 @@ import numpy as np
 
 def _fresh_plant():
     from hil_config.schema import from_dict
-    from hil.runners.inprocess import make_session
+    from hil.runners.inprocess import make_cores
 
-    plant = make_session(from_dict({})).plant
+    plant = make_cores(from_dict({})).plant
     plant.set_drives(True)
     return plant
 
@@ -63,12 +69,20 @@ def bench_kernels(quick: bool = False) -> dict:
 
     pm, pd, q, v, tnet = plant._pm, plant._pd, plant.q, plant.v, plant._tnet
     a = np.zeros(plant.n)
+    shim = plant._aba
     calls = {
         "aba_us": lambda: pin.aba(pm, pd, q, v, tnet),
         "tanh_us": lambda: np.tanh(plant._u, out=plant._th),
         "substep_forces_us": lambda: K.substep_forces(w, p, q, v, tnet, K.TAU_NEW, True, False),
         "euler_update_us": lambda: K.euler_update(w, q, v, a, 0.0, plant._inv_eps),
     }
+    loops = 10 * number
+    if shim is not None:
+        from hil.bench.kernels_jit import aba_loop
+        calls["substep_shim_us"] = lambda: K.substep_shim(w, p, q, v, K.TAU_NEW, True, False,
+                                                          0.0, plant._inv_eps, shim.table)
+        # the loop inside one compiled call: per ABA, nothing of Python's
+        calls["shim_aba_us"] = lambda: aba_loop(shim.table, q, v, tnet, a, loops)
     steps = {"plant_step_us": batch(q0, 0.0), "plant_step_stop_us": batch(q_stop, v_stop)}
     series: dict[str, list[float]] = {k: [] for k in (*steps, *calls)}
     for _ in range(runs):
@@ -76,14 +90,22 @@ def bench_kernels(quick: bool = False) -> dict:
             series[name].append(min(timeit.repeat(fn, number=1, repeat=5, timer=time.process_time))
                                 / number * 1e6)
         for name, fn in calls.items():
-            series[name].append(best_us(fn, 10 * number))
+            # shim_aba_us: one call runs ``loops`` ABAs
+            series[name].append(best_us(fn, 1) / loops if name == "shim_aba_us"
+                                else best_us(fn, loops))
     out = {name: _spread(vals, "us per control step (5 substeps)" if name in steps else
                          "us per call")
            for name, vals in series.items()}
     med = {name: out[name]["median"] for name in series}
-    substep = med["aba_us"] + med["tanh_us"] + med["substep_forces_us"] + med["euler_update_us"]
+    if shim is not None:
+        substep, aba = med["tanh_us"] + med["substep_shim_us"], med["shim_aba_us"]
+    else:
+        substep = (med["aba_us"] + med["tanh_us"] + med["substep_forces_us"]
+                   + med["euler_update_us"])
+        aba = med["aba_us"]
+    out["path"] = "shim" if shim is not None else "bindings"
     out["step_overhead_us"] = round(med["plant_step_us"] - 5 * substep, 2)
-    out["aba_share_pct"] = round(100 * 5 * med["aba_us"] / med["plant_step_us"], 1)
+    out["aba_share_pct"] = round(100 * 5 * aba / med["plant_step_us"], 1)
     return out
 
 

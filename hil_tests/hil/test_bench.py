@@ -63,3 +63,20 @@ def test_chain_urdf_loads_with_the_requested_joint_count(tmp_path):
     p = tmp_path / "c.urdf"
     p.write_text(chain_urdf(12))
     assert RobotModel.from_urdf(p).n == 12
+
+
+def test_the_kernels_benchmark_runs_and_splits_the_step_by_its_path():
+    """python -m hil.bench.kernels (not in hil bench's table): it runs, says which path the
+    plant's substep took, and its overhead is the step minus five substeps of that path."""
+    import shutil
+    from hil.bench.kernels import bench_kernels
+
+    out = bench_kernels(quick=True)
+    shim = shutil.which("g++") is not None
+    assert out["path"] == ("shim" if shim else "bindings")
+    med = {k: v["median"] for k, v in out.items() if isinstance(v, dict)}
+    assert all(v > 0 for v in med.values()), med
+    sub = (med["tanh_us"] + med["substep_shim_us"]) if shim else (
+        med["aba_us"] + med["tanh_us"] + med["substep_forces_us"] + med["euler_update_us"])
+    assert out["step_overhead_us"] == round(med["plant_step_us"] - 5 * sub, 2)
+    assert ("shim_aba_us" in med) == shim
