@@ -201,7 +201,11 @@ def shim():
     if _loaded is not _UNSET:
         return _loaded
     mod = None
-    if os.environ.get(DISABLE_ENV, "1") != "0":
+    flag = os.environ.get(DISABLE_ENV, "")
+    if flag not in ("", "0", "1"):
+        print(f"pinocchio shim: {DISABLE_ENV}={flag!r} is neither 0 (off) nor 1 (on); using "
+              "the shim", file=sys.stderr, flush=True)
+    if flag != "0":
         d = cache_dir()
         tmp = None
         try:

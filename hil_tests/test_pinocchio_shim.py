@@ -89,6 +89,15 @@ _PROBE = ("from hil_config.schema import from_dict\n"
           "print(make_cores(from_dict({})).plant._aba is None)\n")
 
 
+@needs_gxx
+def test_a_bad_switch_value_is_named_and_the_shim_used():
+    r = _python(_PROBE, {P.DISABLE_ENV: "no"})
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "False"
+    assert r.stderr.splitlines() == ["pinocchio shim: HIL_PINOCCHIO_SHIM='no' is neither 0 "
+                                     "(off) nor 1 (on); using the shim"]
+
+
 def test_turned_off_the_plant_uses_the_bindings_quietly():
     r = _python(_PROBE, {P.DISABLE_ENV: "0"})
     assert r.returncode == 0, r.stderr
