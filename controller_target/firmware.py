@@ -27,6 +27,7 @@ import time
 import numpy as np
 
 from hil_config.schema import Config, ConfigError, joint_vector
+from hil_jit.numpy_loops import tanh_loop
 from hil_timing.stats import BoundedLog
 from hil_timing.ticks import nearest_ticks
 from robot_model import RobotModel
@@ -58,6 +59,7 @@ log = logging.getLogger("controller")
 INIT_FRAMES = 3           # valid frames INIT_CHECK wants before READY
 AUTO_RTT_FRAMES = 20      # round trips whose median sets the 'auto' Smith delay
 # the states the tick tests, as module constants (an Enum member lookup costs ~80 ns)
+_NO_LOOP = np.zeros(0, dtype=np.int64)   # law_dynamics: the caller computes the tanh
 _BOOT, _INIT_CHECK, _RUNNING, _HOLD, _ESTOP = (State.BOOT, State.INIT_CHECK, State.RUNNING,
                                                State.HOLD, State.ESTOP)
 LINK_EVENTS = {"link_lost": Event.LINK_LOST, "stale": Event.STALE_DATA,
@@ -188,6 +190,13 @@ class Firmware:
         # the law's Pinocchio terms inside its kernel (kernels.law_dynamics), through the
         # shim (hil_jit.pinocchio) on the nominal model; None: through the bindings
         self._dynk = None if self._dyn.shim is None else self._dyn.shim.table
+        # and the friction compensation's velocity and numpy's tanh (hil_jit.numpy_loops)
+        tanh = tanh_loop(n) if self._dynk is not None and self.friction_p is not None else None
+        self._tanh_loop = tanh   # (owns what the table points to)
+        self._tanhk = _NO_LOOP if tanh is None else tanh.table
+        fp = self.friction_p
+        self._error_gain = fp.error_gain_per_s if fp is not None else 0.0
+        self._smoothing = fp.smoothing_rad_s if fp is not None else 1.0
         # tracking metrics as running sums (bounded, whatever the run length); the whole
         # per-tick series only when asked for (tests, offline analysis)
         self.tracking = TrackingAccumulator(n, self.T)
@@ -701,16 +710,17 @@ class Firmware:
             mode |= K.CT
         if self._kf_on:
             mode |= K.COULOMB
-        if mode & K.FRICTION:
-            fp = self.friction_p
-            _velocity_into(q_ref, q_fb, qd_ref, fp.error_gain_per_s, fp.smoothing_rad_s, self._vc,
+        tanh = self._tanhk
+        if mode & K.FRICTION and tanh is _NO_LOOP:
+            _velocity_into(q_ref, q_fb, qd_ref, self._error_gain, self._smoothing, self._vc,
                            self._u)
             np.tanh(self._u, out=self._th)   # numpy's tanh (kernels.py)
         tau, duty = np.empty(n), np.empty(n)
-        if self._dynk is not None:   # the Pinocchio terms in the kernel, as below
+        if self._dynk is not None:   # the Pinocchio terms (and the tanh) in the kernel, as below
             status = K.law_dynamics(self.w, self.p, self.s, self._tp, self._gp, self.q, q_ref,
                                     qd_ref, qdd_ref if ct else self._zero, q_fb, qd_fb, tau,
-                                    duty, mode, self._dynk)
+                                    duty, mode, self._dynk, tanh, self._error_gain,
+                                    self._smoothing)
         else:
             ct_ff = g_fb = self._zero
             if ct:

@@ -26,7 +26,9 @@ one definition each. Every kernel performs the numpy code's IEEE operations in i
 (no fastmath, nothing reassociated): the compiled firmware is bit-identical to the numpy
 one (hil_tests/controller_target/test_kernels.py; the reference traces hold the closed loop
 to it). ``np.tanh`` stays numpy's (compiled code would call libm's, which differs from
-numpy's SIMD one in the last bit), and so do the exponentials, computed once per period
+numpy's SIMD one in the last bit): ``law_dynamics`` and the Smith model's ``_advance_shim``
+call numpy's own loop (hil_jit.numpy_loops) where it is available, else the firmware calls
+``np.tanh`` between the kernels. The exponentials stay numpy's too, computed once per period
 length (the velocity filter's alpha, the thermal decay).
 
 The kernels work on the firmware's work array ``w`` (ROWS, n): the state carried from tick
@@ -47,10 +49,12 @@ import math
 from hil_jit import compiling_notice, jit, numba
 from hil_jit.pinocchio import shim_gravity, shim_rnea
 from controller_target.control.feedforward import coulomb_nm
+from hil_jit.numpy_loops import np_tanh
 from controller_target.control.friction import _velocity_into, compensation_nm, table_gain
 from controller_target.control.pd import pd_torque
-from controller_target.control.smith import _euler_into, _net_torque_into, _predict, _substep_shim
-from controller_target.reference import _lerp_into
+from controller_target.control.smith import (_advance_shim, _euler_into, _net_torque_into, _predict,
+                                             _substep_shim)
+from controller_target.reference import _lerp_into, _quintic_rows
 from controller_target.hal.encoder import counts_into, unwrap_into
 from controller_target.hal.pwm import timer_count
 from controller_target.hal.velocity import filtered_velocity
@@ -172,13 +176,19 @@ def law(w, p, s, tp, gp, q, q_ref, qd_ref, q_fb, qd_fb, ct_ff, g_fb, tau, duty,
 
 @jit
 def law_dynamics(w, p, s, tp, gp, q, q_ref, qd_ref, qdd_ref, q_fb, qd_fb, tau, duty,
-                 mode: int, dyn) -> int:
+                 mode: int, dyn, tanh, error_gain: float, smoothing: float) -> int:
     """:func:`law` with its Pinocchio terms computed here, through the shim
     (hil_jit.pinocchio: the bindings' functions, their results bit for bit): with ``CT`` the
     feed-forward ``rnea(q_ref, qd_ref, qdd_ref)`` (minus ``g(q_ref)`` with ``GRAVITY``, as
     ``rne_nominal(include_gravity=False)``), with ``GRAVITY`` ``g(q_fb)``. ``dyn``: the
-    shim's table (hil_jit.pinocchio.Dynamics.table: its handle and functions)."""
+    shim's table (hil_jit.pinocchio.Dynamics.table: its handle and functions). With
+    ``FRICTION`` and ``tanh`` numpy's tanh loop (hil_jit.numpy_loops: its table; empty: the
+    caller did this) the compensation's velocity first, as the firmware's numpy code:
+    ``_velocity_into`` (``error_gain``, ``smoothing``) then ``np.tanh(U, out=TH)``."""
     n = q.shape[0]
+    if mode & FRICTION and tanh.shape[0] > 0:
+        _velocity_into(q_ref, q_fb, qd_ref, error_gain, smoothing, w[VC], w[U])
+        np_tanh(tanh, w[U], w[TH])
     for j in range(n):   # contiguous copies: the shim reads plain arrays
         w[IN_Q, j] = q_ref[j]
         w[IN_QD, j] = qd_ref[j]
@@ -244,7 +254,7 @@ SIGNATURES = {
     _velocity_into: [(_A, _A, _A, _F, _F, _A, _A)],     # v_c and v_c / v_s into w rows
     law: [(_W, _W, _A, _A, _A, _A, _A, _A, _A, _A, _A, _A, _A, _A, _I)],
     finish: [(_W, _W, _A, _A, _A, _A, _A)],
-    law_dynamics: [(_W, _W, _A, _A, _A, _A, _A, _A, _A, _A, _A, _A, _A, _I, _L)],
+    law_dynamics: [(_W, _W, _A, _A, _A, _A, _A, _A, _A, _A, _A, _A, _A, _I, _L, _L, _F, _F)],
     put_row: [(_W, _I, _F, _A, _A)],
     any_nonzero: [(_A,), (_RA,)],                      # duties; a frame's torques
     actuate: [(_W, _W, _A, _A, _B)],
@@ -252,9 +262,11 @@ SIGNATURES = {
     _net_torque_into: [(_A, _A, _RA, _A, _A, _A, _A)],
     _euler_into: [(_A, _A, _A, _F, _F, _A)],
     _substep_shim: [(_A, _A, _A, _RA, _A, _A, _A, _A, _A, _F, _F, _L)],
+    _advance_shim: [(_A, _A, _A, _RA, _A, _A, _A, _A, _A, _F, _F, _I, _L, _L)],
     _predict: [(_A, _A, _W, _W, _I, _I, _F, _F, _A, _A, _A, _A)],
     # the plan's samples (reference.py), jtraj's (C) and a Cartesian move's (any layout)
     _lerp_into: [(_W, _W, _W, _I, _F, _A, _A, _A), (_W2, _W2, _W2, _I, _F, _A, _A, _A)],
+    _quintic_rows: [(_A, _A, _A, _A, _A, _A, _A, _F, _F, _F, _I, _I, _W, _W, _W)],   # its blocks
     # the checks' fast tests, as the fault path calls them (check_soft_limits, check_torque,
     # check_temperature): compiled now, not on the tick of the first fault
     within: [(_A, _A, _A)],

@@ -16,7 +16,8 @@ passes near a singularity, beyond a joint limit, or jumps branches.
 
 Each move is sampled on a grid of at most ``sample_period_s`` (the control period by
 default) with ``robot_model.trajectory.jtraj``, a block of ``BLOCK_ROWS`` grid points at a
-time when :meth:`sample` first needs it (``jtraj_rows``: the same values bit for bit), so
+time when :meth:`sample` first needs it (``_quintic_rows``: ``jtraj_rows`` compiled, the same
+values bit for bit), so
 that building a plan costs no more than a few tens of microseconds: the firmware builds one
 on its tick thread at every start, and a whole plan sampled at once took 1.5-5 ms, an
 overrun at every repeat of the scenario. :meth:`sample` interpolates linearly between grid
@@ -69,7 +70,29 @@ def _lerp_into(Q, QD, QDD, k: int, w: float, q, qd, qdd) -> None:
         qdd[j] = QDD[k, j] + w * (QDD[k + 1, j] - QDD[k, j])
 
 
-BLOCK_ROWS = 64   # grid points a move samples at a time (64 ms at 1 kHz: ~15 us)
+@jit
+def _quintic_rows(A, B, C, E, qa, qf, t, knot0: float, dur: float, T2: float, lo: int, hi: int,
+                  Q, QD, QDD) -> None:
+    """Rows ``lo:hi`` of a rest-to-rest quintic move into ``Q``, ``QD``, ``QDD``:
+    ``robot_model.trajectory.jtraj_rows`` compiled, the same IEEE operations in its order
+    (``_quintic``'s polynomials in ``s = (t - knot0) / dur`` with its coefficients ``A``..``E``,
+    ``T = dur``, ``T2 = T ** 2``; the end ``s == 1`` made exact), so the same values bit for
+    bit. As numpy, a block cost 40 us in a tight loop and 200-400 us on the realtime tick
+    thread (cold caches), every 64 ms."""
+    n = qa.shape[0]
+    for i in range(lo, hi):
+        s = (t[i] - knot0) / dur
+        for j in range(n):
+            if s == 1.0:
+                Q[i, j], QD[i, j], QDD[i, j] = qf[j], 0.0, 0.0
+                continue
+            a, b, c, e = A[j], B[j], C[j], E[j]
+            Q[i, j] = (((a * s + b) * s + c) * s * s + e) * s + qa[j]
+            QD[i, j] = (((5.0 * a * s + 4.0 * b) * s + 3.0 * c) * s * s + e) / dur
+            QDD[i, j] = ((20.0 * a * s + 12.0 * b) * s + 6.0 * c) * s / T2
+
+
+BLOCK_ROWS = 64   # grid points a move samples at a time (64 ms at 1 kHz: ~1 us compiled)
 
 
 class _Samples:
@@ -82,6 +105,19 @@ class _Samples:
         self._ends = ends   # (q0, q1) of a lazy jtraj move; None: every row is there
         blocks = -(-t_s.shape[0] // BLOCK_ROWS)
         self._filled = np.zeros(blocks, dtype=bool) if ends is not None else None
+        if ends is not None:   # jtraj_rows' coefficients (robot_model.trajectory._quintic)
+            from robot_model.trajectory import quintic_coefficients
+
+            q0, q1 = ends
+            zero = np.zeros(q0.shape[0])
+            self._knot0, dur = float(t_s[0]), t_s[-1] - t_s[0]
+            self._dur, self._t2 = float(dur), float(dur) ** 2
+            self._coef = quintic_coefficients(q0, q1, zero, zero, float(dur))
+            # writable C arrays: the kernel's one compiled signature (a read-only argument
+            # would compile another on the tick thread)
+            self._qa, self._qf, self._t = (np.array(q0, dtype=np.float64),
+                                           np.array(q1, dtype=np.float64),
+                                           np.array(t_s, dtype=np.float64))
 
     @classmethod
     def quintic(cls, q0: np.ndarray, q1: np.ndarray, t_s: np.ndarray) -> "_Samples":
@@ -98,12 +134,11 @@ class _Samples:
                 self._fill(b)
 
     def _fill(self, b: int) -> None:
-        from robot_model.trajectory import jtraj_rows
-
+        """Block ``b``: ``jtraj_rows(q0, q1, t_s, lo, hi)`` (``_quintic_rows``, compiled)."""
         lo = b * BLOCK_ROWS
         hi = min(lo + BLOCK_ROWS, self.t_s.shape[0])
-        q0, q1 = self._ends
-        self.q[lo:hi], self.qd[lo:hi], self.qdd[lo:hi] = jtraj_rows(q0, q1, self.t_s, lo, hi)
+        _quintic_rows(*self._coef, self._qa, self._qf, self._t, self._knot0, self._dur,
+                      self._t2, lo, hi, self.q, self.qd, self.qdd)
         self._filled[b] = True
 
     def whole(self) -> "_Samples":

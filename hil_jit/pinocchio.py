@@ -282,33 +282,7 @@ def dynamics_for(model) -> "Dynamics | None":
         return None
 
 
-from numba.extending import intrinsic  # noqa: E402  (numba imported through hil_jit above)
-
-_types = numba.types
-
-
-def _pointers_call(fn, *args):
-    """The (signature, codegen) of an intrinsic that calls the C function at address ``fn``
-    with ``args`` (integers: a handle and arrays' ``.ctypes.data``) as pointers."""
-    sig = _types.void(fn, *args)
-
-    def codegen(context, builder, signature, values):
-        from llvmlite import ir
-        ptr = ir.IntType(8).as_pointer()
-        fnty = ir.FunctionType(ir.VoidType(), [ptr] * len(args))
-        target = builder.inttoptr(values[0], fnty.as_pointer())
-        builder.call(target, [builder.inttoptr(a, ptr) for a in values[1:]])
-    return sig, codegen
-
-
-@intrinsic
-def _call5(typingctx, fn, handle, a, b, c, out):
-    return _pointers_call(fn, handle, a, b, c, out)
-
-
-@intrinsic
-def _call3(typingctx, fn, handle, a, out):
-    return _pointers_call(fn, handle, a, out)
+from hil_jit.ccall import call3 as _call3, call5 as _call5  # noqa: E402
 
 
 # In a kernel, on C-contiguous float64 arrays of nv values (the kernels pass their own rows

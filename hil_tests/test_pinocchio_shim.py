@@ -59,7 +59,7 @@ def _plant_run(shim: bool, overrides: dict | None = None) -> np.ndarray:
     run_lockstep(cfg, 0.5, on_step=lambda k, frame, cmd: duties.append(cmd.duty))
     plant = make_cores(cfg).plant
     if not shim:
-        plant._aba = None
+        plant._aba, plant._one_call = None, False
     plant.set_drives(True)
     rows = []
     for i, d in enumerate(duties):
@@ -188,7 +188,7 @@ def test_law_dynamics_is_the_law_with_the_bindings_terms(mode):
         fw.w[:] = w0
         tau1, duty1 = np.empty(n), np.empty(n)
         s1 = CK.law_dynamics(fw.w, fw.p, fw.s, fw._tp, fw._gp, q, q_ref, qd_ref, qdd_ref, q_fb,
-                             qd_fb, tau1, duty1, m, fw._dynk)
+                             qd_fb, tau1, duty1, m, fw._dynk, np.zeros(0, np.int64), 0.0, 1.0)
         assert s0 == s1
         assert np.array_equal(_bits(fw.w[CK.FF]), _bits(ff0))
         assert np.array_equal(_bits(tau1), _bits(tau0)) and np.array_equal(_bits(duty1),

@@ -34,6 +34,7 @@ import pinocchio as pin
 from hil_config.schema import Config, joint_vector
 from robot_model import RobotModel
 
+from hil_jit.numpy_loops import TABLE_SIZE, tanh_loop
 from hil_jit.pinocchio import dynamics_for
 from plant_server import kernels as K
 from plant_server.actuator import Actuator, ActuatorParams
@@ -44,6 +45,7 @@ from plant_server.stops import StopParams, stop_torque
 # Bounds used to skip the end-stop check when no joint can reach a stop within a step.
 _MAX_ACCEL_RAD_S2 = 2000.0
 _STOP_MARGIN_RAD = 1e-3
+_NO_TABLE = np.zeros(TABLE_SIZE, dtype=np.int64)   # friction off: no tanh to call
 
 
 @dataclass(frozen=True)
@@ -202,6 +204,11 @@ class Plant:
         K.compile_kernels(numpy_path=not self._compiled)
         # Pinocchio's ABA for the compiled substep (hil_jit.pinocchio); None: the binding's
         self._aba = dynamics_for(self._pm) if self._compiled else None
+        # with it and numpy's tanh loop (hil_jit.numpy_loops), a whole step is one kernel call
+        tanh = tanh_loop(self.n) if self._aba is not None and self._friction_on else None
+        self._tanh = tanh.table if tanh is not None else None
+        self._tanh_loop = tanh   # (owns what the table points to)
+        self._one_call = self._aba is not None and (tanh is not None or not self._friction_on)
 
     # ------------------------------------------------------------------ API
     def reset(self, q0, qd0=None, seed: int = 0) -> PlantState:
@@ -306,12 +313,19 @@ class Plant:
         results)."""
         w, p, inv_eps = self._w, self._params, self._inv_eps
         self._duty = duty
-        K.fast_begin(w, p, self.v, duty_c, self.drives_enabled, inv_eps)
         sw = min(max(switch, 0), n_sub)
         aba, pm, pd = pin.aba, self._pm, self._pd
         tanh, forces, update = np.tanh, K.substep_forces, K.euler_update
         q, v, u, th, tnet = self.q, self.v, self._u, self._th, self._tnet
         fr = self._friction_on
+        if self._one_call:
+            self.t_s += dt_s
+            if not K.fast_step_shim(w, p, q, v, duty_c, self.drives_enabled, n_sub, sw, fr, h,
+                                    inv_eps, self.p.thermal.ambient_c, self._aba.table,
+                                    self._tanh if fr else _NO_TABLE):
+                self._diverged()
+            return self._finish()
+        K.fast_begin(w, p, self.v, duty_c, self.drives_enabled, inv_eps)
         if self._aba is not None:
             one, dyn = K.substep_shim, self._aba.table
             for s in range(n_sub):
@@ -340,6 +354,15 @@ class Plant:
         aba, pm, pd = pin.aba, self._pm, self._pd
         q, v, u, th, tnet = self.q, self.v, self._u, self._th, self._tnet
         shim = self._aba
+        if self._one_call:
+            if 0 <= switch < n_sub:
+                self._duty = duty
+            self.t_s += dt_s
+            if not K.general_step_shim(w, p, q, v, duty_c, switch, enabled, lag, decay, braked,
+                                       n_sub, fr, stops, h, inv_eps, self.p.thermal.ambient_c,
+                                       shim.table, self._tanh if fr else _NO_TABLE):
+                self._diverged()
+            return self._finish()
         K.general_begin(w, p, v, lag, inv_eps)
         for s in range(n_sub):
             if s == switch:

@@ -15,8 +15,15 @@ each kernel loops over the joints and performs exactly the numpy code's IEEE ope
 its order (no fastmath, nothing reassociated), so the compiled plant is bit-identical to the
 numpy one (hil_tests/plant_server/test_kernels.py; the reference traces hold the whole loop
 to it). Two functions stay numpy's because compiled code would call the C library's
-version, which differs from numpy's SIMD one in the last bit: ``np.tanh`` (once per substep,
-by the caller) and the thermal decay ``np.exp(-dt / tau_th)`` (once per step length).
+version, which differs from numpy's SIMD one in the last bit: ``np.tanh`` (once per substep)
+and the thermal decay ``np.exp(-dt / tau_th)`` (once per step length, by the caller).
+
+With the Pinocchio shim (hil_jit.pinocchio) and numpy's own tanh loop (hil_jit.numpy_loops:
+the function numpy calls for ``np.tanh``, called from compiled code), a whole step is one
+call, ``fast_step_shim`` or ``general_step_shim``: the same kernels in the same order as the
+loop of calls above, without returning to Python per substep. Without either, ``Plant.step``
+runs that loop (``np.tanh`` from Python), with the same results bit for bit
+(hil_tests/test_numpy_loops.py, hil_tests/test_pinocchio_shim.py).
 
 The kernels work on ``q``, ``v``, ``tnet`` (n,) (arrays of their own: Pinocchio's binding
 takes them 0.5 us faster than views), the work array ``w`` (ROWS, n) with the rest of the
@@ -33,6 +40,7 @@ import math
 import numpy as np
 
 from hil_jit import compiling_notice, jit, numba
+from hil_jit.numpy_loops import np_tanh
 from hil_jit.pinocchio import shim_aba
 from plant_server import actuator as _actuator, friction as _friction, stops as _stops
 from plant_server.actuator import current_command, lag_step
@@ -202,6 +210,42 @@ def substep_shim(w, p, q, v, tau_row: int, friction: bool, stops: bool, h: float
 
 
 @jit
+def fast_step_shim(w, p, q, v, duty, enabled: bool, n_sub: int, switch: int, friction: bool,
+                   h: float, inv_eps: float, ambient: float, dyn, tanh) -> bool:
+    """A whole step of the fast path in one call: :func:`fast_begin`, ``n_sub`` substeps
+    (numpy's ``np.tanh`` through its own loop, hil_jit.numpy_loops, ``tanh`` its table; then
+    :func:`substep_shim`), :func:`fast_end`; False if diverged. The same operations, in the
+    same order, as ``Plant._step_fast``'s loop of calls."""
+    fast_begin(w, p, v, duty, enabled, inv_eps)
+    u, th = w[U], w[TH]
+    for s in range(n_sub):
+        if friction:
+            np_tanh(tanh, u, th)
+        substep_shim(w, p, q, v, TAU_OLD if s < switch else TAU_NEW, friction, False, h,
+                     inv_eps, dyn)
+    return fast_end(w, p, q, v, n_sub, switch, ambient)
+
+
+@jit
+def general_step_shim(w, p, q, v, duty, switch: int, enabled: bool, lag: bool, decay: float,
+                      braked: bool, n_sub: int, friction: bool, stops: bool, h: float,
+                      inv_eps: float, ambient: float, dyn, tanh) -> bool:
+    """A whole step of the general path in one call (``Plant._step_general``'s loop of
+    calls): :func:`general_begin`, per substep :func:`general_drive` then (not braked)
+    numpy's tanh and :func:`substep_shim`, :func:`general_end`; False if diverged."""
+    general_begin(w, p, v, lag, inv_eps)
+    u, th = w[U], w[TH]
+    for s in range(n_sub):
+        general_drive(w, p, v, duty, s == switch, enabled, lag, decay, braked)
+        if braked:
+            continue
+        if friction:
+            np_tanh(tanh, u, th)
+        substep_shim(w, p, q, v, TAU, friction, stops, h, inv_eps, dyn)
+    return general_end(w, p, q, v, n_sub, ambient)
+
+
+@jit
 def fast_end(w, p, q, v, n_sub: int, switch: int, ambient: float) -> bool:
     """The fast path's step: False if diverged (nothing else done), else the means (weights
     ``switch / n_sub`` and the rest), the winding temperature and the state rows."""
@@ -254,6 +298,11 @@ SIGNATURES = {
     substep_shim: [(_W, _W, _A, _A, numba.int64, numba.boolean, numba.boolean, _F, _F,
                     numba.int64[::1])],
     fast_end: [(_W, _W, _A, _A, numba.int64, numba.int64, _F)],
+    fast_step_shim: [(_W, _W, _A, _A, d, numba.boolean, numba.int64, numba.int64,
+                      numba.boolean, _F, _F, _F, numba.int64[::1], numba.int64[::1]) for d in (_A, _D)],
+    general_step_shim: [(_W, _W, _A, _A, d, numba.int64, numba.boolean, numba.boolean, _F,
+                         numba.boolean, numba.int64, numba.boolean, numba.boolean, _F, _F, _F,
+                         numba.int64[::1], numba.int64[::1]) for d in (_A, _D)],
     general_end: [(_W, _W, _A, _A, numba.int64, _F)],
     command: [(_W, _W, _A, numba.boolean), (_W, _W, _D, numba.boolean)],
 }

@@ -60,14 +60,23 @@ def time_vector(t: Any, name: str = "t") -> np.ndarray:
     return tv
 
 
-def _quintic(qa: np.ndarray, qb: np.ndarray, va: np.ndarray, vb: np.ndarray, T: float,
-             s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One quintic segment evaluated at s (M,); returns q, qd, qdd, each (M, n)."""
+def quintic_coefficients(qa: np.ndarray, qb: np.ndarray, va: np.ndarray, vb: np.ndarray,
+                         T: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The coefficients (A, B, C, E), each (n,), of a quintic segment from ``qa`` at ``va``
+    to ``qb`` at ``vb`` over ``T``, at rest in acceleration at both ends:
+    ``q(s) = (((A s + B) s + C) s^2 + E) s + qa``."""
     dq = qb - qa
     A = 6.0 * dq - 3.0 * (va + vb) * T
     B = -15.0 * dq + (8.0 * va + 7.0 * vb) * T
     C = 10.0 * dq - (6.0 * va + 4.0 * vb) * T
     E = va * T
+    return A, B, C, E
+
+
+def _quintic(qa: np.ndarray, qb: np.ndarray, va: np.ndarray, vb: np.ndarray, T: float,
+             s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One quintic segment evaluated at s (M,); returns q, qd, qdd, each (M, n)."""
+    A, B, C, E = quintic_coefficients(qa, qb, va, vb, T)
     s = s[:, None]
     q = (((A * s + B) * s + C) * s * s + E) * s + qa
     qd = (((5.0 * A * s + 4.0 * B) * s + 3.0 * C) * s * s + E) / T

@@ -66,6 +66,7 @@ from typing import Any
 import numpy as np
 
 from hil_jit import jit
+from hil_jit.numpy_loops import np_tanh, tanh_loop
 from hil_jit.pinocchio import dynamics_for, shim_aba
 
 from controller_target.hal import ParameterError, joint_array, set_frozen, whole_number
@@ -163,6 +164,16 @@ def _substep_shim(q, qd, u, b, c_pos, c_neg, tau, net, a, h: float, inv_eps: flo
 
 
 @jit
+def _advance_shim(q, qd, u, b, c_pos, c_neg, tau, net, a, h: float, inv_eps: float,
+                  substeps: int, dyn, tanh) -> None:
+    """``advance``'s loop in one call: per substep numpy's ``np.tanh(u, out=u)`` through its
+    own loop (hil_jit.numpy_loops; ``tanh`` its table) and :func:`_substep_shim`."""
+    for _ in range(substeps):
+        np_tanh(tanh, u, u)
+        _substep_shim(q, qd, u, b, c_pos, c_neg, tau, net, a, h, inv_eps, dyn)
+
+
+@jit
 def _predict(q, qd, hist_q, hist_qd, i: int, whole: int, frac: float, drift: float, q_m, qd_m,
              q_fb, qd_fb) -> None:
     """SmithPredictor.update's bookkeeping after the model's step (``q``, ``qd`` its state,
@@ -228,6 +239,8 @@ class NominalDynamics:
         #: the shim (hil_jit.pinocchio) on the same model, None without it: ``advance`` and
         #: the firmware's law kernel call Pinocchio through it
         self.shim = dynamics_for(pin_model) if pin_model is not None else None
+        #: numpy's tanh loop for ``advance``'s kernel (hil_jit.numpy_loops), with the shim
+        self._tanh = tanh_loop(self.n) if self.shim is not None else None
         if pin_model is not None:
             import pinocchio as pin
 
@@ -274,6 +287,10 @@ class NominalDynamics:
         b, c_pos, c_neg = self.viscous_nms_rad, self.coulomb_pos_nm, self.coulomb_neg_nm
         u = qd * inv_eps
         net = np.empty(qd.shape)
+        if self._tanh is not None:
+            _advance_shim(q, qd, u, b, c_pos, c_neg, tau, net, np.empty(qd.shape), h, inv_eps,
+                          substeps, self.shim.table, self._tanh.table)
+            return q, qd
         if self.shim is not None:
             a, dyn = np.empty(qd.shape), self.shim.table
             for _ in range(substeps):

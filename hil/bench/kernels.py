@@ -6,15 +6,20 @@
 * ``plant_step_us``: one ``Plant.step`` (the first 250 ms from the default pose: the arm
   sags onto a stop after 0.7 s);
 * ``plant_step_stop_us``: the same on the general path (a joint resting on its stop);
-* ``path``: ``"shim"`` (a substep is ``np.tanh`` and one ``substep_shim`` call, the ABA
-  through hil_jit.pinocchio) or ``"bindings"`` (the shim not available: ``np.tanh``,
-  ``substep_forces``, ``pinocchio.aba``, ``euler_update``);
+* ``path``: ``"one call"`` (the step's substeps in one ``fast_step_shim`` call: numpy's tanh
+  through its own loop, hil_jit.numpy_loops, and the ABA through hil_jit.pinocchio), ``"shim"``
+  (numpy's loop not available: a substep is ``np.tanh`` and one ``substep_shim`` call) or
+  ``"bindings"`` (the shim not available: ``np.tanh``, ``substep_forces``, ``pinocchio.aba``,
+  ``euler_update``);
+* ``plant_step_substeps_us`` (one-call path only): the same step as the shim path's loop of
+  calls from Python, in the same run;
 * ``aba_us``: one ``pinocchio.aba`` call through the bindings; ``shim_aba_us``: one through
   the shim from compiled code (Pinocchio's own work; shim path only);
 * ``tanh_us``, ``substep_shim_us`` (shim path), ``substep_forces_us``, ``euler_update_us``:
   the other calls of a substep;
 * ``step_overhead_us``: the step's other calls (reach check, drives, means, state copy):
-  the step minus five substeps of its path;
+  the step minus five substeps of its path (on the one-call path: the step minus five of
+  Pinocchio's ABAs, i.e. everything that is not Pinocchio);
 * ``aba_share_pct``: the part of the step that is Pinocchio's own ABA (the shim's, or the
   bindings' call on the bindings path).
 
@@ -84,6 +89,17 @@ def bench_kernels(quick: bool = False) -> dict:
         # the loop inside one compiled call: per ABA, nothing of Python's
         calls["shim_aba_us"] = lambda: aba_loop(shim.table, q, v, tnet, a, loops)
     steps = {"plant_step_us": batch(q0, 0.0), "plant_step_stop_us": batch(q_stop, v_stop)}
+    one_call = plant._one_call
+    if one_call:   # the same steps as a loop of calls from Python, in the same run
+        def substeps(fn):
+            def run() -> None:
+                plant._one_call = False
+                try:
+                    fn()
+                finally:
+                    plant._one_call = True
+            return run
+        steps["plant_step_substeps_us"] = substeps(batch(q0, 0.0))
     series: dict[str, list[float]] = {k: [] for k in (*steps, *calls)}
     for _ in range(runs):
         for name, fn in steps.items():
@@ -97,13 +113,15 @@ def bench_kernels(quick: bool = False) -> dict:
                          "us per call")
            for name, vals in series.items()}
     med = {name: out[name]["median"] for name in series}
-    if shim is not None:
+    if one_call:
+        substep, aba = med["shim_aba_us"], med["shim_aba_us"]
+    elif shim is not None:
         substep, aba = med["tanh_us"] + med["substep_shim_us"], med["shim_aba_us"]
     else:
         substep = (med["aba_us"] + med["tanh_us"] + med["substep_forces_us"]
                    + med["euler_update_us"])
         aba = med["aba_us"]
-    out["path"] = "shim" if shim is not None else "bindings"
+    out["path"] = "one call" if one_call else "shim" if shim is not None else "bindings"
     out["step_overhead_us"] = round(med["plant_step_us"] - 5 * substep, 2)
     out["aba_share_pct"] = round(100 * 5 * aba / med["plant_step_us"], 1)
     return out

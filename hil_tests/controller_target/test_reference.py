@@ -97,6 +97,22 @@ def test_moves_are_sampled_a_block_at_a_time_bit_for_bit():
     assert (move.q == tr.q).all() and (move.qd == tr.qd).all() and (move.qdd == tr.qdd).all()
 
 
+def test_the_compiled_block_fill_is_jtraj_on_random_moves_to_the_bit():
+    """_quintic_rows (the sampler's kernel) against jtraj itself over whole random moves of
+    several lengths and grids, ends included (s == 1 made exact)."""
+    from controller_target.reference import _Samples
+    from robot_model.trajectory import jtraj
+
+    rng = np.random.default_rng(5)
+    for n, dur, h in ((6, 1.5, 1e-3), (6, 0.0731, 1e-3), (3, 4.0, 2.5e-3), (1, 0.2, 1e-4)):
+        q0, q1 = rng.normal(0.0, 1.0, n), rng.normal(0.0, 1.0, n)
+        t = np.linspace(0.3, 0.3 + dur, int(round(dur / h)) + 1)
+        tr = jtraj(q0, q1, t)
+        got = _Samples.quintic(q0, q1, t).whole()
+        for a, b in ((got.q, tr.q), (got.qd, tr.qd), (got.qdd, tr.qdd)):
+            assert (a.view(np.uint64) == b.view(np.uint64)).all()
+
+
 def test_remaining_from_replans_to_the_waypoints_left():
     p = plan()
     q_now = np.array([0.3, 0.1, -1.4, 0.2, -0.3, 0.2])

@@ -73,10 +73,45 @@ def test_the_kernels_benchmark_runs_and_splits_the_step_by_its_path():
 
     out = bench_kernels(quick=True)
     shim = shutil.which("g++") is not None
-    assert out["path"] == ("shim" if shim else "bindings")
+    assert out["path"] == ("one call" if shim else "bindings")   # numpy >= 1.24: its loops
     med = {k: v["median"] for k, v in out.items() if isinstance(v, dict)}
     assert all(v > 0 for v in med.values()), med
-    sub = (med["tanh_us"] + med["substep_shim_us"]) if shim else (
+    sub = med["shim_aba_us"] if shim else (
         med["aba_us"] + med["tanh_us"] + med["substep_forces_us"] + med["euler_update_us"])
     assert out["step_overhead_us"] == round(med["plant_step_us"] - 5 * sub, 2)
-    assert ("shim_aba_us" in med) == shim
+    assert ("shim_aba_us" in med) == shim == ("plant_step_substeps_us" in med)
+
+
+def test_the_tick_parts_benchmark_takes_a_realtime_tick_apart():
+    """python -m hil.bench.tick_parts (a realtime session, the controller in its process,
+    timers around the loop's parts): every part was timed on most ticks, the parts nest
+    (a tick's sense and control within the tick), and the loop's own compute figure is
+    there. In a subprocess: the tick thread takes the realtime CPU and its scheduling."""
+    import json
+    import subprocess
+    import sys
+
+    from hil_tests.programs import REPO
+
+    r = subprocess.run([sys.executable, "-m", "hil.bench.tick_parts", "--seconds", "4",
+                        "--json"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["seconds"] == 4 and out["ticks"] > 2500
+    for part in ("receive", "tick", "sense", "control"):
+        assert out[part]["count"] > 1500 and 0 < out[part]["p50"] <= out[part]["max"], out[part]
+    assert out["trajectory"]["count"] > 150 and out["fill"]["count"] >= 1
+    assert out["sense"]["p50"] + out["control"]["p50"] <= out["tick"]["p50"] * 1.5
+    assert out["compute"]["count"] == out["ticks"]
+
+
+def test_the_tick_parts_benchmark_refuses_a_bad_length():
+    import subprocess
+    import sys
+
+    from hil_tests.programs import REPO
+
+    r = subprocess.run([sys.executable, "-m", "hil.bench.tick_parts", "--seconds", "0.5"],
+                       cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--seconds 0.5: expected 3 .. 3600" in r.stderr
+    assert "Traceback" not in r.stderr
