@@ -452,8 +452,7 @@ class Firmware:
         if self.sm.state is State.RUNNING and self.plan is not None:
             # the sample now and the acceleration one task period ahead: the jerk in between
             tp, period = t_s - self.plan_t0, self.rates["trajectory"].period_s
-            q, qd, qdd = self.plan.sample(tp)
-            self._traj = (t_s, q, qd, qdd, (self.plan.sample(tp + period)[2] - qdd) / period)
+            self._traj = (t_s, *self.plan.sample_with_jerk(tp, period))
 
     def _plan_from_here(self) -> None:
         sc = self.cfg.scenario

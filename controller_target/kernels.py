@@ -54,7 +54,7 @@ from controller_target.control.friction import _velocity_into, compensation_nm, 
 from controller_target.control.pd import pd_torque
 from controller_target.control.smith import (_advance_shim, _euler_into, _net_torque_into, _predict,
                                              _substep_shim)
-from controller_target.reference import _lerp_into, _quintic_rows
+from controller_target.reference import _lerp_into, _lerp_jerk_into, _quintic_rows
 from controller_target.hal.encoder import counts_into, unwrap_into
 from controller_target.hal.pwm import timer_count
 from controller_target.hal.velocity import filtered_velocity
@@ -266,6 +266,8 @@ SIGNATURES = {
     _predict: [(_A, _A, _W, _W, _I, _I, _F, _F, _A, _A, _A, _A)],
     # the plan's samples (reference.py), jtraj's (C) and a Cartesian move's (any layout)
     _lerp_into: [(_W, _W, _W, _I, _F, _A, _A, _A), (_W2, _W2, _W2, _I, _F, _A, _A, _A)],
+    _lerp_jerk_into: [(_W, _W, _W, _I, _F, _I, _F, _F, _A, _A, _A, _A),
+                      (_W2, _W2, _W2, _I, _F, _I, _F, _F, _A, _A, _A, _A)],
     _quintic_rows: [(_A, _A, _A, _A, _A, _A, _A, _F, _F, _F, _I, _I, _W, _W, _W)],   # its blocks
     # the checks' fast tests, as the fault path calls them (check_soft_limits, check_torque,
     # check_temperature): compiled now, not on the tick of the first fault

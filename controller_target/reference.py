@@ -92,6 +92,26 @@ def _quintic_rows(A, B, C, E, qa, qf, t, knot0: float, dur: float, T2: float, lo
             QDD[i, j] = ((20.0 * a * s + 12.0 * b) * s + 6.0 * c) * s / T2
 
 
+@jit
+def _lerp_jerk_into(Q, QD, QDD, k: int, w: float, k2: int, w2: float, ahead: float, q, qd, qdd,
+                    jerk) -> None:
+    """:func:`_lerp_into` at ``(k, w)``, and ``jerk = (qdd2 - qdd) / ahead`` with ``qdd2``
+    the acceleration at ``(k2, w2)`` (the same operations as two samples and numpy's
+    subtraction and division)."""
+    _lerp_into(Q, QD, QDD, k, w, q, qd, qdd)
+    for j in range(q.shape[0]):
+        a2 = QDD[k2, j] + w2 * (QDD[k2 + 1, j] - QDD[k2, j])
+        jerk[j] = (a2 - qdd[j]) / ahead
+
+
+def _grid_point(seg, t_s: float) -> tuple[int, float]:
+    """The grid row ``k`` of a move at or before ``t_s`` and the fraction ``w`` to the next."""
+    tau = t_s - seg.t0_s
+    h = seg.t_s[1]  # uniform grid
+    k = min(int(tau / h), len(seg.t_s) - 2)
+    return k, float((tau - seg.t_s[k]) / h)
+
+
 BLOCK_ROWS = 64   # grid points a move samples at a time (64 ms at 1 kHz: ~1 us compiled)
 
 
@@ -284,16 +304,35 @@ class ReferencePlan:
         seg = self.segments[self.segment_index(t_s)]
         if seg.kind == "hold":
             return seg.q0_rad.copy(), zero, zero.copy()
-        tau = t_s - seg.t0_s
-        h = seg.t_s[1]  # uniform grid
-        k = min(int(tau / h), len(seg.t_s) - 2)
-        w = float((tau - seg.t_s[k]) / h)
+        k, w = _grid_point(seg, t_s)
         n = self.q_start_rad.shape[0]
         q, qd, qdd = np.empty(n), np.empty(n), np.empty(n)
         sm = seg.samples
         sm.rows(k)
         _lerp_into(sm.q, sm.qd, sm.qdd, k, w, q, qd, qdd)
         return q, qd, qdd
+
+    def sample_with_jerk(self, t_s: float, ahead_s: float) -> tuple[np.ndarray, ...]:
+        """``sample(t_s)`` and the jerk to the acceleration ``ahead_s`` later:
+        ``(q, qd, qdd, (sample(t_s + ahead_s)[2] - qdd) / ahead_s)``, the same values bit
+        for bit; the firmware's task loop asks this every 10 ms. Both instants inside one
+        move (the common case): one compiled call (``_lerp_jerk_into``), else two samples."""
+        t2 = t_s + ahead_s
+        if self.segments and 0.0 < t_s and t2 < self.total_s:
+            i = self.segment_index(t_s)
+            seg = self.segments[i]
+            if seg.kind != "hold" and self.segment_index(t2) == i:
+                k, w = _grid_point(seg, t_s)
+                k2, w2 = _grid_point(seg, t2)
+                n = self.q_start_rad.shape[0]
+                q, qd, qdd, jerk = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+                sm = seg.samples
+                sm.rows(k)
+                sm.rows(k2)
+                _lerp_jerk_into(sm.q, sm.qd, sm.qdd, k, w, k2, w2, ahead_s, q, qd, qdd, jerk)
+                return q, qd, qdd, jerk
+        q, qd, qdd = self.sample(t_s)
+        return q, qd, qdd, (self.sample(t2)[2] - qdd) / ahead_s
 
     def remaining_from(self, index: int, q_start_rad: Any,
                        start_delay_s: float = 0.0) -> "ReferencePlan":

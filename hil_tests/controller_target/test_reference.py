@@ -113,6 +113,23 @@ def test_the_compiled_block_fill_is_jtraj_on_random_moves_to_the_bit():
             assert (a.view(np.uint64) == b.view(np.uint64)).all()
 
 
+def test_sample_with_jerk_is_two_samples_to_the_bit():
+    """The task loop's one call against what it replaced: sample(t) and
+    (sample(t + a)[2] - qdd) / a, at random instants and at every boundary (before the
+    start, in holds, across a move's end, past the end of the plan)."""
+    p = plan(start_delay_s=0.2)
+    a = 0.01
+    edges = [s.t0_s for s in p.segments] + [p.total_s]
+    ts = list(np.random.default_rng(9).uniform(-0.1, p.total_s + 0.1, 400))
+    ts += [e + d for e in edges for d in (-a, -a / 2, -1e-9, 0.0, 1e-9, a / 2)]
+    for t in ts:
+        q, qd, qdd, jerk = p.sample_with_jerk(float(t), a)
+        q0, qd0, qdd0 = p.sample(float(t))
+        jerk0 = (p.sample(float(t) + a)[2] - qdd0) / a
+        for got, want in ((q, q0), (qd, qd0), (qdd, qdd0), (jerk, jerk0)):
+            assert (np.asarray(got).view(np.uint64) == np.asarray(want).view(np.uint64)).all(), t
+
+
 def test_remaining_from_replans_to_the_waypoints_left():
     p = plan()
     q_now = np.array([0.3, 0.1, -1.4, 0.2, -0.3, 0.2])
