@@ -100,7 +100,7 @@ def test_the_tick_parts_benchmark_takes_a_realtime_tick_apart():
     assert out["seconds"] == 4 and out["ticks"] > 2500
     for part in ("receive", "tick", "sense", "control"):
         assert out[part]["count"] > 1500 and 0 < out[part]["p50"] <= out[part]["max"], out[part]
-    assert out["trajectory"]["count"] > 150 and out["fill"]["count"] >= 1
+    assert out["trajectory"]["count"] > 100 and out["fill"]["count"] >= 1   # 100 Hz, RUNNING
     assert out["sense"]["p50"] + out["control"]["p50"] <= out["tick"]["p50"] * 1.5
     assert out["compute"]["count"] == out["ticks"]
 
