@@ -313,7 +313,7 @@ NUMPY_PATH_SIGNATURES = {
     _friction._viscous_coulomb_into: [(_A, _A, _A, _A, _A, _A)],
     _stops._stop_into: [(_A, _A, _A, _A, _A, _A, _A)],
 }
-COMPILE_S = 3      # a cold compile of SIGNATURES on 2 loaded vCPUs: 2.6 s (a warm load: 0.25 s)
+COMPILE_S = 7      # a cold compile of SIGNATURES on 2 vCPUs: 6.6 s with the one-call steps (2.6 s before)
 _compiled: set[str] = set()
 
 

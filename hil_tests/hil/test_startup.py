@@ -14,6 +14,7 @@ import sys
 import pytest
 
 from hil.runners.launcher import Child
+from plant_server import kernels as PK
 from hil_tests.programs import REPO
 
 PR_CAPBSET_DROP, CAP_DAC_OVERRIDE = 24, 1
@@ -64,7 +65,7 @@ def test_a_cold_start_with_a_read_only_cache_home_runs_and_says_what_it_does(tmp
     compiling = [line for line in lines if line.startswith("plant: compiling")]
     shim = ([f"plant: compiling the Pinocchio shim (first run, ~6 s; cached in {fallback})"]
             if shutil.which("g++") else [])   # (without g++: its own line, tested elsewhere)
-    assert compiling == [f"plant: compiling the plant kernels (first run, ~3 s; cached in "
+    assert compiling == [f"plant: compiling the plant kernels (first run, ~{PK.COMPILE_S} s; cached in "
                          f"{fallback})"] + shim, r.stderr
     assert any(fallback.glob("hil_pinocchio_shim-*.so")) == bool(shim)
     notices = [line for line in lines if line.startswith(("plant: ", "controller: "))]
