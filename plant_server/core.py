@@ -266,6 +266,8 @@ class Plant:
             self._decay_dt = dt_s
         if self._compiled:
             duty_c = np.ascontiguousarray(duty, dtype=np.float64)
+            if not duty_c.flags.writeable:   # (a decoded frame's): the one-call steps are
+                duty_c = duty_c.copy()       # compiled for writable arrays only (cold start)
             if not (lag or braked or stops):
                 return self._step_fast(duty, duty_c, dt_s, n_sub, h, switch_substeps)
             return self._step_general(duty, duty_c, dt_s, n_sub, h, switch_substeps, lag,

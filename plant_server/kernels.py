@@ -298,11 +298,12 @@ SIGNATURES = {
     substep_shim: [(_W, _W, _A, _A, numba.int64, numba.boolean, numba.boolean, _F, _F,
                     numba.int64[::1])],
     fast_end: [(_W, _W, _A, _A, numba.int64, numba.int64, _F)],
-    fast_step_shim: [(_W, _W, _A, _A, d, numba.boolean, numba.int64, numba.int64,
-                      numba.boolean, _F, _F, _F, numba.int64[::1], numba.int64[::1]) for d in (_A, _D)],
-    general_step_shim: [(_W, _W, _A, _A, d, numba.int64, numba.boolean, numba.boolean, _F,
+    # (Plant.step passes them a writable duty: one signature each halves their compile)
+    fast_step_shim: [(_W, _W, _A, _A, _A, numba.boolean, numba.int64, numba.int64,
+                      numba.boolean, _F, _F, _F, numba.int64[::1], numba.int64[::1])],
+    general_step_shim: [(_W, _W, _A, _A, _A, numba.int64, numba.boolean, numba.boolean, _F,
                          numba.boolean, numba.int64, numba.boolean, numba.boolean, _F, _F, _F,
-                         numba.int64[::1], numba.int64[::1]) for d in (_A, _D)],
+                         numba.int64[::1], numba.int64[::1])],
     general_end: [(_W, _W, _A, _A, numba.int64, _F)],
     command: [(_W, _W, _A, numba.boolean), (_W, _W, _D, numba.boolean)],
 }
@@ -313,7 +314,7 @@ NUMPY_PATH_SIGNATURES = {
     _friction._viscous_coulomb_into: [(_A, _A, _A, _A, _A, _A)],
     _stops._stop_into: [(_A, _A, _A, _A, _A, _A, _A)],
 }
-COMPILE_S = 7      # a cold compile of SIGNATURES on 2 vCPUs: 6.6 s with the one-call steps (2.6 s before)
+COMPILE_S = 7      # a cold compile of SIGNATURES on 2 vCPUs: 5.6-7.3 s with the one-call steps (of it 2.6 s; 2.6-4 s before)
 _compiled: set[str] = set()
 
 
