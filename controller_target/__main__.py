@@ -85,7 +85,9 @@ def preload() -> None:
     compiled)."""
     import controller_target.program  # noqa: F401
     from controller_target.kernels import compile_kernels
+    from hil_jit.pinocchio import prefetch
 
+    prefetch()   # the Pinocchio shim (a first run: built, or waited for, meanwhile)
     compile_kernels()
 
 

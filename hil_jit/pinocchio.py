@@ -41,6 +41,7 @@ import subprocess
 import sys
 import sysconfig
 import tempfile
+import threading
 import weakref
 from pathlib import Path
 
@@ -195,11 +196,27 @@ def _build_and_load(d: Path):
         return _load(_build(d))
 
 
+_lock = threading.Lock()   # one build per process: prefetch's thread and the callers
+
+
+def prefetch() -> None:
+    """Start :func:`shim` in a daemon thread, so that a first run builds the shim (g++, in
+    its own process, on the other CPU) while this process compiles its kernels; a later
+    :func:`shim` waits for that build. Nothing if it has been tried already."""
+    if _loaded is _UNSET and os.environ.get(DISABLE_ENV, "") != "0":
+        threading.Thread(target=shim, name="pinocchio-shim-build", daemon=True).start()
+
+
 def shim():
     """The shim module (built or loaded once per process), or None (module docstring)."""
-    global _loaded
     if _loaded is not _UNSET:
         return _loaded
+    with _lock:
+        return _loaded if _loaded is not _UNSET else _shim()
+
+
+def _shim():
+    global _loaded
     mod = None
     flag = os.environ.get(DISABLE_ENV, "")
     if flag not in ("", "0", "1"):
@@ -308,4 +325,4 @@ def shim_gravity(dyn, q, out) -> None:
 
 
 __all__ = ["ABA_FN", "Dynamics", "GRAVITY_FN", "HANDLE", "RNEA_FN", "build_command",
-           "dynamics_for", "shim", "shim_aba", "shim_gravity", "shim_rnea"]
+           "dynamics_for", "prefetch", "shim", "shim_aba", "shim_gravity", "shim_rnea"]

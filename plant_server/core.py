@@ -35,7 +35,7 @@ from hil_config.schema import Config, joint_vector
 from robot_model import RobotModel
 
 from hil_jit.numpy_loops import TABLE_SIZE, tanh_loop
-from hil_jit.pinocchio import dynamics_for
+from hil_jit.pinocchio import dynamics_for, prefetch as prefetch_shim
 from plant_server import kernels as K
 from plant_server.actuator import Actuator, ActuatorParams
 from plant_server.friction import Friction, FrictionParams
@@ -201,6 +201,8 @@ class Plant:
         self._rng = np.random.default_rng(0)
         self._duty = np.zeros(self.n)
         self._last: PlantState | None = None
+        if self._compiled:
+            prefetch_shim()   # a first run: g++ builds the shim while numba compiles below
         K.compile_kernels(numpy_path=not self._compiled)
         # Pinocchio's ABA for the compiled substep (hil_jit.pinocchio); None: the binding's
         self._aba = dynamics_for(self._pm) if self._compiled else None
