@@ -213,3 +213,30 @@ def test_a_failed_build_says_why_and_is_not_retried_at_every_start(tmp_path):
     again = [x for x in second.stderr.splitlines() if x.startswith("pinocchio shim: ")]
     assert len(again) == 1 and "(an earlier build; remove " in again[0], again
     assert not any(x.startswith("compiling") for x in second.stderr.splitlines())
+
+
+def test_prefetch_builds_once_and_the_caller_waits_for_it(monkeypatch):
+    """prefetch's thread and a caller of shim() meanwhile: one build, one result for both
+    (the caller waits for the thread's build instead of starting a second)."""
+    import threading
+    import time
+
+    calls, result = [], object()
+    started = threading.Event()
+
+    def slow_build():
+        calls.append(threading.current_thread().name)
+        started.set()
+        time.sleep(0.3)
+        P._loaded = result
+        return result
+
+    monkeypatch.setattr(P, "_loaded", P._UNSET)
+    monkeypatch.setattr(P, "_shim", slow_build)
+    monkeypatch.delenv(P.DISABLE_ENV, raising=False)
+    P.prefetch()
+    assert started.wait(10)
+    assert P.shim() is result
+    assert calls == ["pinocchio-shim-build"]
+    P.prefetch()                      # tried already: nothing started
+    assert calls == ["pinocchio-shim-build"]
