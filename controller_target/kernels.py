@@ -274,6 +274,7 @@ SIGNATURES = {
     within: [(_A, _A, _A)],
     torque_within: [(_A, _RA)],
     below: [(_A, _F)],
+    np_tanh: [(_L, _A, _A)],   # numpy_loops.tanh_loop's check calls it
 }
 COMPILE_S = 10     # cold: 13.8 s on 2 vCPUs at load 5.6; from the cache: 0.2-0.3 s (after the plant's)
 _compiled = False

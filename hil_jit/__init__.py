@@ -37,6 +37,15 @@ from pathlib import Path
 NOTICE_PREFIXES = ("compiling ", "loading ", "kernel cache: ", "pinocchio shim: ")
 
 
+def say_line(line: str, stream=None) -> None:
+    """Write one whole line (one write call, then a flush): the programs' threads print their
+    notices at the same time (the shim's build beside the kernels' compile), and ``print``'s
+    separate writes of the text and the newline let two lines run into one."""
+    out = stream if stream is not None else sys.stderr
+    out.write(line + "\n")
+    out.flush()
+
+
 def _notice_after_s() -> float:
     try:
         return float(os.environ.get("HIL_JIT_NOTICE_AFTER_S") or 1.0)
@@ -112,7 +121,7 @@ def cache_dir() -> Path | None:
     if _chosen is _UNSET:
         d, lines = choose_cache_dir()
         for line in lines:
-            print(line, file=sys.stderr, flush=True)
+            say_line(line)
         _chosen = d
     return _chosen
 
@@ -176,7 +185,7 @@ def compiling_notice(what: str, typical_s: float, stream=None, after_s: float | 
             line = f"loading {what} from the cache in {d} (compiled on an earlier run)"
         else:
             line = f"compiling {what} (first run, ~{typical_s:.0f} s; cached in {d})"
-        print(line, file=out, flush=True)
+        say_line(line, out)
 
     timer = threading.Timer(after_s, say)
     timer.daemon = True

@@ -47,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil_jit import cache_dir, compiling_notice, jit, numba
+from hil_jit import cache_dir, compiling_notice, jit, numba, say_line
 
 SOURCE = Path(__file__).with_name("pinocchio_shim.cpp")
 MODULE = "hil_pinocchio_shim"
@@ -60,7 +60,7 @@ _loaded = _UNSET                         # the module, None (unavailable), once 
 
 
 def _say(why: str) -> None:
-    print(f"pinocchio shim: {why}; {FALLBACK}", file=sys.stderr, flush=True)
+    say_line(f"pinocchio shim: {why}; {FALLBACK}")
 
 
 def _prefix() -> Path:
@@ -220,8 +220,8 @@ def _shim():
     mod = None
     flag = os.environ.get(DISABLE_ENV, "")
     if flag not in ("", "0", "1"):
-        print(f"pinocchio shim: {DISABLE_ENV}={flag!r} is neither 0 (off) nor 1 (on); using "
-              "the shim", file=sys.stderr, flush=True)
+        say_line(f"pinocchio shim: {DISABLE_ENV}={flag!r} is neither 0 (off) nor 1 (on); "
+                 "using the shim")
     if flag != "0":
         d = cache_dir()
         tmp = None

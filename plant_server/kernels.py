@@ -306,6 +306,7 @@ SIGNATURES = {
                          numba.int64[::1], numba.int64[::1])],
     general_end: [(_W, _W, _A, _A, numba.int64, _F)],
     command: [(_W, _W, _A, numba.boolean), (_W, _W, _D, numba.boolean)],
+    np_tanh: [(numba.int64[::1], _A, _A)],   # numpy_loops.tanh_loop's check calls it
 }
 # the components' array functions: the numpy path (RK4, LuGre) calls them
 NUMPY_PATH_SIGNATURES = {

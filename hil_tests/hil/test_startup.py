@@ -62,11 +62,15 @@ def test_a_cold_start_with_a_read_only_cache_home_runs_and_says_what_it_does(tmp
     said = [line for line in lines if line.startswith("plant: kernel cache: ")]
     assert said == [f"plant: kernel cache: cannot write {ro}/hil-workbench/numba (Permission "
                     f"denied); caching in {fallback} instead"], r.stderr
-    compiling = [line for line in lines if line.startswith("plant: compiling")]
-    shim = ([f"plant: compiling the Pinocchio shim (first run, ~6 s; cached in {fallback})"]
-            if shutil.which("g++") else [])   # (without g++: its own line, tested elsewhere)
-    assert compiling == [f"plant: compiling the plant kernels (first run, ~{PK.COMPILE_S} s; cached in "
-                         f"{fallback})"] + shim, r.stderr
+    compiling = [line for line in lines if line.startswith("plant: compiling")
+                 and "Pinocchio shim" not in line]
+    assert compiling == [f"plant: compiling the plant kernels (first run, ~{PK.COMPILE_S} s; "
+                         f"cached in {fallback})"], r.stderr
+    # the shim: built once, by whichever program starts its build first (each starts it in a
+    # thread before compiling; the other waits for that build)
+    shim = [line.split(": ", 1)[1] for line in lines if "compiling the Pinocchio shim" in line]
+    assert shim == ([f"compiling the Pinocchio shim (first run, ~6 s; cached in {fallback})"]
+                    if shutil.which("g++") else []), r.stderr   # (no g++: tested elsewhere)
     assert any(fallback.glob("hil_pinocchio_shim-*.so")) == bool(shim)
     notices = [line for line in lines if line.startswith(("plant: ", "controller: "))]
     assert len(notices) == len(set(notices)), r.stderr   # each program says each thing once
