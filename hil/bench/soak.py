@@ -58,6 +58,7 @@ GAIN_FACTOR = 1.1
 START_TIMEOUT_S = 120.0
 TRIP_MARGIN_S = 0.002   # a floor stall pairs with a trip if it overlaps [frame age + this, this]
 FAULT_STATES = ("ESTOP", "SAFE_STOP")
+MS_VALUED = ("stale_data", "drives_off")   # events whose value is a time in ms
 FLOOR_NOTE = ("the floor probe is a bare spin loop in its own process: it takes a whole core "
               "while it runs")
 
@@ -300,8 +301,12 @@ def _trips(rep: dict, op: Operator, probes: list[dict]) -> list[dict]:
     for e in rep.get("states", []):
         if e.get("state") != "ESTOP":
             continue
-        row = {"t_s": e["t_s"], "from": e["from"], "event": e.get("event"),
-               "value_ms": e.get("value")}
+        row = {"t_s": e["t_s"], "from": e["from"], "event": e.get("event")}
+        if e.get("event") in MS_VALUED:   # the firmware's figure behind the trip, in ms
+            row["value_ms"] = e.get("value")
+        else:                              # e.g. torque_assert's torque [N m]: the cause says
+            row["value"] = e.get("value")
+        row["cause"] = e.get("cause")
         if e.get("event") == "stale_data":
             row["frame_age_ms"] = e.get("value")
         if op.anchor is None:

@@ -112,7 +112,8 @@ def render(r: dict) -> str:
                 what = "probe ran" + (f" (its last gap > 1 ms ended {gap * 1e3:.0f} ms before)"
                                       if gap is not None else "")
             why = (f"frame age {t['frame_age_ms']} ms" if t.get("event") == "stale_data"
-                   else f"{t.get('event')} ({t.get('value_ms')} ms)")
+                   else f"{t.get('event')} ({t.get('value_ms')} ms)" if "value_ms" in t
+                   else f"{t.get('event')} ({(t.get('cause') or '').split(':')[0]})")
             lines.append(f"  t={t['t_s']:9.3f} s  {why}  {what}")
         if len(r["trips"]) > 30:
             lines.append(f"  ... {len(r['trips']) - 30} more (--json)")

@@ -96,6 +96,26 @@ def test_a_drives_off_trip_is_paired_with_the_stall_that_starved_the_plants_watc
     assert "drives_off (8.0 ms)  probe stalled 51.6 ms" in render(r)
 
 
+def test_a_torque_trip_is_listed_with_its_cause_not_as_milliseconds():
+    """torque_assert's value is a torque: the row carries it as ``value`` with the
+    firmware's cause (the joint, the torque, the limit), and the text names the cause."""
+    op = Operator(("127.0.0.1", 1), None)
+    op.anchor = 100.0
+    rep = _report([])
+    cause = ("torque command of joint 5 is -46.5 N m, beyond the assertion |tau_cmd| <= "
+             "40.0 N m (check the gains and the reference): drives disabled")
+    rep["states"].append({"tick": 30_000, "t_s": 30.0, "from": "RUNNING", "state": "ESTOP",
+                          "event": "torque_assert", "value": -46.5, "cause": cause})
+    r = summarize(rep, op, {"t0": 99.0, "t1": 151.0}, [_probe(100.0, 150.0, [])], minutes=1,
+                  floor_mode="during", record=None, hold=False,
+                  loads=([1.0] * 3, [1.0], [1.0] * 3))
+    (row,) = r["trips"]
+    assert row["event"] == "torque_assert" and row["value"] == -46.5 and "value_ms" not in row
+    assert row["cause"] == cause
+    assert ("torque_assert (torque command of joint 5 is -46.5 N m, beyond the assertion "
+            "|tau_cmd| <= 40.0 N m (check the gains and the reference))") in render(r)
+
+
 def test_overrun_cycles_are_split_into_the_machines_and_the_programs():
     """An overrun whose iteration met a stall of the realtime CPU (its sleeper > 1 ms late
     within [release - 1 ms, release + (skipped + 1) ms]) is the machine's; the rest the
