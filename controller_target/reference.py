@@ -16,8 +16,8 @@ passes near a singularity, beyond a joint limit, or jumps branches.
 
 Each move is sampled on a grid of at most ``sample_period_s`` (the control period by
 default) with ``robot_model.trajectory.jtraj``, a block of ``BLOCK_ROWS`` grid points at a
-time when :meth:`sample` first needs it (``_quintic_rows``: ``jtraj_rows`` compiled, the same
-values bit for bit), so
+time when :meth:`sample` first needs it (``_quintic_rows``: jtraj's evaluation compiled, the
+same values bit for bit), so
 that building a plan costs no more than a few tens of microseconds: the firmware builds one
 on its tick thread at every start, and a whole plan sampled at once took 1.5-5 ms, an
 overrun at every repeat of the scenario. :meth:`sample` interpolates linearly between grid
@@ -74,7 +74,7 @@ def _lerp_into(Q, QD, QDD, k: int, w: float, q, qd, qdd) -> None:
 def _quintic_rows(A, B, C, E, qa, qf, t, knot0: float, dur: float, T2: float, lo: int, hi: int,
                   Q, QD, QDD) -> None:
     """Rows ``lo:hi`` of a rest-to-rest quintic move into ``Q``, ``QD``, ``QDD``:
-    ``robot_model.trajectory.jtraj_rows`` compiled, the same IEEE operations in its order
+    ``robot_model.trajectory.jtraj``'s rows compiled, the same IEEE operations in its order
     (``_quintic``'s polynomials in ``s = (t - knot0) / dur`` with its coefficients ``A``..``E``,
     ``T = dur``, ``T2 = T ** 2``; the end ``s == 1`` made exact), so the same values bit for
     bit. As numpy, a block cost 40 us in a tight loop and 200-400 us on the realtime tick
@@ -125,7 +125,7 @@ class _Samples:
         self._ends = ends   # (q0, q1) of a lazy jtraj move; None: every row is there
         blocks = -(-t_s.shape[0] // BLOCK_ROWS)
         self._filled = np.zeros(blocks, dtype=bool) if ends is not None else None
-        if ends is not None:   # jtraj_rows' coefficients (robot_model.trajectory._quintic)
+        if ends is not None:   # jtraj's coefficients (robot_model.trajectory._quintic)
             from robot_model.trajectory import quintic_coefficients
 
             q0, q1 = ends
@@ -154,7 +154,7 @@ class _Samples:
                 self._fill(b)
 
     def _fill(self, b: int) -> None:
-        """Block ``b``: ``jtraj_rows(q0, q1, t_s, lo, hi)`` (``_quintic_rows``, compiled)."""
+        """Block ``b``: rows ``lo:hi`` of ``jtraj(q0, q1, t_s)`` (``_quintic_rows``, compiled)."""
         lo = b * BLOCK_ROWS
         hi = min(lo + BLOCK_ROWS, self.t_s.shape[0])
         _quintic_rows(*self._coef, self._qa, self._qf, self._t, self._knot0, self._dur,

@@ -34,7 +34,22 @@ import tempfile
 import threading
 from pathlib import Path
 
-NOTICE_PREFIXES = ("compiling ", "loading ", "kernel cache: ", "pinocchio shim: ")
+NOTICE_PREFIXES = ("compiling ", "loading ", "kernel cache: ", "pinocchio shim: ",
+                   "numpy loops: ")
+
+
+_switches_said: set[str] = set()
+
+
+def switch_on(name: str, prefix: str, using: str) -> bool:
+    """An on/off environment switch: ``0`` off, ``1`` or unset on; any other value is on,
+    and one line per process names it (``PREFIX: NAME='x' is neither 0 (off) nor 1 (on);
+    using USING``)."""
+    flag = os.environ.get(name, "")
+    if flag not in ("", "0", "1") and name not in _switches_said:
+        _switches_said.add(name)
+        say_line(f"{prefix}: {name}={flag!r} is neither 0 (off) nor 1 (on); using {using}")
+    return flag != "0"
 
 
 def say_line(line: str, stream=None) -> None:

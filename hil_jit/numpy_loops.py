@@ -16,7 +16,7 @@ Before it is used, :func:`tanh_loop` checks it against ``np.tanh`` bit for bit o
 arguments (every finite range, the zeros, the infinities, NaN) through :func:`np_tanh`
 itself; if numpy lacks the API, the loop needs the GIL, or a value differs, it returns None
 and the callers call ``np.tanh`` from Python as before (slower, the same results).
-``HIL_NUMPY_LOOPS=0`` turns it off.
+``HIL_NUMPY_LOOPS=0`` turns it off (another value than 0 or 1: one line names it, the loop is used).
 
 A table is one caller's: :func:`np_tanh` writes the count and the data pointers into it
 before each call (one table per Plant, firmware or model; a kernel holds the GIL, so two
@@ -26,11 +26,10 @@ threads never write one table at once).
 from __future__ import annotations
 
 import ctypes
-import os
 
 import numpy as np
 
-from hil_jit import jit
+from hil_jit import jit, switch_on
 from hil_jit.ccall import call5
 
 DISABLE_ENV = "HIL_NUMPY_LOOPS"   # "0": kernels do not call numpy's loops (np.tanh from Python)
@@ -106,7 +105,7 @@ def tanh_loop(n: int) -> UfuncLoop | None:
     """numpy's np.tanh loop for arrays of ``n`` (the caller's length), checked bit for bit
     against ``np.tanh`` through :func:`np_tanh` (rows of ``n`` and one long array); None if
     not available, turned off or not identical."""
-    if os.environ.get(DISABLE_ENV, "1").strip() == "0":
+    if not switch_on(DISABLE_ENV, "numpy loops", "numpy's tanh loop"):
         return None
     try:
         loop = UfuncLoop(np.tanh)

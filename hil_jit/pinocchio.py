@@ -47,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil_jit import cache_dir, compiling_notice, jit, numba, say_line
+from hil_jit import cache_dir, compiling_notice, jit, numba, say_line, switch_on
 
 SOURCE = Path(__file__).with_name("pinocchio_shim.cpp")
 MODULE = "hil_pinocchio_shim"
@@ -203,7 +203,7 @@ def prefetch() -> None:
     """Start :func:`shim` in a daemon thread, so that a first run builds the shim (g++, in
     its own process, on the other CPU) while this process compiles its kernels; a later
     :func:`shim` waits for that build. Nothing if it has been tried already."""
-    if _loaded is _UNSET and os.environ.get(DISABLE_ENV, "") != "0":
+    if _loaded is _UNSET and os.environ.get(DISABLE_ENV, "") != "0":   # (shim() says a bad value)
         threading.Thread(target=shim, name="pinocchio-shim-build", daemon=True).start()
 
 
@@ -218,11 +218,7 @@ def shim():
 def _shim():
     global _loaded
     mod = None
-    flag = os.environ.get(DISABLE_ENV, "")
-    if flag not in ("", "0", "1"):
-        say_line(f"pinocchio shim: {DISABLE_ENV}={flag!r} is neither 0 (off) nor 1 (on); "
-                 "using the shim")
-    if flag != "0":
+    if switch_on(DISABLE_ENV, "pinocchio shim", "the shim"):
         d = cache_dir()
         tmp = None
         try:

@@ -109,13 +109,30 @@ def test_the_plant_s_one_call_step_reports_a_divergence_as_the_loop_does():
     assert said[0] == said[1] and "t = 0.0010 s" in said[0]
 
 
-def test_the_programs_start_with_the_loops_off():
-    """HIL_NUMPY_LOOPS=0 in a fresh process: the plant steps through the loop of calls."""
+def _cores_in_a_fresh_process(switch: str) -> subprocess.CompletedProcess:
+    """make_cores of the default config in a new Python with HIL_NUMPY_LOOPS=switch; prints
+    whether the plant steps in one call, has numpy's loop, and the firmware's table shape."""
     code = ("from hil_config.schema import from_dict\n"
             "from hil.runners.inprocess import make_cores\n"
             "c = make_cores(from_dict({}))\n"
             "print(c.plant._one_call, c.plant._tanh is None, c.firmware._tanhk.shape)\n")
     r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
-                       timeout=120, env={**os.environ, NL.DISABLE_ENV: "0"})
+                       timeout=120, env={**os.environ, NL.DISABLE_ENV: switch})
     assert r.returncode == 0, r.stderr
-    assert r.stdout.split() == ["False", "True", "(0,)"]
+    return r
+
+
+def test_the_programs_start_with_the_loops_off():
+    """HIL_NUMPY_LOOPS=0 in a fresh process: the plant steps through the loop of calls."""
+    assert _cores_in_a_fresh_process("0").stdout.split() == ["False", "True", "(0,)"]
+
+
+@needs_gxx
+def test_a_bad_switch_value_is_named_once_and_the_loop_used():
+    """HIL_NUMPY_LOOPS=no: one line names the value (the plant and the firmware each ask
+    for a loop), and the loop is used, as with HIL_PINOCCHIO_SHIM."""
+    r = _cores_in_a_fresh_process("no")
+    assert r.stdout.split() == ["True", "False", f"({NL.TABLE_SIZE},)"]
+    said = [x for x in r.stderr.splitlines() if x.startswith("numpy loops: ")]
+    assert said == ["numpy loops: HIL_NUMPY_LOOPS='no' is neither 0 (off) nor 1 (on); using "
+                    "numpy's tanh loop"], r.stderr

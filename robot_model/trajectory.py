@@ -141,23 +141,6 @@ def jtraj(q0: Any, qf: Any, t: Any, qd0: Any = None, qd1: Any = None, via: Any =
     return Trajectory(tv, Q, QD, QDD)
 
 
-def jtraj_rows(q0: np.ndarray, qf: np.ndarray, t: np.ndarray, lo: int,
-               hi: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rows ``lo:hi`` of ``jtraj(q0, qf, t)`` (rest to rest, no via points), computed alone:
-    q, qd, qdd, each (hi - lo, n), equal bit for bit to the same rows of the whole
-    trajectory (the same operations on the same elements). For a sampler that evaluates a
-    long move a block at a time; q0, qf (n,) float64 and t (N,) as :func:`jtraj` checked
-    them, 0 <= lo < hi <= N."""
-    n = q0.shape[0]
-    knot0, dur = t[0], t[-1] - t[0]
-    s = (t[lo:hi] - knot0) / dur
-    zero = np.zeros(n)
-    q, qd, qdd = _quintic(q0, qf, zero, zero, float(dur), s)
-    end = s == 1.0   # the segment end made exact, as jtraj does
-    q[end], qd[end], qdd[end] = qf, zero, 0.0
-    return q, qd, qdd
-
-
 def ctraj(T0: Any, T1: Any, t: Any) -> np.ndarray:
     """Straight-line Cartesian trajectory from pose T0 to T1, (N, 4, 4).
 

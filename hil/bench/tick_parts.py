@@ -86,7 +86,8 @@ def _start_plant() -> tuple[subprocess.Popen, int]:
         if line.startswith("plant_server ready: "):
             return plant, int(line.split()[2].rsplit(":", 1)[1])
     plant.wait(timeout=10)
-    raise RuntimeError(f"the plant exited ({plant.returncode}) before it was ready")
+    raise RuntimeError(f"the plant exited ({plant.returncode}) before it was ready; run "
+                       "python -m plant_server --mode realtime --port 0 to see why")
 
 
 def bench_tick_parts(seconds: float = 30.0) -> dict:
@@ -120,13 +121,18 @@ def bench_tick_parts(seconds: float = 30.0) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m hil.bench.tick_parts",
+                                 description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if not 3.0 <= args.seconds <= 3600.0:
         ap.error(f"--seconds {args.seconds:g}: expected 3 .. 3600")
-    out = bench_tick_parts(args.seconds)
+    try:
+        out = bench_tick_parts(args.seconds)
+    except RuntimeError as exc:   # the plant did not start: its own message
+        print(f"tick_parts: {exc}", file=sys.stderr)
+        return 1
     if args.json:
         print(json.dumps(out, indent=1))
         return 0

@@ -114,4 +114,5 @@ def test_the_tick_parts_benchmark_refuses_a_bad_length():
     r = subprocess.run([sys.executable, "-m", "hil.bench.tick_parts", "--seconds", "0.5"],
                        cwd=REPO, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "--seconds 0.5: expected 3 .. 3600" in r.stderr
+    assert r.stderr.startswith("usage: python -m hil.bench.tick_parts")
     assert "Traceback" not in r.stderr

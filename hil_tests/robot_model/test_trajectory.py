@@ -8,7 +8,7 @@ from numpy.testing import assert_allclose
 
 from robot_model import RobotModelError
 from robot_model.ik import pose_error
-from robot_model.trajectory import Trajectory, ctraj, ctraj_to_joints, jtraj, jtraj_rows
+from robot_model.trajectory import Trajectory, ctraj, ctraj_to_joints, jtraj
 
 
 def test_jtraj_matches_rtb(puma, rtb):
@@ -33,23 +33,6 @@ def test_jtraj_ends_are_exact():
     v = jtraj(q0, qf, np.linspace(1, 3, 11), qd0=[1, 2, 3], qd1=[-1, 0, 1])
     assert (v.qd[0] == [1, 2, 3]).all() and (v.qd[-1] == [-1, 0, 1]).all()
     assert (v.qdd[[0, -1]] == 0).all() and (v.q[-1] == qf).all()
-
-
-def test_jtraj_rows_equal_the_whole_trajectory_bit_for_bit():
-    """A block of rows computed alone (the reference plan's lazy sampler) is the same rows of
-    jtraj, to the bit, the exact end included."""
-    rng = np.random.default_rng(7)
-    for t in (np.linspace(0.0, 1.5, 1501), np.linspace(1.0, 3.0, 11), np.linspace(0.0, 0.7, 2)):
-        q0, qf = rng.uniform(-2, 2, 6), rng.uniform(-2, 2, 6)
-        whole = jtraj(q0, qf, t)
-        cuts = sorted({0, len(t), *rng.integers(1, len(t), 3).tolist()})
-        for lo, hi in zip(cuts, cuts[1:]):
-            q, qd, qdd = jtraj_rows(q0, qf, t, lo, hi)
-            for got, want in ((q, whole.q), (qd, whole.qd), (qdd, whole.qdd)):
-                assert got.shape == (hi - lo, 6)
-                assert (got == want[lo:hi]).all()
-        q, qd, qdd = jtraj_rows(q0, qf, t, len(t) - 1, len(t))
-        assert (q[0] == qf).all() and not qd.any() and not qdd.any()
 
 
 def test_jtraj_derivatives_match_numerical_differentiation():
