@@ -58,6 +58,10 @@ log = logging.getLogger("controller")
 
 INIT_FRAMES = 3           # valid frames INIT_CHECK wants before READY
 AUTO_RTT_FRAMES = 20      # round trips whose median sets the 'auto' Smith delay
+# a release that skipped ticks (realtime: the loop was late by a period or more): the frame
+# it takes may have waited in the socket since before the stall, so the velocity estimate
+# is held at that sample and at the next (whose difference would span it); see _sense
+VEL_HOLD_SAMPLES = 2
 # the states the tick tests, as module constants (an Enum member lookup costs ~80 ns)
 _NO_LOOP = np.zeros(0, dtype=np.int64)   # law_dynamics: the caller computes the tanh
 _BOOT, _INIT_CHECK, _RUNNING, _HOLD, _ESTOP = (State.BOOT, State.INIT_CHECK, State.RUNNING,
@@ -299,6 +303,8 @@ class Firmware:
         n = self.n
         self.reader.reset()
         self._vel_on = False                 # the velocity filter has a first sample
+        self._vel_hold = 0                   # samples whose velocity is held (a late release)
+        self.velocity_holds = 0              # late releases that held it (status, tests)
         self._alphas: dict[float, float] = {}  # the velocity filter's alpha by sample interval
         self.t_sample = 0.0
         self.q = np.zeros(n)
@@ -493,6 +499,9 @@ class Firmware:
         ``arrived`` (realtime): the state frames received since the last tick, superseded
         ones included, for the stream's rate check (``safety.stream_deficit``); None: the
         frames pace the ticks (lockstep), no rate to check."""
+        if k > self.tick_k + 1 and self._vel_on:   # released late: ticks skipped
+            self._vel_hold = VEL_HOLD_SAMPLES
+            self.velocity_holds += 1
         self.tick_k, self.t_s = k, t_s
         self._tick_events = events = []
         samples = self.tracking.samples
@@ -620,7 +629,17 @@ class Firmware:
             # the time since the last sample, not the nominal period: after missed ticks or
             # stale frames (realtime) dividing by T would inflate the velocity (and Kd qd)
             dt = max(self.T, t_s - self.t_sample)
-            alpha = self._alphas.get(dt)
+            if self._vel_hold:
+                # after a late release the sample's age is unknown (the raw wire has no
+                # time): a frame that waited out the stall in the socket, taken for the arm
+                # of now, reads as an arm that stood still, and the next fresh one as a jump
+                # (8 rad/s on a wrist at 1.3 rad/s after 10 ms: Kd x that past the torque
+                # assertion). Hold the estimate (alpha 0: v + 0 (v_raw - v) = v) at this
+                # sample and the next; the position is taken as it is
+                self._vel_hold -= 1
+                alpha = 0.0
+            else:
+                alpha = self._alphas.get(dt)
             if alpha is None:   # (lockstep: T and T + 1 ulp, as k T - (k - 1) T rounds)
                 if len(self._alphas) > 64:
                     self._alphas.clear()

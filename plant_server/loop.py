@@ -88,8 +88,15 @@ class Realtime:
             lat.add(now - deadline)
             if now - deadline > LATE_EVENT_S:   # any substep: a stall may end on any
                 body.late(deadline, now - deadline)
-            if not body.realtime_substep(h, k // per_frame if k % per_frame == 0 else None,
-                                         deadline):
+            index = None
+            if k % per_frame == 0:
+                passed = _sample_now(body, now - deadline, h, per_frame)
+                if passed is None:
+                    return
+                k += passed
+                deadline += passed * h
+                index = k // per_frame
+            if not body.realtime_substep(h, index, deadline):
                 return
             k += 1
             skipped = _skip_stall(body, clock.now() - (t0 + k * h), h, per_frame)
@@ -171,7 +178,11 @@ class OnDemand:
             lat.add(now - target)
             if now - target > LATE_EVENT_S:
                 body.late(target, now - target)
-            if not body.realtime_substep(h, kf // per_frame, target):
+            passed = _sample_now(body, now - target, h, per_frame)
+            if passed is None:
+                return
+            kf += passed
+            if not body.realtime_substep(h, kf // per_frame, target + passed * h):
                 return
             k = kf + 1
             skipped = _skip_stall(body, clock.now() - (t0 + k * h), h, per_frame)
@@ -192,6 +203,29 @@ def _skip_stall(body: "PlantLoop", behind_s: float, h: float, per_frame: int) ->
     if not body.catch_up(h, min(skipped, CATCH_UP_FRAMES * per_frame)):
         return None
     return skipped
+
+
+def _sample_now(body: "PlantLoop", late_s: float, h: float, per_frame: int) -> int | None:
+    """A state frame's release came ``late_s`` after its deadline (the thread was stalled):
+    if whole frame periods have passed since, the commands that arrived are taken and those
+    periods' substeps are integrated first (in simulated time, the drive rules at each,
+    counted as ``physics_overruns``), so that the frame sent is the newest one of the
+    1/state_rate grid whose deadline has passed: the arm's state less than a frame period
+    before it leaves, as a sensor sampled then would report, not the state of the deadline
+    the stall held up. A frame of the past sent late reads, on a wire without time stamps,
+    as an arm that stood still and then jumped: the controller's next velocity estimate
+    spikes (a 10 ms stall gave 8 rad/s on a wrist moving at 1.3 rad/s, and Kd times the
+    difference passed its torque assertion). Returns the substeps integrated (0: less than
+    a frame period late), None if the plant failed."""
+    periods = int(late_s / (per_frame * h) + 1e-6)
+    if periods <= 0:
+        return 0
+    passed = periods * per_frame
+    body.serve()
+    body.stats.physics_overruns += passed
+    if not body.catch_up(h, min(passed, CATCH_UP_FRAMES * per_frame)):
+        return None
+    return passed
 
 
 def _readable(rt, timeout_s: float) -> bool:

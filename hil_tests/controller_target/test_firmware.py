@@ -203,3 +203,53 @@ def test_status_and_report_do_not_grow_with_the_run():
     rep = fw.report()
     assert rep["gain_changes_total"] == 5000 and len(rep["gain_changes"]) <= 512
     assert rep["samples"] == 1801 * 1000
+
+
+def _stall_at_speed(stall_ticks=10):
+    """The default scenario in lockstep to the first move's fastest stretch of joint 5
+    (about 1.3 rad/s), then a stall of both programs, as a VM gives: the plant integrates
+    ``stall_ticks`` periods with the command it holds; the controller's next release comes
+    ``stall_ticks`` periods late and reads the newest frame in its socket, the one sent
+    before the stall; the fresh frames follow. Returns (firmware, [(joint-5 velocity
+    estimate, the plant's true velocity)] for the ticks after the stall)."""
+    cfg = from_dict({"scenario": {"duration_s": 5.0}})
+    sess = lockstep_pair(cfg)
+    fw, ctrl, ep = sess.firmware, sess.controller, sess.endpoint
+    frame = ep.state_frame(sess.plant.state)
+    k_stall = 2900
+    for k in range(k_stall):
+        frame, _ = ep.lockstep(ctrl.step(k, frame))
+    assert fw.state.value == "RUNNING" and abs(sess.plant.state.qd_rad_s[4]) > 1.2
+    waited = frame                                     # in the socket when the stall began
+    cmd = ctrl.step(k_stall, frame)
+    for _ in range(stall_ticks + 1):                   # the plant goes on with the held duty
+        frame, _ = ep.lockstep(cmd)
+    k = k_stall + 1 + stall_ticks
+    after = []
+    for i in range(30):
+        cmd = ctrl.step(k + i, waited if i == 0 else frame)
+        after.append((ctrl.out.qd[4], sess.plant.state.qd_rad_s[4]))
+        frame, _ = ep.lockstep(cmd)
+    return fw, after
+
+
+def test_a_stall_of_both_programs_holds_the_velocity_instead_of_reading_a_jump():
+    """After a late release the frame taken may have waited out the stall in the socket:
+    differenced as if it were the arm of now it reads as an arm that stood still, and the
+    next fresh frame as a jump (8 rad/s on a wrist at 1.3 rad/s). The estimate is held at
+    that sample and the next, so the session stays RUNNING. Oracle: the plant's own
+    velocity."""
+    fw, after = _stall_at_speed()
+    assert fw.state.value == "RUNNING", fw.events[-3:]
+    assert fw.velocity_holds == 1
+    for est, true in after:
+        assert abs(est - true) < 0.3, after
+
+
+def test_without_the_hold_that_stall_reads_as_a_jump_and_trips_the_torque_assertion(monkeypatch):
+    """The same stall with the hold switched off: the mechanism the hold is there for."""
+    import controller_target.firmware as F
+    monkeypatch.setattr(F, "VEL_HOLD_SAMPLES", 0)
+    fw, after = _stall_at_speed()
+    assert max(abs(est - true) for est, true in after[:3]) > 3.0
+    assert any(e["event"] == "torque_assert" for e in fw.events), fw.events[-3:]

@@ -85,18 +85,25 @@ def test_the_watchdog_fires_at_its_substep_with_no_command_coming(puma):
     assert [data for _, data in b.stream.sent] == [data for _, data in a.stream.sent]
 
 
+class StallClock(SimClock):
+    """A SimClock that stalls once by ``stall_s`` (the VM stops the thread) at the first
+    sleep to 2 ms (substep 10: a frame's deadline) or later."""
+
+    def __init__(self, stall_s):
+        super().__init__()
+        self.stall_s = stall_s
+        self.stalled = False
+
+    def sleep_until(self, t):
+        super().sleep_until(t)
+        if not self.stalled and t >= 10 * H_S - 1e-12:
+            self.stalled = True
+            self.advance(self.stall_s)
+        return self.now()
+
+
 def test_a_stall_skips_whole_frame_periods_and_catches_up_in_simulated_time(puma):
-    class StallClock(SimClock):
-        stalled = False
-
-        def sleep_until(self, t):
-            super().sleep_until(t)
-            if not self.stalled and t >= 10 * H_S - 1e-12:
-                self.stalled = True
-                self.advance(0.1)            # the VM stops us for 100 ms
-            return self.now()
-
-    r = rig(puma, clock=StallClock())
+    r = rig(puma, clock=StallClock(0.1))
     r.stream.arrive(0.0, CommandFrame(holding(puma, r.plant), seq=0))
     OnDemand(r.clock, H_S, PER_FRAME).run(r.body, until_steps(r.body, 20))
     skipped = r.body.stats.physics_overruns
@@ -116,3 +123,32 @@ def test_a_stall_skips_whole_frame_periods_and_catches_up_in_simulated_time(puma
 def test_the_busy_wait_is_at_most_one_substep():
     p = OnDemand(SimClock(), H_S, PER_FRAME, spin_s=1e-3)
     assert p.spin_s == H_S and p.idle_spin_s <= H_S
+
+
+@pytest.mark.parametrize("pacing", [Realtime, OnDemand])
+def test_a_frame_held_up_by_a_stall_carries_the_state_of_when_it_leaves(puma, pacing):
+    """A 3.7 ms stall at a frame's deadline: the frame sent when the thread runs again is
+    the newest one of the grid whose deadline has passed (3 frame periods integrated
+    first), not the held-up one of 3.7 ms ago, which a controller would take for the
+    arm's present position and read the next frame as a jump. Oracle: the same loop
+    without the stall, frame for frame at the same simulated time."""
+    stall_s = 3.7e-3
+    runs = []
+    for clock, steps in ((SimClock(), 71), (StallClock(stall_s), 41)):
+        r = rig(puma, wire="framed", clock=clock)
+        r.stream.arrive(0.0, CommandFrame(holding(puma, r.plant), seq=0, flags=1))
+        pacing(r.clock, H_S, PER_FRAME).run(r.body, until_steps(r.body, steps))
+        runs.append(r)
+    calm, stalled = runs
+    assert stalled.body.stats.physics_overruns == 3 * PER_FRAME
+    by_time = {round(f.sim_time_s / H_S): f for _, f in calm.stream.states()}
+    sent = stalled.stream.states()
+    for t_sent, f in sent:
+        # what leaves is never more than a frame period old, and it is the calm loop's frame
+        assert t_sent - f.sim_time_s < PER_FRAME * H_S
+        twin = by_time[round(f.sim_time_s / H_S)]
+        assert np.array_equal(f.q_rad, twin.q_rad) and np.array_equal(f.tau_nm, twin.tau_nm)
+    # the frame after the stall: substep 25's (deadline 5 ms), sent at 2 ms + 3.7 ms
+    t_sent, f = next((t, f) for t, f in sent if t > 10 * H_S)
+    assert t_sent == pytest.approx(10 * H_S + stall_s)
+    assert f.sim_time_s == pytest.approx(26 * H_S, abs=1e-7)
