@@ -180,6 +180,11 @@ class AdminServer:
             await self._serve(reader, writer)
         except (ConnectionError, OSError):
             return
+        except asyncio.CancelledError:
+            # the session is closing (_run cancels every handler). Ending the task normally
+            # matters on Python 3.11: the stream's done-callback calls exception() on a
+            # cancelled task, and the loop logged that with a traceback on stderr.
+            return
         finally:
             self._open.pop(writer, None)
             self.clients = len(self._open)

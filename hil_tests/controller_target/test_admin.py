@@ -4,6 +4,7 @@ services it at a 1 ms "tick boundary" (the firmware core, no plant)."""
 from __future__ import annotations
 
 import json
+import logging
 import socket
 import threading
 import time
@@ -215,3 +216,30 @@ def test_values_json_allows_but_python_cannot_use_get_a_reply(rig):
         r = ask(s, b'{"cmd": "estop", "cause": "\\ud800 pressed"}\n')
         assert r["ok"]
     assert rig.applied == ["estop"]
+
+
+def test_stopping_with_clients_connected_prints_no_traceback(caplog):
+    """The session ends while one client idles and another has just asked for a status
+    with the loop stopped: the admin thread closes both quietly. (Python 3.11's stream
+    callback calls ``exception()`` on a cancelled handler task and the event loop logged
+    that CancelledError with its traceback on the controller's stderr.)"""
+    r = Rig()
+    idle = connect(r)
+    waiting = connect(r)
+    try:
+        ask(idle, {"cmd": "status"})          # both handlers are running
+        r._stop.set()
+        r._thread.join(2)                     # no more tick boundaries
+        waiting.sendall(b'{"cmd": "status"}\n')
+        time.sleep(0.02)
+        with caplog.at_level(logging.DEBUG, logger="asyncio"):
+            r.admin.stop()
+        assert not r.admin._thread.is_alive()
+        assert [rec.getMessage() for rec in caplog.records if rec.name == "asyncio"] == []
+        for s in (idle, waiting):             # closed, not left open (a reply may come first)
+            s.settimeout(5)
+            while s.recv(4096):
+                pass
+    finally:
+        idle.close()
+        waiting.close()
