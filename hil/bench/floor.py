@@ -8,7 +8,8 @@ the same minutes must be read against.
 
 The probe spins: it takes a whole core for as long as it runs (on a 2-vCPU machine, half
 the machine). :func:`start` runs it in its own process; ``python -m hil.bench.floor
-SECONDS [THRESHOLD_S [CPU]]`` prints its JSON result (with CPU: the sleeper below).
+SECONDS [THRESHOLD_S [CPU]]`` prints ``ready`` when its record begins, then its JSON
+result (with CPU: the sleeper below).
 
 A second probe, :func:`sleeper`, is the cyclictest of the realtime CPU: a SCHED_FIFO 99
 thread pinned to that CPU wakes every ``SLEEPER_PERIOD_S`` (0.5 ms) on absolute deadlines
@@ -51,6 +52,7 @@ SLEEPER_PRIORITY = 99
 WORK_LOOPS = 300          # the sleeper's unit of work at each wake (module docstring)
 SLOW_FACTOR = 2.0         # a unit slower than this many times the running median: recorded
 SLOW_KEPT = 1_000_000     # at most this many slow units recorded (~9 h at 30 a second)
+READY = "ready"           # the probe's first line: its record has begun (then its JSON)
 
 
 def _unit(n: int = WORK_LOOPS) -> int:
@@ -60,12 +62,15 @@ def _unit(n: int = WORK_LOOPS) -> int:
     return s
 
 
-def spin(seconds: float, threshold_s: float = THRESHOLD_S, stop=lambda: False) -> dict:
+def spin(seconds: float, threshold_s: float = THRESHOLD_S, stop=lambda: False,
+         ready=lambda: None) -> dict:
     """Spin for ``seconds`` (or until ``stop()``, checked every 2**16 readings); the gaps
-    longer than ``threshold_s`` as ``[start, length]`` in seconds, and the totals."""
+    longer than ``threshold_s`` as ``[start, length]`` in seconds, and the totals.
+    ``ready()`` is called once the record has begun."""
     pc = time.perf_counter
     gaps: list[list[float]] = []
     wall0, t0 = time.time(), pc()
+    ready()
     t_end = t0 + seconds
     prev = t0
     loops = 0
@@ -83,13 +88,13 @@ def spin(seconds: float, threshold_s: float = THRESHOLD_S, stop=lambda: False) -
 
 def sleeper(seconds: float, cpu: int, threshold_s: float = THRESHOLD_S, stop=lambda: False,
             period_s: float = SLEEPER_PERIOD_S, priority: int = SLEEPER_PRIORITY,
-            pin: bool = True) -> dict:
+            pin: bool = True, ready=lambda: None) -> dict:
     """Wake every ``period_s`` on ``cpu`` at SCHED_FIFO ``priority`` for ``seconds`` (or
     until ``stop()``); the wakes more than ``threshold_s`` late as gaps ``[deadline, late]``
     (the record of :func:`spin`, plus ``cpu`` and ``fifo``: whether SCHED_FIFO was
     permitted; without it the late wakes are the scheduler's, not the machine's), and the
     slow units of work (module docstring). ``pin`` False (tests): neither pinned nor
-    SCHED_FIFO, the calling process is left as it is."""
+    SCHED_FIFO, the calling process is left as it is. ``ready()`` as for :func:`spin`."""
     import os
     fifo = False
     if pin:
@@ -110,6 +115,7 @@ def sleeper(seconds: float, cpu: int, threshold_s: float = THRESHOLD_S, stop=lam
         recent[i] = pc() - u
     ref = sorted(recent)[len(recent) // 2]
     wall0, t0 = time.time(), pc()
+    ready()
     t_end = t0 + seconds
     deadline = t0
     loops = 0
@@ -202,11 +208,18 @@ class Probe:
 def start(max_seconds: float, threshold_s: float = THRESHOLD_S, *,
           sleeper_cpu: int | None = None) -> Probe:
     """Start the probe (it ends after ``max_seconds`` or at :meth:`Probe.result`): the spin
-    loop, or with ``sleeper_cpu`` the sleeper on that CPU."""
+    loop, or with ``sleeper_cpu`` the sleeper on that CPU. Returns once its record has
+    begun, so that what starts next is covered from its first moment (the process takes
+    up to half a second to start on a busy machine)."""
     argv = [sys.executable, "-m", "hil.bench.floor", str(max_seconds), str(threshold_s)]
     if sleeper_cpu is not None:
         argv.append(str(sleeper_cpu))
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)
+    if proc.stdout.readline().strip() != READY:
+        proc.kill()
+        proc.wait(5)
+        raise UserError(f"the floor probe ({' '.join(argv[1:])}) ended before it began its "
+                        f"record (exit {proc.returncode})", exit_code=1)
     return Probe(proc)
 
 
@@ -221,10 +234,12 @@ def _main(argv: list[str]) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # a terminal's Ctrl-C: the soak decides
     seconds = float(argv[0])
     threshold = float(argv[1]) if len(argv) > 1 else THRESHOLD_S
+    def ready() -> None:
+        print(READY, flush=True)
     if len(argv) > 2:
-        result = sleeper(seconds, int(argv[2]), threshold, lambda: bool(stopped))
+        result = sleeper(seconds, int(argv[2]), threshold, lambda: bool(stopped), ready=ready)
     else:
-        result = spin(seconds, threshold, lambda: bool(stopped))
+        result = spin(seconds, threshold, lambda: bool(stopped), ready=ready)
     print(json.dumps(result), flush=True)
 
 

@@ -37,6 +37,15 @@ def test_the_spin_loop_records_only_gaps_over_its_threshold():
     assert all(g > 1e-3 and r["t0"] <= t < r["t1"] for t, g in r["gaps"])
 
 
+def test_a_started_probe_covers_what_the_caller_does_next():
+    # the soak starts the session right after the probe: the probe's record must already
+    # have begun (a process start takes up to half a second on a busy machine)
+    probe = floor.start(30.0)
+    after_start = time.perf_counter()
+    rec = probe.result()
+    assert rec["t0"] <= after_start <= rec["t1"]
+
+
 def _report(trip_times):
     states = [{"tick": 0, "t_s": 0.0, "from": "BOOT", "state": "INIT_CHECK", "event": "link_up"}]
     for t in trip_times:
