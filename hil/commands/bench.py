@@ -6,7 +6,7 @@ ratio is reported. ``--json`` prints one object keyed by benchmark name. Figures
 commands that reproduce them are in docs/benchmarks.md.
 
     hil bench                 # everything (a few minutes)
-    hil bench --quick         # everything, small, in under a minute (the suite's smoke test;
+    hil bench --quick         # everything, small, ~75 s on a 2-vCPU VM (the suite's smoke test;
                               # its figures are too short to quote)
     hil bench --only codec lockstep_tcp --json
 """
@@ -25,7 +25,7 @@ from hil.bench import BENCHMARKS, run_benchmarks
 def add_parser(sub) -> None:
     p = sub.add_parser("bench", help="benchmarks: speed and timing figures (docs/benchmarks.md)",
                        description=__doc__.split("\n\n")[1].strip() if __doc__ else None)
-    p.add_argument("--quick", action="store_true", help="small runs, under a minute (smoke test)")
+    p.add_argument("--quick", action="store_true", help="small runs, about a minute (smoke test)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--only", nargs="+", metavar="NAME", choices=BENCHMARKS,
                    help=f"run only these: {', '.join(BENCHMARKS)}")

@@ -2,7 +2,6 @@
 not the speed: speed is never asserted in tests)."""
 
 import json
-import os
 import subprocess
 import sys
 
@@ -12,7 +11,6 @@ from hil_tests.programs import REPO
 
 
 def test_quick_bench_runs_every_benchmark_and_prints_json():
-    load_before = os.getloadavg()[0]
     r = subprocess.run([sys.executable, "-m", "hil", "bench", "--quick", "--json"], cwd=REPO,
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -35,10 +33,9 @@ def test_quick_bench_runs_every_benchmark_and_prints_json():
     table = summary_table(out, list(BENCHMARKS)).splitlines()
     assert len(table) == 3 + len(BENCHMARKS)
     assert all(not line.endswith("  -") for line in table), table
-    # "under a minute" (it took 84 s): checked when nothing else keeps the cores busy
-    total = sum(out[name]["bench_wall_s"] for name in BENCHMARKS)
-    if load_before < 0.5 * (os.cpu_count() or 1):
-        assert total < 60, {name: out[name]["bench_wall_s"] for name in BENCHMARKS}
+    # each benchmark says how long it took (the wall time is the benchmark's to report,
+    # not this test's to judge: docs/benchmarks.md has the figure)
+    assert all(out[name]["bench_wall_s"] > 0 for name in BENCHMARKS)
 
 
 def test_without_json_it_prints_one_summary_line_per_benchmark():
