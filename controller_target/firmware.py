@@ -304,7 +304,7 @@ class Firmware:
         self.reader.reset()
         self._vel_on = False                 # the velocity filter has a first sample
         self._vel_hold = 0                   # samples whose velocity is held (a late release)
-        self.velocity_holds = 0              # late releases that held it (status, tests)
+        self.velocity_holds = 0              # late releases that held it (the report's timing)
         self._alphas: dict[float, float] = {}  # the velocity filter's alpha by sample interval
         self.t_sample = 0.0
         self.q = np.zeros(n)

@@ -145,6 +145,8 @@ class ControllerLoop:
         return {"ticks": s.ticks, "overruns": s.overruns, "lateness_us": s.lateness.summary_us(),
                 "compute_us": s.compute.summary_us(), "rtt_us": s.rtt.summary_us(),
                 "stale_ticks": self.fw.stale_ticks, "reconnects": s.reconnects,
+                # late releases after which the velocity estimate was held (architecture.md)
+                "velocity_holds": self.fw.velocity_holds,
                 "wall_s": round(s.wall_s, 6),
                 "states_duplicated": self.link.states_duplicated,
                 "states_missing": self.link.states_missing,

@@ -554,6 +554,7 @@ def summarize(rep: dict, op: Operator, span: dict, probes: list[dict], *, minute
         "ticks": t.get("ticks"), "overruns": t.get("overruns"),
         "stale_estops": max(len(stale), t.get("stale_ticks") or 0), "estops": len(estops),
         "stale_ticks": t.get("stale_ticks"), "watchdog_trips": t.get("watchdog_trips"),
+        "velocity_holds": t.get("velocity_holds"),
         "states_dropped": rep.get("states_dropped"),
         "release_lateness_us": t.get("lateness_us"), "compute_us": t.get("compute_us"),
         "plant_physics_lateness_us": t.get("physics_lateness_us"),

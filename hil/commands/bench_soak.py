@@ -34,6 +34,7 @@ def render(r: dict) -> str:
         ("stale-data e-stops", f"{r['stale_estops']} (all e-stops {r['estops']}; "
                                f"recovered by {op['resets']} reset + start)"),
         ("drive-watchdog trips (plant)", f"{r['watchdog_trips']}"),
+        ("velocity held after a late release", f"{r.get('velocity_holds')}"),
         ("release lateness [us] p50/p99/p99.9/max", _q(r["release_lateness_us"])),
         ("tick compute [us] p50/p99/p99.9/max", _q(r["compute_us"])),
         ("plant physics lateness [us] p50/p99/p99.9/max", _q(r["plant_physics_lateness_us"])),

@@ -257,6 +257,7 @@ def test_a_short_soak_end_to_end_reports_the_session_and_the_floor():
     for key in ("release_lateness_us", "compute_us", "plant_physics_lateness_us"):
         assert {"p50", "p99", "p999", "max"} <= set(out[key]) and out[key]["count"] > 0
     assert out["watchdog_trips"] >= 0 and out["state_frames_dropped"] >= 0
+    assert isinstance(out["velocity_holds"], int) and out["velocity_holds"] >= 0
     op = out["operator"]
     assert op["status_polls"] > 20 and op["gain_changes"] >= 1
     assert op["gain_changes_in_report"] == op["gain_changes"]
