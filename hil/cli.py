@@ -10,9 +10,6 @@ import argparse
 import importlib
 import sys
 
-from protocol import ProtocolError
-from hil_config.schema import ConfigError
-
 from hil import __version__
 from hil.errors import UserError
 
@@ -62,20 +59,27 @@ def command_of(argv: list[str]) -> str | None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    parser = build_parser(command_of(argv))
-    args = parser.parse_args(argv)
+    command = command_of(argv)
     try:
-        return int(args.func(args) or 0)
-    except (UserError, ConfigError, ProtocolError) as exc:
-        print(f"hil {args.command}: error: {exc}", file=sys.stderr)
-        return getattr(exc, "exit_code", 2)
+        # imported here, with the parser's modules, so that a Ctrl-C while they load (the
+        # first half second) ends in one line too, not in an import's traceback
+        from protocol import ProtocolError
+        from hil_config.schema import ConfigError
+
+        parser = build_parser(command)
+        args = parser.parse_args(argv)
+        try:
+            return int(args.func(args) or 0)
+        except (UserError, ConfigError, ProtocolError) as exc:
+            print(f"hil {args.command}: error: {exc}", file=sys.stderr)
+            return getattr(exc, "exit_code", 2)
+        except BrokenPipeError:  # output piped into `head` & co.: stop quietly
+            import os
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return 0
     except KeyboardInterrupt:
-        print(f"hil {args.command}: interrupted", file=sys.stderr)
+        print(f"hil {command}: interrupted" if command else "hil: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:  # output piped into `head` & co.: stop quietly
-        import os
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -214,8 +214,16 @@ def start(max_seconds: float, threshold_s: float = THRESHOLD_S, *,
     argv = [sys.executable, "-m", "hil.bench.floor", str(max_seconds), str(threshold_s)]
     if sleeper_cpu is not None:
         argv.append(str(sleeper_cpu))
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)
-    if proc.stdout.readline().strip() != READY:
+    # its own session: a terminal's Ctrl-C goes to the soak, which stops the probe (the
+    # probe's SIGINT would land in its imports, before it can ignore it, as a traceback)
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        line = proc.stdout.readline()
+    except BaseException:   # a Ctrl-C while it starts: the soak's; end the probe here
+        proc.kill()
+        proc.wait(5)
+        raise
+    if line.strip() != READY:
         proc.kill()
         proc.wait(5)
         raise UserError(f"the floor probe ({' '.join(argv[1:])}) ended before it began its "

@@ -474,13 +474,15 @@ def run_soak(minutes: float, *, record: str | None = None,
         if floor_separately:
             log(f"floor probe alone for {alone_s:g} s ...")
             probes.append(floor.measure(alone_s))
-        probe = None if floor_separately else floor.start(seconds + START_TIMEOUT_S + 60.0)
-        rt_cpu = realtime_cpu(sets)
-        beside = (floor.start(seconds + START_TIMEOUT_S + 60.0, sleeper_cpu=rt_cpu)
-                  if rt_cpu is not None else None)
+        probe = beside = None
         sleepers: list[dict] = []
-        log(f"realtime session for {seconds:g} s ...")
-        try:
+        try:   # (a probe started is stopped whatever happens next: a Ctrl-C as the second starts)
+            if not floor_separately:
+                probe = floor.start(seconds + START_TIMEOUT_S + 60.0)
+            rt_cpu = realtime_cpu(sets)
+            if rt_cpu is not None:
+                beside = floor.start(seconds + START_TIMEOUT_S + 60.0, sleeper_cpu=rt_cpu)
+            log(f"realtime session for {seconds:g} s ...")
             rep, op, span = run_session(seconds, workdir, record=rec_path, hold=hold,
                                         gain_every_s=gain_every_s, sets=sets)
         finally:

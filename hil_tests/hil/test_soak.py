@@ -46,6 +46,30 @@ def test_a_started_probe_covers_what_the_caller_does_next():
     assert rec["t0"] <= after_start <= rec["t1"]
 
 
+def test_a_ctrl_c_while_the_probe_starts_ends_the_probe(monkeypatch):
+    class Stdout:
+        def readline(self):
+            raise KeyboardInterrupt
+
+    class Proc:
+        stdout, killed, kwargs = Stdout(), False, None
+
+        def __init__(self, argv, **kwargs):
+            Proc.kwargs = kwargs
+
+        def kill(self):
+            Proc.killed = True
+
+        def wait(self, timeout=None):
+            return -9
+
+    monkeypatch.setattr(floor.subprocess, "Popen", Proc)
+    with pytest.raises(KeyboardInterrupt):
+        floor.start(30.0)
+    assert Proc.killed
+    assert Proc.kwargs["start_new_session"]   # a terminal's Ctrl-C is the soak's, not the probe's
+
+
 def _report(trip_times):
     states = [{"tick": 0, "t_s": 0.0, "from": "BOOT", "state": "INIT_CHECK", "event": "link_up"}]
     for t in trip_times:
@@ -315,3 +339,30 @@ def test_a_session_that_cannot_start_says_why_in_one_line(tmp_path):
     assert r.returncode == 1 and "Traceback" not in r.stderr
     line = r.stderr.strip().splitlines()[-1]
     assert "the soak session did not start" in line and "controller.cpu = 99" in line
+
+
+def test_a_ctrl_c_as_the_second_probe_starts_stops_the_first(monkeypatch, tmp_path):
+    # the spin probe runs in its own session and ignores SIGINT: left running, it would
+    # spin a core for the whole soak's length after the soak was interrupted
+    from hil.bench import soak
+
+    started = []
+
+    class FakeProbe:
+        stopped = False
+
+        def result(self):
+            self.stopped = True
+            return {"t0": 0.0, "t1": 1.0, "loops": 1, "gaps": []}
+
+    def start(max_seconds, threshold_s=floor.THRESHOLD_S, *, sleeper_cpu=None):
+        if sleeper_cpu is not None:
+            raise KeyboardInterrupt
+        started.append(FakeProbe())
+        return started[-1]
+
+    monkeypatch.setattr(soak.floor, "start", start)
+    monkeypatch.setattr(soak, "realtime_cpu", lambda sets=(): 1)
+    with pytest.raises(KeyboardInterrupt):
+        soak.run_soak(0.05, floor_separately=False, workdir=tmp_path)
+    assert len(started) == 1 and started[0].stopped
