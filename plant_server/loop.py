@@ -198,11 +198,7 @@ def _skip_stall(body: "PlantLoop", behind_s: float, h: float, per_frame: int) ->
     skipped (0: not behind), None if the plant failed."""
     if behind_s <= STALL_SUBSTEPS * h:
         return 0
-    skipped = -(-int(behind_s / h) // per_frame) * per_frame
-    body.stats.physics_overruns += skipped
-    if not body.catch_up(h, min(skipped, CATCH_UP_FRAMES * per_frame)):
-        return None
-    return skipped
+    return _skip(body, -(-int(behind_s / h) // per_frame) * per_frame, h, per_frame)
 
 
 def _sample_now(body: "PlantLoop", late_s: float, h: float, per_frame: int) -> int | None:
@@ -220,12 +216,18 @@ def _sample_now(body: "PlantLoop", late_s: float, h: float, per_frame: int) -> i
     periods = int(late_s / (per_frame * h) + 1e-6)
     if periods <= 0:
         return 0
-    passed = periods * per_frame
     body.serve()
-    body.stats.physics_overruns += passed
-    if not body.catch_up(h, min(passed, CATCH_UP_FRAMES * per_frame)):
+    return _skip(body, periods * per_frame, h, per_frame)
+
+
+def _skip(body: "PlantLoop", substeps: int, h: float, per_frame: int) -> int | None:
+    """``substeps`` deadlines skipped: counted as ``physics_overruns`` and integrated in
+    simulated time (at most ``CATCH_UP_FRAMES`` frame periods of them), the drive rules at
+    each. Returns ``substeps``, None if the plant failed."""
+    body.stats.physics_overruns += substeps
+    if not body.catch_up(h, min(substeps, CATCH_UP_FRAMES * per_frame)):
         return None
-    return passed
+    return substeps
 
 
 def _readable(rt, timeout_s: float) -> bool:
