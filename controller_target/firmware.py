@@ -625,6 +625,7 @@ class Firmware:
         counts, q, qd = np.empty(n, dtype=np.int32), np.empty(n), np.empty(n)
         first = not self._vel_on
         dt = alpha = 0.0
+        held = False
         if not first:
             # the time since the last sample, not the nominal period: after missed ticks or
             # stale frames (realtime) dividing by T would inflate the velocity (and Kd qd)
@@ -637,7 +638,7 @@ class Firmware:
                 # assertion). Hold the estimate (alpha 0: v + 0 (v_raw - v) = v) at this
                 # sample and the next; the position is taken as it is
                 self._vel_hold -= 1
-                alpha = 0.0
+                alpha, held = 0.0, True
             else:
                 alpha = self._alphas.get(dt)
             if alpha is None:   # (lockstep: T and T + 1 ulp, as k T - (k - 1) T rounds)
@@ -656,7 +657,8 @@ class Firmware:
             if first:
                 self.observer.reset(q)
             else:
-                qd = self.observer.step(q, self.tau_sent, dt)
+                # held: the observer's model advances over the stall, the sample unused
+                qd = self.observer.step(q, self.tau_sent, dt, measure=not held)
         self.t_sample = t_s
         self.counts = counts
         self.q, self.qd = q, qd

@@ -84,7 +84,9 @@ class VelocityObserver:
     """The observer of ``params.kind`` (not 'difference') over a ``NominalDynamics`` model.
 
     ``step(q_meas, tau_sent, dt) -> qd estimate`` (n,) once per sample; resolution_rad (n,)
-    is the encoder's (for R). ``reset(q)`` starts at q, at rest.
+    is the encoder's (for R). ``reset(q)`` starts at q, at rest. ``step(..., measure=False)``
+    predicts only: the model advances ``dt`` with the torque sent and the measurement is not
+    used (the firmware's hold after a late release, when the sample's age is unknown).
     """
 
     def __init__(self, dynamics: Any, params: ObserverParams, resolution_rad: Any) -> None:
@@ -120,7 +122,8 @@ class VelocityObserver:
         inertia = getattr(self.dyn.model, "inertia", None)
         return np.diag(inertia(q)) if inertia is not None else np.ones(self.n)
 
-    def _ekf(self, q_meas: np.ndarray, tau: np.ndarray, dt: float) -> np.ndarray:
+    def _ekf(self, q_meas: np.ndarray, tau: np.ndarray, dt: float, measure: bool = True
+             ) -> np.ndarray:
         q, v = self.dyn.advance(self.q_ekf, self.v_ekf, tau, dt, 1)
         d = self._accel_slope(q, v)
         f11 = 1.0 - dt * d
@@ -131,6 +134,10 @@ class VelocityObserver:
         n00 = p00 + 2 * dt * p01 + dt * dt * p11 + s2 * dt ** 4 / 4
         n01 = f11 * (p01 + dt * p11) + s2 * dt ** 3 / 2
         n11 = f11 * f11 * p11 + s2 * dt * dt
+        if not measure:   # the prediction, its covariance P^-
+            self.q_ekf, self.v_ekf = q, v
+            P[:, 0, 0], P[:, 0, 1], P[:, 1, 0], P[:, 1, 1] = n00, n01, n01, n11
+            return self.v_ekf
         k0 = n00 / (n00 + self.r)
         k1 = n01 / (n00 + self.r)
         innov = q_meas - q
@@ -141,8 +148,12 @@ class VelocityObserver:
         P[:, 1, 1] = n11 - k1 * n01
         return self.v_ekf
 
-    def _smo(self, q_meas: np.ndarray, tau: np.ndarray, dt: float) -> np.ndarray:
+    def _smo(self, q_meas: np.ndarray, tau: np.ndarray, dt: float, measure: bool = True
+             ) -> np.ndarray:
         q, v = self.dyn.advance(self.q_smo, self.v_smo, tau, dt, 1)
+        if not measure:   # the prediction alone
+            self.q_smo, self.v_smo = q, v
+            return self.v_smo
         w = 2 * math.pi * self.p.smo_bandwidth_hz
         phi = self.p.smo_boundary_rad_s
         z = np.clip(w * (q_meas - q) / phi, -1.0, 1.0)
@@ -150,19 +161,21 @@ class VelocityObserver:
         self.v_smo = v + dt * w * phi * z
         return self.v_smo
 
-    def step(self, q_meas_rad: Any, tau_sent_nm: Any, dt_s: float) -> np.ndarray:
-        """One sample: q (n,) [rad], the torque sent last tick (n,) [N m]; returns qd (n,)."""
+    def step(self, q_meas_rad: Any, tau_sent_nm: Any, dt_s: float, measure: bool = True
+             ) -> np.ndarray:
+        """One sample: q (n,) [rad], the torque sent last tick (n,) [N m]; returns qd (n,).
+        ``measure=False``: the prediction alone (``q_meas_rad`` is not used)."""
         if not dt_s > 0.0:
             raise ParameterError(f"dt_s = {dt_s!r}: expected a period > 0 s")
         q = np.asarray(q_meas_rad, dtype=np.float64)
         tau = np.asarray(tau_sent_nm, dtype=np.float64)
         kind = self.p.kind
         if kind == "ekf":
-            return self._ekf(q, tau, dt_s).copy()
+            return self._ekf(q, tau, dt_s, measure).copy()
         if kind == "smo":
-            return self._smo(q, tau, dt_s).copy()
-        v_e = self._ekf(q, tau, dt_s)
-        v_s = self._smo(q, tau, dt_s)
+            return self._smo(q, tau, dt_s, measure).copy()
+        v_e = self._ekf(q, tau, dt_s, measure)
+        v_s = self._smo(q, tau, dt_s, measure)
         speed = np.abs(np.where(self.use_smo, v_s, v_e))
         p = self.p
         self.use_smo = np.where(speed > p.switch_speed_rad_s + p.switch_hysteresis_rad_s, True,

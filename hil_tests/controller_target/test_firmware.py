@@ -4,6 +4,7 @@ steady-state errors against the fixed points the dynamics predict."""
 import math
 
 import numpy as np
+import pytest
 
 from hil_config.schema import from_dict
 from robot_model import RobotModel
@@ -205,14 +206,15 @@ def test_status_and_report_do_not_grow_with_the_run():
     assert rep["samples"] == 1801 * 1000
 
 
-def _stall_at_speed(stall_ticks=10):
+def _stall_at_speed(stall_ticks=10, observer="difference"):
     """The default scenario in lockstep to the first move's fastest stretch of joint 5
     (about 1.3 rad/s), then a stall of both programs, as a VM gives: the plant integrates
     ``stall_ticks`` periods with the command it holds; the controller's next release comes
     ``stall_ticks`` periods late and reads the newest frame in its socket, the one sent
     before the stall; the fresh frames follow. Returns (firmware, [(joint-5 velocity
     estimate, the plant's true velocity)] for the ticks after the stall)."""
-    cfg = from_dict({"scenario": {"duration_s": 5.0}})
+    cfg = from_dict({"scenario": {"duration_s": 5.0},
+                     "controller": {"velocity": {"observer": observer}}})
     sess = lockstep_pair(cfg)
     fw, ctrl, ep = sess.firmware, sess.controller, sess.endpoint
     frame = ep.state_frame(sess.plant.state)
@@ -233,17 +235,28 @@ def _stall_at_speed(stall_ticks=10):
     return fw, after
 
 
-def test_a_stall_of_both_programs_holds_the_velocity_instead_of_reading_a_jump():
+@pytest.mark.parametrize("observer", ["difference", "ekf", "smo", "switched"])
+def test_a_stall_of_both_programs_holds_the_velocity_instead_of_reading_a_jump(observer):
     """After a late release the frame taken may have waited out the stall in the socket:
     differenced as if it were the arm of now it reads as an arm that stood still, and the
     next fresh frame as a jump (8 rad/s on a wrist at 1.3 rad/s). The estimate is held at
-    that sample and the next, so the session stays RUNNING. Oracle: the plant's own
-    velocity."""
-    fw, after = _stall_at_speed()
+    that sample and the next (an observer predicts over them with its model and does not
+    use them), so the session stays RUNNING. Oracle: the plant's own velocity."""
+    fw, after = _stall_at_speed(observer=observer)
     assert fw.state.value == "RUNNING", fw.events[-3:]
     assert fw.velocity_holds == 1
     for est, true in after:
         assert abs(est - true) < 0.3, after
+
+
+def test_without_the_hold_the_ekf_reads_the_waited_frame_as_the_arm_slowing(monkeypatch):
+    """The EKF without the hold: its model advances over the stall, the frame that waited
+    in the socket says the arm did not move, and the update pulls the estimate 2 rad/s off
+    (what the observers' hold is there for)."""
+    import controller_target.firmware as F
+    monkeypatch.setattr(F, "VEL_HOLD_SAMPLES", 0)
+    _, after = _stall_at_speed(observer="ekf")
+    assert abs(after[0][0] - after[0][1]) > 1.0, after[:3]
 
 
 def test_without_the_hold_that_stall_reads_as_a_jump_and_trips_the_torque_assertion(monkeypatch):

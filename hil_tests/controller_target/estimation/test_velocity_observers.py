@@ -94,3 +94,17 @@ def test_bad_observer_parameters_are_refused():
         ObserverParams("kalman")
     with pytest.raises(ParameterError, match="switch_hysteresis_rad_s"):
         ObserverParams("switched", switch_speed_rad_s=0.5, switch_hysteresis_rad_s=0.5)
+
+
+@pytest.mark.parametrize("kind", ["ekf", "smo", "switched"])
+def test_a_step_without_the_measurement_is_the_model_alone(kind):
+    """``measure=False`` (the firmware's hold over a stall): the estimate follows the
+    nominal model, a free mass of 2 kg m^2 pushed by 1 N m (qd grows by dt / 2 per sample),
+    whatever the measurement says; the measured samples after it correct it again."""
+    _, obs = observe(kind, lambda t: 0.0, ticks=50)   # at rest, converged
+    v0 = obs.step(np.zeros(1), np.zeros(1), DT)[0]
+    got = [obs.step(np.array([5.0]), np.ones(1), DT, measure=False)[0] for _ in range(2)]
+    assert got == pytest.approx([v0 + 0.5 * DT, v0 + 1.0 * DT], abs=1e-12)
+    # the 5 rad jump measured: the correction is more than the model's own 0.5 mrad/s (the
+    # SMO's is bounded by w phi dt, 5 mrad/s)
+    assert obs.step(np.array([5.0]), np.ones(1), DT)[0] > got[-1] + 0.004
