@@ -77,8 +77,11 @@ def render(rep: dict) -> str:
         lines.append(f"        task {task['task']:<10} {task['rate_hz']:g} Hz: {task['releases']} "
                      f"releases, {task['overruns']} overruns (exec > period), exec p99/max "
                      f"{_f(ex.get('p99'))}/{_f(ex.get('max'))} us")
-    lines.append(f"        stale ticks {t.get('stale_ticks', 0)}, drive-watchdog trips "
-                 f"{t.get('watchdog_trips', 0)}, reconnects {t.get('reconnects', 0)}")
+    holds = t.get("velocity_holds")
+    lines.append(f"        stale ticks {t.get('stale_ticks', 0)}, "
+                 + (f"velocity holds {holds}, " if holds is not None else "")
+                 + f"drive-watchdog trips {t.get('watchdog_trips', 0)}, "
+                 f"reconnects {t.get('reconnects', 0)}")
     if rep["states"]:
         lines.append("states:")
         for s in rep["states"]:

@@ -34,7 +34,9 @@ def render(r: dict) -> str:
         ("stale-data e-stops", f"{r['stale_estops']} (all e-stops {r['estops']}; "
                                f"recovered by {op['resets']} reset + start)"),
         ("drive-watchdog trips (plant)", f"{r['watchdog_trips']}"),
-        ("velocity held after a late release", f"{r.get('velocity_holds')}"),
+        ("velocity held after a late release",
+         f"{r['velocity_holds']}" if r.get("velocity_holds") is not None
+         else "not counted (a result saved before the count existed)"),
         ("release lateness [us] p50/p99/p99.9/max", _q(r["release_lateness_us"])),
         ("tick compute [us] p50/p99/p99.9/max", _q(r["compute_us"])),
         ("plant physics lateness [us] p50/p99/p99.9/max", _q(r["plant_physics_lateness_us"])),

@@ -105,6 +105,14 @@ def test_each_stale_trip_is_paired_with_a_floor_stall_at_that_moment():
     text = render(r)
     assert "stale-data e-stops" in text and "1 of 3 with the probe stalled > 5 ms" in text
     assert "takes a whole core" in text and "load average" in text
+    # a report without the count (saved before it existed) says so instead of "None"
+    assert r["velocity_holds"] is None and "None" not in text
+    assert "not counted (a result saved before the count existed)" in text
+    rep = _report([10.0])
+    rep["timing"]["velocity_holds"] = 7
+    r = summarize(rep, op, {"t0": 99.0, "t1": 161.0}, [probe], minutes=1, floor_mode="during",
+                  record=None, hold=False, loads=([1.0, 1.0, 1.0], [1.5], [2.0, 1.0, 1.0]))
+    assert r["velocity_holds"] == 7 and "not counted" not in render(r)
 
 
 def test_a_drives_off_trip_is_paired_with_the_stall_that_starved_the_plants_watchdog():

@@ -34,6 +34,10 @@ def test_lockstep_run_reports_json():
     seq = [(s["state"], s["cause"]) for s in rep["states"]]
     assert [s for s, _ in seq[:3]] == ["INIT_CHECK", "READY", "RUNNING"]
     assert all(c for _, c in seq)
+    # lockstep never skips a tick: no velocity hold, and the text report says so
+    from hil.report import render
+    assert rep["timing"]["velocity_holds"] == 0
+    assert "stale ticks 0, velocity holds 0, drive-watchdog trips 0" in render(rep)
 
 
 def test_two_lockstep_runs_give_the_same_report():
