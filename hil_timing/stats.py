@@ -7,6 +7,7 @@ one second of running as after an hour (nothing grows with the length of the run
 from __future__ import annotations
 
 import math
+from array import array
 
 import numpy as np
 
@@ -32,30 +33,38 @@ class LatencyStats:
     Memory and the cost of :meth:`summary_us` are constant, whatever the run length.
     """
 
-    __slots__ = ("counts", "count", "max_s", "sum_s")
+    __slots__ = ("_c", "count", "max_s", "sum_s")
 
     def __init__(self) -> None:
-        self.counts = np.zeros(N_BUCKETS, dtype=np.int64)
+        # the counters in an array.array: add() increments a Python int in place (a numpy
+        # scalar's increment costs 0.2 us more, and add() runs several times a tick);
+        # ``counts`` is a numpy view of the same memory
+        self._c = array("q", bytes(8 * N_BUCKETS))
         self.count = 0
         self.max_s = 0.0
         self.sum_s = 0.0
 
+    @property
+    def counts(self) -> np.ndarray:
+        """The bucket counters, int64 (N_BUCKETS,): a view, writes go to the counters."""
+        return np.frombuffer(self._c, dtype=np.int64)
+
     def add(self, seconds: float) -> None:
         self.count += 1
         if seconds != seconds:    # NaN: counted (overflow bucket), not summed
-            self.counts[N_BUCKETS - 1] += 1
+            self._c[N_BUCKETS - 1] += 1
             return
         self.sum_s += seconds
         if seconds > self.max_s:
             self.max_s = seconds
         if seconds < LO_S:
-            self.counts[0] += 1
+            self._c[0] += 1
             return
         if seconds >= HI_S:
-            self.counts[N_BUCKETS - 1] += 1
+            self._c[N_BUCKETS - 1] += 1
             return
         i = int(math.log(seconds / LO_S) / _LOG_RATIO) + 1
-        self.counts[i if i < N_BUCKETS else N_BUCKETS - 1] += 1
+        self._c[i if i < N_BUCKETS else N_BUCKETS - 1] += 1
 
     def add_many(self, seconds: np.ndarray) -> None:
         """Add an array of samples at once (same result as adding them one by one)."""
@@ -72,11 +81,12 @@ class LatencyStats:
         idx[s < LO_S] = 0
         idx[(s >= HI_S) | np.isnan(s)] = N_BUCKETS - 1
         np.clip(idx, 0, N_BUCKETS - 1, out=idx)
-        self.counts += np.bincount(idx, minlength=N_BUCKETS)
+        counts = self.counts
+        counts += np.bincount(idx, minlength=N_BUCKETS)
 
     def copy(self) -> "LatencyStats":
         out = LatencyStats()
-        out.counts = self.counts.copy()
+        out._c[:] = self._c
         out.count, out.max_s, out.sum_s = self.count, self.max_s, self.sum_s
         return out
 

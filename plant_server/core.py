@@ -46,6 +46,8 @@ from plant_server.stops import StopParams, stop_torque
 _MAX_ACCEL_RAD_S2 = 2000.0
 _STOP_MARGIN_RAD = 1e-3
 _NO_TABLE = np.zeros(TABLE_SIZE, dtype=np.int64)   # friction off: no tanh to call
+# Plant._state unpacks the state rows in this order
+assert (K.Q, K.V, K.TAU_OUT, K.FRIC_OUT, K.CUR, K.TEMP) == tuple(range(K.STATE_ROWS))
 
 
 @dataclass(frozen=True)
@@ -195,6 +197,7 @@ class Plant:
         self._params = K.params_array(self.actuator, self.p.friction, self.p.stops, self.p.thermal,
                                       self.n)
         self._decay_dt: float | None = None
+        self._substeps = (1, self.h)   # (substeps, their length) of a step of _decay_dt
         self.drives_enabled = False
         self.t_s = 0.0
         self.temperature_c[:] = params.thermal.ambient_c
@@ -257,15 +260,16 @@ class Plant:
         period (lockstep). ``dt_s`` is split into equal substeps no longer than
         ``1 / physics_rate_hz``. The caller validates ``duty``.
         """
-        n_sub = max(1, int(math.ceil(dt_s / self.h - 1e-9)))
-        h = dt_s / n_sub
-        act = self.actuator
-        lag = act.p.electrical_lag_s > 0.0
-        braked = self.braked
-        stops = self._stops_needed(dt_s)
         if dt_s != self._decay_dt:   # numpy's exp (kernels module docstring), once per dt
             self._w[K.DECAY_T] = np.exp(-dt_s / self.p.thermal.time_constant_s)
+            n = max(1, int(math.ceil(dt_s / self.h - 1e-9)))
+            self._substeps = (n, dt_s / n)
             self._decay_dt = dt_s
+        n_sub, h = self._substeps
+        act = self.actuator
+        lag = act.p.electrical_lag_s > 0.0
+        braked = self.p.brake_on_disable and not self.drives_enabled
+        stops = self._stops_needed(dt_s)
         if self._compiled:
             duty_c = np.ascontiguousarray(duty, dtype=np.float64)
             if not duty_c.flags.writeable:   # (a decoded frame's): the one-call steps are
@@ -315,20 +319,21 @@ class Plant:
         substeps, then the new one's; the step's mean torque and square current are weighted
         by those counts (not summed, as on the general path: the tests hold both to the same
         results)."""
-        w, p, inv_eps = self._w, self._params, self._inv_eps
         self._duty = duty
         sw = min(max(switch, 0), n_sub)
-        aba, pm, pd = pin.aba, self._pm, self._pd
-        tanh, forces, update = np.tanh, K.substep_forces, K.euler_update
-        q, v, u, th, tnet = self.q, self.v, self._u, self._th, self._tnet
         fr = self._friction_on
         if self._one_call:
             self.t_s += dt_s
-            if not K.fast_step_shim(w, p, q, v, duty_c, self.drives_enabled, n_sub, sw, fr, h,
-                                    inv_eps, self.p.thermal.ambient_c, self._aba.table,
+            if not K.fast_step_shim(self._w, self._params, self.q, self.v, duty_c,
+                                    self.drives_enabled, n_sub, sw, fr, h, self._inv_eps,
+                                    self.p.thermal.ambient_c, self._aba.table,
                                     self._tanh if fr else _NO_TABLE):
                 self._diverged()
             return self._finish()
+        w, p, inv_eps = self._w, self._params, self._inv_eps
+        aba, pm, pd = pin.aba, self._pm, self._pd
+        tanh, forces, update = np.tanh, K.substep_forces, K.euler_update
+        q, v, u, th, tnet = self.q, self.v, self._u, self._th, self._tnet
         K.fast_begin(w, p, self.v, duty_c, self.drives_enabled, inv_eps)
         if self._aba is not None:
             one, dyn = K.substep_shim, self._aba.table
@@ -433,11 +438,10 @@ class Plant:
 
     def _state(self) -> PlantState:
         """The state rows (kernels.STATE_ROWS) copied in one block."""
-        b = self._w[:K.STATE_ROWS].copy()
-        q = b[K.Q]
+        q, v, tau, fric, cur, temp = self._w[:K.STATE_ROWS].copy()   # (Q, V, ... TEMP: rows 0-5)
         if self.p.q_noise_std_rad > 0.0:
             q_meas = q + self._rng.normal(0.0, self.p.q_noise_std_rad, self.n)
         else:
             q_meas = q
-        return PlantState(self.t_s, q, b[K.V], q_meas, b[K.TAU_OUT], b[K.FRIC_OUT], b[K.CUR],
-                          b[K.TEMP], self.drives_enabled, self.braked)
+        return PlantState(self.t_s, q, v, q_meas, tau, fric, cur, temp, self.drives_enabled,
+                          self.braked)

@@ -91,7 +91,7 @@ def _vector(value: Any, name: str, n: int | None = None) -> np.ndarray:
     if bad.size:
         i = int(bad[0])
         raise LocalProtocolError(f"{name}[{i}] is {float(arr[i])!r}; frames carry finite numbers only")
-    arr.flags.writeable = False
+    arr.setflags(write=False)
     return arr
 
 
