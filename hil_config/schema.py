@@ -70,11 +70,13 @@ def _rt_priority_opt(thread: str, default: int, why: str = "") -> Any:
 def _cpu_idle_opt(thread: str) -> Any:
     return _opt("poll", f"realtime: 'poll' = while the session runs, the CPU of the {thread} "
                 "polls instead of halting when it has nothing to run (Linux PM QoS: that "
-                "CPU's pm_qos_resume_latency_us set to 'n/a', root only, one log line when not "
-                "permitted; restored at exit): on a VM a halted vCPU wakes late and with cold "
-                "caches (tick compute 140 us instead of 46 us, the plant's frames up to 8 ms "
-                "late here, see docs/benchmarks.md); 'os' = the OS's idle states",
-                choices=("poll", "os"))
+                "CPU's pm_qos_resume_latency_us set to 'n/a', root only, restored at exit; "
+                "where that has no effect (no cpuidle driver, as on Firecracker VMs) or is "
+                "not permitted, a process spinning on that CPU at SCHED_IDLE, ended with the "
+                "session; one log line when neither can): on a VM a halted vCPU wakes late "
+                "and with cold caches (a firmware tick 15-33 us after a 1 ms halt, 7 us back "
+                "to back, 10.5 us beside the spinner, see docs/benchmarks.md); 'os' = the "
+                "OS's idle states", choices=("poll", "os"))
 
 
 def _gc_opt(thread: str) -> Any:

@@ -27,7 +27,9 @@ time-critical thread calls :meth:`Plan.enter_critical` once, as it starts:
   time-critical thread's CPU polls instead of halting when it has nothing to run (Linux PM
   QoS, :class:`PollWhenIdle`: the CPU's ``pm_qos_resume_latency_us`` set to "n/a", as
   cyclictest and PREEMPT_RT set-ups keep an RT core out of deep idle states; root only,
-  one log line when not permitted, restored at exit). On a VM a halted vCPU wakes late and
+  restored at exit; where it has no effect (no cpuidle driver) or may not be written, an
+  idle spinner: a SCHED_IDLE process spinning on that CPU; one log line when neither can
+  be had). On a VM a halted vCPU wakes late and
   with cold caches: here a firmware tick costs 140 us after a halt and 46 us on a polling
   CPU, and the plant's frames were up to 8 ms late (stale-data e-stops) when its CPU
   halted.
@@ -77,6 +79,37 @@ _AUTO_INDEX = {"controller": -1, "plant": -1}
 
 PM_QOS_RESUME_LATENCY = "/sys/devices/system/cpu/cpu{cpu}/power/pm_qos_resume_latency_us"
 NO_RESUME_LATENCY = "n/a"   # no idle state that takes time to leave: the CPU polls
+CPUIDLE_DRIVER = "/sys/devices/system/cpu/cpuidle/current_driver"
+
+# The idle spinner (PollWhenIdle without a cpuidle driver): a bare loop pinned to the CPU at
+# SCHED_IDLE, which ends when its parent does (checked every few milliseconds).
+_SPINNER = """
+import os, sys
+cpu, parent = int(sys.argv[1]), int(sys.argv[2])
+try:
+    os.sched_setaffinity(0, {cpu})
+except OSError:
+    sys.exit(3)
+try:
+    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+except (AttributeError, OSError):
+    os.nice(19)
+os.write(1, b"ready\\n")   # (one write: the parent may read and close at once)
+os.close(1)
+while os.getppid() == parent:
+    for _ in range(100000):
+        pass
+"""
+
+
+def pm_qos_effective(driver: str = CPUIDLE_DRIVER) -> bool:
+    """Does a CPU's PM QoS resume latency reach its idle loop? Only through a cpuidle
+    driver: without one (``current_driver`` "none" or absent, as on Firecracker and other
+    minimal VMs) the idle loop halts the CPU whatever the setting."""
+    try:
+        return Path(driver).read_text().strip() not in ("", "none")
+    except OSError:
+        return False
 
 
 SAVED_SUFFIX = "-pm_qos_resume_latency_us"
@@ -114,26 +147,85 @@ def restore_leftovers(state_dir: Path | None = None,
 
 
 class PollWhenIdle:
-    """Keep one CPU polling instead of halting while held (Linux per-CPU PM QoS).
+    """Keep one CPU polling instead of halting while held: Linux per-CPU PM QoS where a
+    cpuidle driver applies it, else an idle spinner.
 
-    :meth:`hold` reads the CPU's ``pm_qos_resume_latency_us`` (normally "0": no
+    PM QoS: :meth:`hold` reads the CPU's ``pm_qos_resume_latency_us`` (normally "0": no
     constraint), keeps it in a small file in the runtime directory and writes "n/a"; the
     cpuidle governor then never picks a halting state for that CPU. :meth:`release` (at
     the end of the loop, else at exit) writes the old value back. The sysfs setting
     outlives a process killed by SIGKILL: :func:`restore_leftovers` (``hil up`` when both
     programs have ended) writes the saved value back, and so does the next holder when it
     ends. Two sessions on one machine share the setting: the first
-    to end restores it."""
+    to end restores it.
+
+    The idle spinner: without a cpuidle driver (:func:`pm_qos_effective`; the 2-vCPU
+    Firecracker VMs this is built on have none) the setting changes nothing and the CPU
+    halts between deadlines; so does a CPU whose setting this user may not write. Then
+    :meth:`hold` starts a process that spins on that CPU at SCHED_IDLE: it runs only when
+    nothing else there can, the session's threads preempt it at once, and the CPU never
+    halts. It ends at :meth:`release` or with this process (a SIGKILL included). Measured
+    here: the same firmware tick took 6.7 us back to back, 15.6-33 us after a 1 ms sleep on
+    a halting CPU, 10.5 us beside the spinner (docs/benchmarks.md, "A CPU that halts")."""
 
     def __init__(self, cpu: int, template: str = PM_QOS_RESUME_LATENCY,
-                 state_dir: Path | None = None) -> None:
+                 state_dir: Path | None = None, driver: str = CPUIDLE_DRIVER) -> None:
         self.cpu = cpu
         self.path = Path(template.format(cpu=cpu))
         self.saved = _state_dir(state_dir) / f"cpu{cpu}{SAVED_SUFFIX}"
+        self.driver = driver
         self.previous: str | None = None   # the value to restore (None: not held)
+        self.spinner = None                # the idle spinner's Popen (None: none)
+        self.how: str | None = None        # "pm_qos" or "spinner" while held
 
     def hold(self) -> str | None:
         """Make the CPU poll; None on success, else why not (one line)."""
+        why = self._hold_pm_qos() if pm_qos_effective(self.driver) else None
+        if why is None and self.previous is not None:
+            self.how = "pm_qos"
+            return None
+        spun = self._spin()
+        if spun is None:
+            self.how = "spinner"
+            return None
+        return "; ".join(w for w in (why, spun) if w)
+
+    def _spin(self) -> str | None:
+        """Start the idle spinner on the CPU; None once it runs there, else why not. It is
+        spawned at normal scheduling (``posix_spawn``'s scheduler; glibc refuses SCHED_IDLE
+        there, the spinner takes it itself): a child of this (SCHED_FIFO, pinned) thread
+        would otherwise start at its priority on the shared realtime CPU, and its
+        interpreter's start-up would hold the other program's thread up."""
+        import select
+        import sys
+        r, w = os.pipe()
+        try:
+            try:
+                pid = os.posix_spawn(
+                    sys.executable, [sys.executable, "-S", "-c", _SPINNER, str(self.cpu),
+                                     str(os.getpid())], os.environ,
+                    file_actions=[(os.POSIX_SPAWN_OPEN, 0, os.devnull, os.O_RDONLY, 0),
+                                  (os.POSIX_SPAWN_DUP2, w, 1),
+                                  (os.POSIX_SPAWN_OPEN, 2, os.devnull, os.O_WRONLY, 0)],
+                    setsid=True,   # a terminal's Ctrl-C is ours, not the spinner's
+                    scheduler=(os.SCHED_OTHER, os.sched_param(0)))
+            except (AttributeError, OSError) as exc:
+                return f"no idle spinner: {_why(exc)}"
+            os.close(w)
+            w = -1
+            ready = select.select([r], [], [], 10.0)[0] and os.read(r, 16).strip() == b"ready"
+        finally:
+            os.close(r)
+            if w >= 0:
+                os.close(w)
+        if not ready:
+            _end(pid)
+            return f"no idle spinner: it could not run on CPU {self.cpu}"
+        self.spinner = pid
+        atexit.register(self.release)
+        return None
+
+    def _hold_pm_qos(self) -> str | None:
         try:
             current = self.path.read_text().strip()
             previous = current
@@ -153,7 +245,12 @@ class PollWhenIdle:
         return None
 
     def release(self) -> None:
-        """Write the old value back (once; nothing if not held or it was "n/a" already)."""
+        """Stop the spinner, write the old value back (once; nothing if not held or it was
+        "n/a" already)."""
+        self.how = None
+        spinner, self.spinner = self.spinner, None
+        if spinner is not None:
+            _end(spinner)
         previous, self.previous = self.previous, None
         if previous is None:
             return
@@ -368,7 +465,10 @@ class Plan:
                 if self.pinned and self.side_in_force else "")
         sched = f"SCHED_FIFO {self.rt_priority}" if self.fifo else "normal scheduling"
         gcm = "gc frozen, young generation between deadlines" if self.gc is not None else "gc automatic"
-        idle = ", its CPU polling when idle" if self.polling is not None else ""
+        idle = "" if self.polling is None else (
+            ", its CPU polling when idle" + (" (an idle spinner: PM QoS has no effect without a "
+                                             "cpuidle driver, or is not permitted)"
+                                             if self.polling.how == "spinner" else ""))
         return f"{self.role} time-critical thread: {cpu}{idle}{side}, {sched}, {gcm}"
 
     def as_dict(self) -> dict:
@@ -376,6 +476,7 @@ class Plan:
                 if self.fifo else 0, "gc": self.gc_mode,
                 "gc_collections": self.gc.collections if self.gc is not None else None,
                 "cpu_idle": "poll" if self.polling is not None else "os",
+                "cpu_idle_by": self.polling.how if self.polling is not None else None,
                 "notes": list(self.notes)}
 
 
@@ -469,6 +570,16 @@ def fifo_this_thread(priority: int, role: str, off: str) -> bool:
     return _set_fifo(threading.get_native_id(), priority, [], role, off)
 
 
+def _end(pid: int) -> None:
+    """SIGKILL a child of ours and reap it."""
+    import signal
+    try:
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+    except OSError:   # gone already
+        pass
+
+
 def _why(exc: BaseException) -> str:
     if isinstance(exc, AttributeError):
         return "not supported on this OS"
@@ -476,4 +587,4 @@ def _why(exc: BaseException) -> str:
 
 
 __all__ = ["CPU_CHOICES", "FIFO_MAX_SPIN_FRACTION", "GC_MODES", "GcBetweenDeadlines",
-           "IDLE_MODES", "Plan", "PollWhenIdle", "critical_cpu", "restore_leftovers", "fifo_this_thread", "plan", "plan_for", "usable_cpus"]
+           "IDLE_MODES", "Plan", "PollWhenIdle", "critical_cpu", "pm_qos_effective", "restore_leftovers", "fifo_this_thread", "plan", "plan_for", "usable_cpus"]

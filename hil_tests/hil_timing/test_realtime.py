@@ -6,8 +6,10 @@ from __future__ import annotations
 import gc
 import logging
 import os
+import subprocess
 import sys
 import threading
+import time
 
 import pytest
 
@@ -15,6 +17,7 @@ from hil_config.schema import ConfigError, loads
 from hil_timing import realtime as R
 from hil_timing.clock import SimClock
 from hil_timing.pacing import Periodic
+from hil_tests.programs import REPO
 
 linux_2cpus = pytest.mark.skipif(not sys.platform.startswith("linux") or len(R.usable_cpus()) < 2,
                                  reason="per-thread affinity needs Linux and 2 CPUs")
@@ -99,17 +102,89 @@ def test_a_bad_cpu_idle_is_refused_with_the_key_and_the_choices():
 
 
 def _qos(tmp_path, value="0"):
-    """A stand-in for /sys/devices/system/cpu/cpu1/power/pm_qos_resume_latency_us."""
+    """A stand-in for /sys/devices/system/cpu/cpu1/power/pm_qos_resume_latency_us, on a
+    machine with a cpuidle driver (``DRIVER``: the setting reaches the idle loop)."""
     f = tmp_path / "cpu1" / "pm_qos_resume_latency_us"
     f.parent.mkdir()
     f.write_text(value + "\n")
+    _driver(tmp_path)
     return str(tmp_path / "cpu{cpu}" / "pm_qos_resume_latency_us"), f
+
+
+def _driver(tmp_path, name="haltpoll"):
+    """A stand-in for /sys/devices/system/cpu/cpuidle/current_driver."""
+    d = tmp_path / "current_driver"
+    d.write_text(name + "\n")
+    return str(d)
+
+
+def _poll(tmp_path, template, name="haltpoll"):
+    """PollWhenIdle(cpu) as the plan makes it, on the stand-ins."""
+    real, driver = R.PollWhenIdle, _driver(tmp_path, name)
+    return lambda cpu: real(cpu, template, tmp_path / "s", driver)
+
+
+def test_pm_qos_counts_only_through_a_cpuidle_driver(tmp_path):
+    assert R.pm_qos_effective(_driver(tmp_path, "haltpoll"))
+    assert R.pm_qos_effective(_driver(tmp_path, "acpi_idle"))
+    assert not R.pm_qos_effective(_driver(tmp_path, "none"))    # Firecracker: HLT regardless
+    assert not R.pm_qos_effective(str(tmp_path / "missing"))
+
+
+def _spinner_of(pid):
+    """(policy, affinity) of a running spinner, or None once it has ended."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            if f.read().rsplit(")", 1)[1].split()[0] == "Z":
+                return None
+        return os.sched_getscheduler(pid), os.sched_getaffinity(pid)
+    except (FileNotFoundError, ProcessLookupError):
+        return None
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="Linux scheduling classes")
+def test_without_a_cpuidle_driver_an_idle_spinner_keeps_the_cpu_polling(tmp_path):
+    """The setting would change nothing: a process spins on the CPU at SCHED_IDLE instead
+    (it runs only when nothing else there can), the sysfs file is left alone, and the
+    spinner ends at release."""
+    template, f = _qos(tmp_path, "0")
+    cpu = R.usable_cpus()[-1]
+    hold = R.PollWhenIdle(cpu, template, tmp_path / "s", _driver(tmp_path, "none"))
+    assert hold.hold() is None and hold.how == "spinner"
+    try:
+        assert _spinner_of(hold.spinner) == (os.SCHED_IDLE, {cpu})
+        assert f.read_text() == "0\n"
+    finally:
+        pid = hold.spinner
+        hold.release()
+    assert _spinner_of(pid) is None and hold.spinner is None
+    hold.release()   # twice (the loop's end, then atexit)
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="Linux scheduling classes")
+def test_the_idle_spinner_ends_with_a_killed_holder(tmp_path):
+    code = ("import sys; from hil_timing import realtime as R; "
+            f"h = R.PollWhenIdle({R.usable_cpus()[-1]}, driver={str(tmp_path / 'none')!r}); "
+            "assert h.hold() is None; print(h.spinner, flush=True); sys.stdin.read()")
+    holder = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        pid = int(holder.stdout.readline())
+        assert _spinner_of(pid) is not None
+    finally:
+        holder.kill()
+        holder.wait()
+    deadline = time.monotonic() + 5.0   # it looks for its parent every few milliseconds
+    while _spinner_of(pid) is not None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert _spinner_of(pid) is None
 
 
 def test_poll_when_idle_writes_na_and_restores_the_value_it_found(tmp_path):
     template, f = _qos(tmp_path, "0")
-    hold = R.PollWhenIdle(1, template, state_dir=tmp_path / "state")
-    assert hold.hold() is None
+    hold = R.PollWhenIdle(1, template, state_dir=tmp_path / "state",
+                          driver=_driver(tmp_path))
+    assert hold.hold() is None and hold.how == "pm_qos" and hold.spinner is None
     assert f.read_text() == "n/a"
     assert (tmp_path / "state" / "cpu1-pm_qos_resume_latency_us").read_text().strip() == "0"
     hold.release()
@@ -122,9 +197,9 @@ def test_poll_when_idle_writes_na_and_restores_the_value_it_found(tmp_path):
 def test_poll_when_idle_after_a_killed_holder_restores_the_original_value(tmp_path):
     template, f = _qos(tmp_path, "0")
     state = tmp_path / "state"
-    R.PollWhenIdle(1, template, state_dir=state).hold()   # never released: SIGKILL
+    R.PollWhenIdle(1, template, state_dir=state, driver=_driver(tmp_path)).hold()   # never released: SIGKILL
     assert f.read_text() == "n/a"
-    nxt = R.PollWhenIdle(1, template, state_dir=state)
+    nxt = R.PollWhenIdle(1, template, state_dir=state, driver=_driver(tmp_path))
     assert nxt.hold() is None and f.read_text() == "n/a"
     nxt.release()
     assert f.read_text() == "0"                           # what the first one found
@@ -133,12 +208,12 @@ def test_poll_when_idle_after_a_killed_holder_restores_the_original_value(tmp_pa
 def test_what_a_killed_holder_left_polling_is_restored_after_the_session(tmp_path):
     template, f = _qos(tmp_path, "0")
     state = tmp_path / "state"
-    R.PollWhenIdle(1, template, state_dir=state).hold()   # never released: SIGKILL
+    R.PollWhenIdle(1, template, state_dir=state, driver=_driver(tmp_path)).hold()   # never released: SIGKILL
     assert f.read_text() == "n/a"
     assert R.restore_leftovers(state, template) == [1]
     assert f.read_text() == "0" and not list(state.iterdir())
     assert R.restore_leftovers(state, template) == []     # nothing left the second time
-    hold = R.PollWhenIdle(1, template, state_dir=state)   # a clean holder leaves nothing
+    hold = R.PollWhenIdle(1, template, state_dir=state, driver=_driver(tmp_path))   # a clean holder leaves nothing
     hold.hold()
     hold.release()
     assert R.restore_leftovers(state, template) == [] and f.read_text() == "0"
@@ -146,16 +221,18 @@ def test_what_a_killed_holder_left_polling_is_restored_after_the_session(tmp_pat
 
 def test_poll_when_idle_leaves_a_setting_of_the_users_own_alone(tmp_path):
     template, f = _qos(tmp_path, "n/a")                   # set by hand, nothing saved
-    hold = R.PollWhenIdle(1, template, state_dir=tmp_path / "state")
+    hold = R.PollWhenIdle(1, template, state_dir=tmp_path / "state", driver=_driver(tmp_path))
     assert hold.hold() is None
     hold.release()
     assert f.read_text().strip() == "n/a"
 
 
 def test_poll_when_idle_not_permitted_is_one_warning_naming_the_key(tmp_path, monkeypatch, caplog):
+    """PM QoS not permitted and no idle spinner either (it could not run there)."""
     template = str(tmp_path / "missing{cpu}" / "pm_qos_resume_latency_us")
-    real = R.PollWhenIdle
-    monkeypatch.setattr(R, "PollWhenIdle", lambda cpu: real(cpu, template, tmp_path / "s"))
+    monkeypatch.setattr(R.PollWhenIdle, "_spin",
+                        lambda self: "no idle spinner: it could not run on CPU 1")
+    monkeypatch.setattr(R, "PollWhenIdle", _poll(tmp_path, template))
     monkeypatch.setattr(R, "_set_affinity", lambda *a: True)
     p = R.plan("plant", 1, 0, "python", idle="poll", cpus=[0, 1])
     with caplog.at_level(logging.WARNING, logger="realtime"):
@@ -171,8 +248,7 @@ def test_poll_when_idle_not_permitted_is_one_warning_naming_the_key(tmp_path, mo
 
 def test_the_plan_holds_polling_while_critical_and_gives_it_back_at_the_end(tmp_path, monkeypatch):
     template, f = _qos(tmp_path, "0")
-    real = R.PollWhenIdle
-    monkeypatch.setattr(R, "PollWhenIdle", lambda cpu: real(cpu, template, tmp_path / "s"))
+    monkeypatch.setattr(R, "PollWhenIdle", _poll(tmp_path, template))
     monkeypatch.setattr(R, "_set_affinity", lambda *a: True)
     p = R.plan("controller", 1, 0, "python", idle="poll", cpus=[0, 1])
     p.enter_critical()
