@@ -209,7 +209,7 @@ class PollWhenIdle:
                                   (os.POSIX_SPAWN_OPEN, 2, os.devnull, os.O_WRONLY, 0)],
                     setsid=True,   # a terminal's Ctrl-C is ours, not the spinner's
                     scheduler=(os.SCHED_OTHER, os.sched_param(0)))
-            except (AttributeError, OSError) as exc:
+            except (AttributeError, OSError, TypeError, ValueError) as exc:   # (no executable)
                 return f"no idle spinner: {_why(exc)}"
             os.close(w)
             w = -1
