@@ -90,10 +90,10 @@ try:
     os.sched_setaffinity(0, {cpu})
 except OSError:
     sys.exit(3)
-try:
+try:   # SCHED_IDLE or nothing: a nice-19 spinner could still delay a tick at normal priority
     os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
 except (AttributeError, OSError):
-    os.nice(19)
+    sys.exit(4)
 os.write(1, b"ready\\n")   # (one write: the parent may read and close at once)
 os.close(1)
 while os.getppid() == parent:
@@ -175,7 +175,7 @@ class PollWhenIdle:
         self.saved = _state_dir(state_dir) / f"cpu{cpu}{SAVED_SUFFIX}"
         self.driver = driver
         self.previous: str | None = None   # the value to restore (None: not held)
-        self.spinner = None                # the idle spinner's Popen (None: none)
+        self.spinner: int | None = None    # the idle spinner's pid (None: none)
         self.how: str | None = None        # "pm_qos" or "spinner" while held
 
     def hold(self) -> str | None:
@@ -195,7 +195,8 @@ class PollWhenIdle:
         spawned at normal scheduling (``posix_spawn``'s scheduler; glibc refuses SCHED_IDLE
         there, the spinner takes it itself): a child of this (SCHED_FIFO, pinned) thread
         would otherwise start at its priority on the shared realtime CPU, and its
-        interpreter's start-up would hold the other program's thread up."""
+        interpreter's start-up would hold the other program's thread up. It inherits this
+        thread's CPU (the spinner pins itself again)."""
         import select
         import sys
         r, w = os.pipe()
@@ -220,7 +221,7 @@ class PollWhenIdle:
                 os.close(w)
         if not ready:
             _end(pid)
-            return f"no idle spinner: it could not run on CPU {self.cpu}"
+            return f"no idle spinner: it could not run on CPU {self.cpu} at SCHED_IDLE"
         self.spinner = pid
         atexit.register(self.release)
         return None

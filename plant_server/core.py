@@ -268,7 +268,7 @@ class Plant:
         n_sub, h = self._substeps
         act = self.actuator
         lag = act.p.electrical_lag_s > 0.0
-        braked = self.p.brake_on_disable and not self.drives_enabled
+        braked = self.braked
         stops = self._stops_needed(dt_s)
         if self._compiled:
             duty_c = np.ascontiguousarray(duty, dtype=np.float64)

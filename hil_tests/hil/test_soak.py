@@ -106,8 +106,9 @@ def test_each_stale_trip_is_paired_with_a_floor_stall_at_that_moment():
     assert "stale-data e-stops" in text and "1 of 3 with the probe stalled > 5 ms" in text
     assert "takes a whole core" in text and "load average" in text
     # a report without the count (saved before it existed) says so instead of "None"
-    assert r["velocity_holds"] is None and "None" not in text
-    assert "not counted (a result saved before the count existed)" in text
+    holds = next(line for line in text.splitlines() if "velocity held" in line)
+    assert r["velocity_holds"] is None
+    assert holds.endswith("not counted (a result saved before the count existed)"), holds
     rep = _report([10.0])
     rep["timing"]["velocity_holds"] = 7
     r = summarize(rep, op, {"t0": 99.0, "t1": 161.0}, [probe], minutes=1, floor_mode="during",
