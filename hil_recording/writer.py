@@ -321,16 +321,17 @@ class PlantRecorder(RecordWriter):
             self._arm_todo.append((tick, state.t_s, wall, state.q_rad))
 
     def wire_frame(self, direction: str, frame: Any, t_s: float, data: bytes | None = None,
-                   tick: int | None = None) -> None:
-        """A frame the plant sent (downstream, with its bytes) or decoded (upstream)."""
+                   tick: int | None = None, wall_s: float | None = None) -> None:
+        """A frame the plant sent (downstream, with its bytes) or decoded (upstream);
+        ``wall_s``: when it was sent or received, if not now (a record made later)."""
         tick = self.tick_now if tick is None else tick
+        wall = time.time() if wall_s is None else wall_s
         if direction == "downstream":
             if data is None:
                 from protocol.codec import encode
                 data = encode(frame, self.wire)
-            self.log.append_tail(self._sent, (tick, t_s, time.time()), data)
+            self.log.append_tail(self._sent, (tick, t_s, wall), data)
             return
-        wall = time.time()
         w = self.log
         with w.lock:
             if w.failed:
@@ -391,6 +392,7 @@ class ControllerRecorder(RecordWriter):
         self._rx_rows = 0
         self._rx_ids: dict[int, tuple] = {}
         self._rx_order: collections.deque = collections.deque()
+        self._rx_pending: list = []   # (frame, at, wall) received, not packed yet
         self._k = 0
         self._t = 0.0
         super().__init__(**kw)
@@ -420,6 +422,8 @@ class ControllerRecorder(RecordWriter):
              rtt_s: float = math.nan) -> None:
         """After ``Firmware.tick(k, t_s, frame) -> out`` (a ``TickOutput``): append one
         record, read from ``out`` only."""
+        if self._rx_pending:
+            self._pack_received()
         frame = out.frame
         frame_row = -1 if frame is None else self._rx_ids.get(id(frame), (None, -2))[1]
         wall = time.time()
@@ -447,36 +451,54 @@ class ControllerRecorder(RecordWriter):
             w.off = off + p.size
 
     def wire_frame(self, direction: str, frame: Any, data: bytes | None = None) -> None:
-        """``PlantLink.on_wire``: a state frame decoded (downstream) or a command sent."""
-        if direction != "downstream":
-            if data is None:
-                from protocol.codec import encode
-                data = encode(frame, self.wire)
-            self.log.append_tail(self._tx, (self.ticks_recorded, time.time()), data)
+        """``PlantLink.on_wire``: a state frame decoded (downstream) or a command sent.
+
+        A state frame is only noted here (with its wall time and tick ordinal): it is packed
+        at the next command sent or tick record, which come after the command left. The
+        frame arrives on the control loop's critical path (between the state and the tick
+        that answers it); packing it there cost the lockstep step ~5 us in place (cold
+        caches), about half of what recording cost the loop (docs/benchmarks.md)."""
+        if direction == "downstream":
+            self._rx_pending.append((frame, self.ticks_recorded, time.time()))
             return
-        row = self._rx_rows
-        self._rx_rows = row + 1
-        self._rx_ids[id(frame)] = (frame, row)   # the frame is held: its id stays unique
-        self._rx_order.append(id(frame))
-        if len(self._rx_order) > RX_MEMORY:
-            self._rx_ids.pop(self._rx_order.popleft(), None)
-        wall = time.time()
-        w = self.log
-        with w.lock:
-            if w.failed:
-                return
-            p = self._rx
-            off = w.off
-            if off + p.size > w.cap:
-                off = w.room(p.size)
-            p.st.pack_into(w.buf, off, RAW.STATE_RECEIVED, 0, p.size - 8, self.ticks_recorded,
-                           wall, frame.seq, frame.ack, frame.sim_time_s, frame.flags)
-            i = (off >> 3) + p.vec
-            n = self.n
-            f64 = w.f64
-            f64[i:i + n] = frame.q_rad
-            f64[i + n:i + 2 * n] = frame.tau_nm
-            w.off = off + p.size
+        if self._rx_pending:
+            self._pack_received()
+        if data is None:
+            from protocol.codec import encode
+            data = encode(frame, self.wire)
+        self.log.append_tail(self._tx, (self.ticks_recorded, time.time()), data)
+
+    def _pack_received(self) -> None:
+        """(Control thread.) The state frames noted since the last command or tick, each as
+        its record, in the order they arrived (their rows in the wire table)."""
+        pending, self._rx_pending = self._rx_pending, []
+        w, p, n = self.log, self._rx, self.n
+        ids, order = self._rx_ids, self._rx_order
+        for frame, at, wall in pending:
+            row = self._rx_rows
+            self._rx_rows = row + 1
+            ids[id(frame)] = (frame, row)   # the frame is held: its id stays unique
+            order.append(id(frame))
+            if len(order) > RX_MEMORY:
+                ids.pop(order.popleft(), None)
+            with w.lock:
+                if w.failed:
+                    continue
+                off = w.off
+                if off + p.size > w.cap:
+                    off = w.room(p.size)
+                p.st.pack_into(w.buf, off, RAW.STATE_RECEIVED, 0, p.size - 8, at, wall,
+                               frame.seq, frame.ack, frame.sim_time_s, frame.flags)
+                i = (off >> 3) + p.vec
+                f64 = w.f64
+                f64[i:i + n] = frame.q_rad
+                f64[i + n:i + 2 * n] = frame.tau_nm
+                w.off = off + p.size
+
+    def close(self, end: dict | None = None) -> None:
+        if self._rx_pending and not self._closed:
+            self._pack_received()   # frames received after the last tick
+        super().close(end)
 
     def fw_event(self, kind: str, text: str, tick: int, t_s: float,
                  data: dict | None = None) -> None:

@@ -28,6 +28,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 
 from protocol import CommandFrame, StateFrame, encode
 
@@ -370,23 +371,33 @@ class PlantLoop:
 
     def _lockstep_command(self, rt, frame: CommandFrame | None, problem: str | None) -> bool:
         """Under the lock: step one period, answer with the state. False if the connection
-        is to end (the controller ran ahead, or the plant failed)."""
-        self._count_command(frame)
+        is to end (the controller ran ahead, or the plant failed).
+
+        The command is recorded after the answer left (with the time and tick it arrived
+        at): in lockstep the controller waits for that answer, and the record packed before
+        the step cost each step ~3 us in place."""
+        self.stats.commands += 1
+        arrived = (self.plant.t_s, self.endpoint.seq - 1, time.time())
         try:
-            state_frame, problem = self.endpoint.lockstep(frame, problem, deduplicated=True)
-        except (PlantDiverged, PlantEnded) as exc:
-            self._diverged(exc)
-            return False
-        self._seq_stats()
-        self.stats.steps += 1
-        # a command already here, before the state it should answer was sent, is one ahead
-        early = self.endpoint.early(rt.receive(LOCKSTEP_MAX_FRAMES))
-        if early:
-            self.stats.commands += early
-            self.close(rt, f"{self.endpoint.early_reason()}; closing the connection, the "
-                           "plant keeps its state")
-            return False
-        self._send(rt, state_frame, self.plant.state)
+            try:
+                state_frame, problem = self.endpoint.lockstep(frame, problem, deduplicated=True)
+            except (PlantDiverged, PlantEnded) as exc:
+                self._diverged(exc)
+                return False
+            self._seq_stats()
+            self.stats.steps += 1
+            # a command already here, before the state it should answer was sent, is one ahead
+            early = self.endpoint.early(rt.receive(LOCKSTEP_MAX_FRAMES))
+            if early:
+                self.stats.commands += early
+                self.close(rt, f"{self.endpoint.early_reason()}; closing the connection, the "
+                               "plant keeps its state")
+                return False
+            self._send(rt, state_frame, self.plant.state)
+        finally:
+            if frame is not None and self.recorder is not None:
+                t_s, tick, wall = arrived
+                self.recorder.wire_frame("upstream", frame, t_s, tick=tick, wall_s=wall)
         self._rejected(problem)
         return True
 

@@ -154,6 +154,40 @@ def test_wire_frames_are_the_bytes_handed_over(recorded):
     np.testing.assert_array_equal(rec.wire[R.WIRE_COMMAND_SENT].tick[:TICKS], np.arange(TICKS))
 
 
+def test_state_frames_are_stamped_on_arrival_and_kept_in_order_to_the_end(tmp_path):
+    """The controller notes a state frame as it arrives and packs it after the command
+    that answers it (off the lockstep critical path): the records keep the arrival's wall
+    time and tick ordinal, come before that command, and a frame received after the last
+    command is still in the part when it closes."""
+    from hil_recording import rawlog as RAW
+
+    crec = R.ControllerRecorder(path=tmp_path / "c.raw", recording_id="t", n=6,
+                                config_text="", flush_interval_s=3600.0)
+    frames = [StateFrame(np.full(6, 0.1 * i), np.full(6, -1.0 * i), seq=i, ack=i,
+                         sim_time_s=1e-3 * i) for i in range(3)]
+    cmd = CommandFrame(np.full(6, 0.25))
+    arrived = []
+    for i, frame in enumerate(frames):
+        arrived.append(time.time())
+        crec.wire_frame("downstream", frame)
+        time.sleep(0.02)   # packed later, stamped now
+        if i == 0:
+            crec.wire_frame("upstream", cmd, encode(cmd))
+    crec.close()
+    log = RAW.open_raw(tmp_path / "c.raw")
+    chunk = next(RAW.read_chunks(log))
+    rx = chunk.fixed[RAW.STATE_RECEIVED]
+    assert rx["seq"].tolist() == [0, 1, 2]
+    np.testing.assert_array_equal(rx["q_rad"], [f.q_rad for f in frames])
+    np.testing.assert_array_equal(rx["tau_nm"], [f.tau_nm for f in frames])
+    assert rx["at"].tolist() == [0, 0, 0]
+    for wall, t in zip(rx["wall_s"], arrived):
+        assert t <= wall < t + 0.015, (wall, t)
+    # the first frame's record comes before the command, the later two after it
+    rx_at, tx_at = chunk.order[RAW.STATE_RECEIVED], chunk.order[RAW.COMMAND_SENT]
+    assert rx_at[0] < tx_at[0] < rx_at[1] < rx_at[2]
+
+
 def test_events_static_and_end_markers_round_trip(recorded):
     cfg, _, _, s, request, rec = recorded
     states = [e.data for e in rec.role_events("controller", "state")]
