@@ -454,10 +454,11 @@ class ControllerRecorder(RecordWriter):
         """``PlantLink.on_wire``: a state frame decoded (downstream) or a command sent.
 
         A state frame is only noted here (with its wall time and tick ordinal): it is packed
-        at the next command sent or tick record, which come after the command left. The
-        frame arrives on the control loop's critical path (between the state and the tick
-        that answers it); packing it there cost the lockstep step ~5 us in place (cold
-        caches), about half of what recording cost the loop (docs/benchmarks.md)."""
+        at the next command sent, tick record or event, which come after the command left.
+        The frame arrives on the control loop's critical path (between the state and the
+        tick that answers it), where packing it cost the lockstep step more than the
+        tight-loop figure (cold caches; docs/benchmarks.md, "Records made after the
+        reply")."""
         if direction == "downstream":
             self._rx_pending.append((frame, self.ticks_recorded, time.time()))
             return
@@ -504,6 +505,8 @@ class ControllerRecorder(RecordWriter):
                  data: dict | None = None) -> None:
         """``Firmware.on_event``: a transition, a gain change or a refusal, with the
         structured entry the firmware passes (a gain change's with its first key)."""
+        if self._rx_pending:
+            self._pack_received()   # (events are rare: the file stays in arrival order)
         if kind == "refusal":
             t_s = None   # (as recorded before: a refusal row carries its tick only)
         self._event(kind, text, tick, t_s, self.ticks_recorded, data,
@@ -512,6 +515,8 @@ class ControllerRecorder(RecordWriter):
 
     def admin(self, req: dict, reply: dict) -> None:
         """An admin request applied at a tick boundary (re-applied by ``--check``)."""
+        if self._rx_pending:
+            self._pack_received()
         text = (f"admin {json.dumps(req, separators=(',', ':'))} -> "
                 f"{'ok' if reply.get('ok') else reply.get('error', 'refused')}")
         self._event("admin", text, None, None, self.ticks_recorded,
@@ -520,6 +525,8 @@ class ControllerRecorder(RecordWriter):
     def link_event(self, code: str, cause: str) -> None:
         """What the executive told the firmware about the link (``link_up``, a loss code,
         ``shutdown``); re-applied by ``--check`` (with a link reset on ``link_up``)."""
+        if self._rx_pending:
+            self._pack_received()   # (and a reconnect's wait does not hold them in memory)
         self._event("link", f"link {code}: {cause}", None, None, self.ticks_recorded,
                     {"code": code, "cause": cause}, "INFO" if code == "link_up" else "WARN")
 

@@ -375,7 +375,8 @@ class PlantLoop:
 
         The command is recorded after the answer left (with the time and tick it arrived
         at): in lockstep the controller waits for that answer, and the record packed before
-        the step cost each step ~3 us in place."""
+        the step lengthened every step (docs/benchmarks.md, "Records made after the
+        reply"). The ``finally`` records it exactly once on every path out, as before."""
         self.stats.commands += 1
         arrived = (self.plant.t_s, self.endpoint.seq - 1, time.time())
         try:

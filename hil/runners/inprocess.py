@@ -10,6 +10,7 @@ here gives the same command frames as ``hil up --mode lockstep`` with the same c
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 from controller_target.executive import Executive
@@ -75,6 +76,7 @@ class MemoryLockstepLink:
         self._state = s.endpoint.state_frame(s.plant.state)   # the plant's frame to send next
         self._given = None                                    # the one the controller got
         self._sent: tuple | None = None                       # (k, bytes) not stepped yet
+        self._command: tuple | None = None                    # stepped, not recorded yet
 
     def connect(self, timeout_s: float, backoff_s: float = 0.0, backoff_max_s: float = 0.0,
                 should_stop=None) -> None:
@@ -92,6 +94,7 @@ class MemoryLockstepLink:
         if prec is not None:
             prec.wire_frame("downstream", state, state.sim_time_s, data, state.seq)
             prec.plant_state(state.seq, self.s.plant.state)
+            self.record_command()
         self.dec_state.feed(data)
         self._given = frame = self.dec_state.next_frame()
         if self.on_wire is not None:
@@ -107,6 +110,14 @@ class MemoryLockstepLink:
         self._seq += 1
         return cmd
 
+    def record_command(self) -> None:
+        """The plant's record of the command it stepped last (made after the state frame
+        that answers it, as ``PlantLoop._lockstep_command`` makes it)."""
+        if self._command is not None:
+            frame, t_s, tick, wall = self._command
+            self._command = None
+            self.prec.wire_frame("upstream", frame, t_s, tick=tick, wall_s=wall)
+
     def flush(self) -> None:
         """The plant takes the command sent last (if any) and steps one period."""
         if self._sent is None:
@@ -116,8 +127,8 @@ class MemoryLockstepLink:
         self.dec_cmd.feed(data)
         received = self.dec_cmd.next_frame()
         s = self.s
-        if self.prec is not None:
-            self.prec.wire_frame("upstream", received, s.plant.t_s, tick=s.endpoint.seq - 1)
+        if self.prec is not None:   # recorded after the state it earns, as the plant does
+            self._command = (received, s.plant.t_s, s.endpoint.seq - 1, time.time())
         if self.on_step is not None:
             self.on_step(k, self._given, received)
         self._state, _ = s.endpoint.lockstep(received)
@@ -140,5 +151,7 @@ def run_lockstep(cfg: Config, duration_s: float | None = None, *, on_step=None,
     loop = Executive(cfg, s.firmware, link, recorder=crec, timing=False, max_ticks=max_steps)
     loop.run_lockstep(duration)
     link.flush()   # the plant applies the last command
+    if prec is not None:
+        link.record_command()
     s.loop = loop  # type: ignore[attr-defined]
     return s

@@ -57,10 +57,10 @@ def recorded_session(tmp_path: Path, ticks: int = TICKS):
         cap.plant.append((tick, state))
         p_state(tick, state)
 
-    def plant_wire(direction, frame, t_s, data=None, tick=None):
+    def plant_wire(direction, frame, t_s, data=None, tick=None, **kw):
         (cap.sent if direction == "downstream" else cap.got).append(
             data if data is not None else encode(frame))
-        p_wire(direction, frame, t_s, data, tick)
+        p_wire(direction, frame, t_s, data, tick, **kw)
 
     def ctrl_tick(out, lat, comp, rtt):
         fw = crec.fw   # the firmware itself: the row must hold what it had after the tick
@@ -165,27 +165,44 @@ def test_state_frames_are_stamped_on_arrival_and_kept_in_order_to_the_end(tmp_pa
                                 config_text="", flush_interval_s=3600.0)
     frames = [StateFrame(np.full(6, 0.1 * i), np.full(6, -1.0 * i), seq=i, ack=i,
                          sim_time_s=1e-3 * i) for i in range(3)]
+    s = run_lockstep(Config(), 0, max_steps=3)   # a firmware in a running state
+    fw = s.firmware
+    crec = R.ControllerRecorder(path=tmp_path / "c.raw", recording_id="t", n=6,
+                                config_text="", flush_interval_s=3600.0)
+    frames = [StateFrame(np.full(6, 0.1 * i), np.full(6, -1.0 * i), seq=i, ack=i,
+                         sim_time_s=1e-3 * i) for i in range(4)]
     cmd = CommandFrame(np.full(6, 0.25))
     arrived = []
-    for i, frame in enumerate(frames):
+
+    def receive(i):
         arrived.append(time.time())
-        crec.wire_frame("downstream", frame)
-        time.sleep(0.02)   # packed later, stamped now
-        if i == 0:
-            crec.wire_frame("upstream", cmd, encode(cmd))
+        crec.wire_frame("downstream", frames[i])
+        time.sleep(0.025)   # packed later, stamped now
+
+    receive(0)
+    crec.wire_frame("upstream", cmd, encode(cmd))   # a command: frame 0 is packed first
+    receive(1)
+    out = fw.tick(fw.tick_k + 1, fw.t_s + fw.T, frames[1])
+    crec.tick(out)                                  # a tick with no command (realtime)
+    receive(2)
+    crec.link_event("shutdown", "test")             # an event after frame 2 came
+    receive(3)                                      # after the last tick and command
     crec.close()
     log = RAW.open_raw(tmp_path / "c.raw")
     chunk = next(RAW.read_chunks(log))
     rx = chunk.fixed[RAW.STATE_RECEIVED]
-    assert rx["seq"].tolist() == [0, 1, 2]
+    assert rx["seq"].tolist() == [0, 1, 2, 3]
     np.testing.assert_array_equal(rx["q_rad"], [f.q_rad for f in frames])
     np.testing.assert_array_equal(rx["tau_nm"], [f.tau_nm for f in frames])
-    assert rx["at"].tolist() == [0, 0, 0]
+    assert rx["at"].tolist() == [0, 0, 1, 1]        # the tick ordinal when each came
     for wall, t in zip(rx["wall_s"], arrived):
-        assert t <= wall < t + 0.015, (wall, t)
-    # the first frame's record comes before the command, the later two after it
+        assert t <= wall < t + 0.02, (wall, t)
+    tick = chunk.fixed[RAW.TICK]
+    assert tick["frame_row"].tolist() == [1]        # the tick names the frame it was given
+    # the order of the records is the order things happened
     rx_at, tx_at = chunk.order[RAW.STATE_RECEIVED], chunk.order[RAW.COMMAND_SENT]
-    assert rx_at[0] < tx_at[0] < rx_at[1] < rx_at[2]
+    tick_at, ev_at = chunk.order[RAW.TICK], chunk.order[RAW.EVENT]
+    assert rx_at[0] < tx_at[0] < rx_at[1] < tick_at[0] < rx_at[2] < ev_at[-1] < rx_at[3]
 
 
 def test_events_static_and_end_markers_round_trip(recorded):
