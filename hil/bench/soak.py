@@ -81,6 +81,7 @@ class Operator:
     resets: int = 0
     restarts: int = 0                  # start after the scenario ended (looping)
     recover_errors: list = field(default_factory=list)
+    poll_error_texts: list = field(default_factory=list)   # (t_s, why) of the first 20
     minutes: list = field(default_factory=list)   # one status timing row per minute
     loads: list = field(default_factory=list)
     _kp0: float | None = None
@@ -90,6 +91,7 @@ class Operator:
     _next_load: float = 0.0
     _t_begin: float = 0.0
     _t_s: float = 0.0
+    _why: str | None = None
 
     def begin(self) -> None:
         self._t_begin = time.perf_counter()
@@ -98,9 +100,11 @@ class Operator:
         self._next_load = self._t_begin + LOAD_EVERY_S
 
     def _ask(self, req: dict, timeout_s: float = 2.0) -> dict | None:
+        self._why = None
         try:
             return request(self.admin, req, timeout_s=timeout_s, token_file=self.token_file)
-        except UserError:
+        except UserError as exc:
+            self._why = str(exc)
             return None
 
     def poll(self) -> None:
@@ -111,6 +115,10 @@ class Operator:
             if self._t_s < self.end_s - 1.0:
                 self.polls += 1
                 self.poll_errors += 1
+                if len(self.poll_error_texts) < 20:
+                    why = self._why if st is None else st.get("error", "refused")
+                    self.poll_error_texts.append(
+                        (round(self._t_s, 3), f"{why} (after {(t_recv - t_send) * 1e3:.0f} ms)"))
             return
         self.polls += 1
         self._t_s = st["t_s"]
@@ -565,6 +573,7 @@ def summarize(rep: dict, op: Operator, span: dict, probes: list[dict], *, minute
         "recorded": {"path": str(record), "bytes": size} if record is not None else False,
         "realtime_settings": rep.get("realtime_settings"),
         "operator": {"status_polls": op.polls, "status_errors": op.poll_errors,
+                     "status_error_texts": op.poll_error_texts,
                      "status_reply_ms": _pct(op.reply_ms), "gain_changes": op.gain_sets,
                      "gain_changes_refused": op.gain_refused,
                      "gain_changes_in_report": len(rep.get("gain_changes", [])),

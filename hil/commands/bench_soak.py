@@ -46,6 +46,8 @@ def render(r: dict) -> str:
                                           f"MB{'' if rec.get('kept', True) else ', removed'})"),
         ("status polls (every 0.3 s)", f"{op['status_polls']} ({op['status_errors']} failed), "
                                        f"reply p50/p99/max {_q(op['status_reply_ms'], ('p50', 'p99', 'max'))} ms"),
+        *((f"  status poll failed at t = {t:g} s", why)
+          for t, why in op.get("status_error_texts", [])[:5]),
         ("gain changes (kp, and back)", f"{op['gain_changes']} ({op['gain_changes_refused']} "
                                         "refused)"),
         (f"floor: bare spin loop, {fl['mode']}", f"{fl['covered_s']:g} s covered, "

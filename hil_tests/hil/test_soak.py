@@ -116,6 +116,26 @@ def test_each_stale_trip_is_paired_with_a_floor_stall_at_that_moment():
     assert r["velocity_holds"] == 7 and "not counted" not in render(r)
 
 
+def test_a_failed_status_poll_is_counted_with_its_reason():
+    import socket
+
+    with socket.socket() as s:   # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    op = Operator(("127.0.0.1", port), None)
+    op.poll()
+    assert op.polls == 1 and op.poll_errors == 1 and op.reply_ms == []
+    (t_s, why), = op.poll_error_texts
+    assert t_s == 0.0 and f"127.0.0.1:{port}" in why and "after" in why, why
+    probe = _probe(100.0, 140.0, [])
+    r = summarize(_report([]), op, {"t0": 99.0, "t1": 161.0}, [probe], minutes=1,
+                  floor_mode="during", record=None, hold=False,
+                  loads=([1.0, 1.0, 1.0], [1.5], [2.0, 1.0, 1.0]))
+    assert r["operator"]["status_errors"] == 1
+    line = next(l for l in render(r).splitlines() if "status poll failed at t = 0 s" in l)
+    assert why in line
+
+
 def test_a_drives_off_trip_is_paired_with_the_stall_that_starved_the_plants_watchdog():
     """The plant's drive watchdog trips when no command reached it for 50 ms, and the
     firmware e-stops (drives_off) once it has seen no torque for its value in ms: the stall
