@@ -175,6 +175,10 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--floor-minutes {args.floor_minutes:g}: expected a length > 0 minutes, "
                         "with --floor-separately (the default), not --floor-during",
                         exit_code=2)
+    from hil.scenarios.assemble import effective_config, parse_set
+    # the session's config as hil up will build it: a bad --set is refused now, not after
+    # the first half of the floor probe (ConfigError: one line, exit 2)
+    effective_config(None, "default", parse_set(args.set))
     say = (lambda text: None) if args.json else (
         lambda text: print(f"hil bench soak: {text}", file=sys.stderr, flush=True))
     result = run_soak(args.minutes, record=args.record, floor_separately=not args.floor_during,

@@ -370,6 +370,17 @@ def test_a_session_that_cannot_start_says_why_in_one_line(tmp_path):
     assert "the soak session did not start" in line and "controller.cpu = 99" in line
 
 
+def test_a_bad_set_is_refused_before_the_floor_probe_starts():
+    # the probe alone takes half the soak's floor time first: a typo must not wait for it
+    r = subprocess.run([sys.executable, "-m", "hil", "bench", "soak", "--minutes", "10",
+                        "--set", "record.nope=1"],
+                       cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip().splitlines() == [
+        "hil bench: error: unknown config key 'record.nope' Known keys here: path, "
+        "flush_interval_s, recording_id, viewer, grpc_port, web_port, arm_rate_hz"], r.stderr
+
+
 def test_a_ctrl_c_as_the_second_probe_starts_stops_the_first(monkeypatch, tmp_path):
     # the spin probe runs in its own session and ignores SIGINT: left running, it would
     # spin a core for the whole soak's length after the soak was interrupted

@@ -155,16 +155,13 @@ def test_wire_frames_are_the_bytes_handed_over(recorded):
 
 
 def test_state_frames_are_stamped_on_arrival_and_kept_in_order_to_the_end(tmp_path):
-    """The controller notes a state frame as it arrives and packs it after the command
-    that answers it (off the lockstep critical path): the records keep the arrival's wall
-    time and tick ordinal, come before that command, and a frame received after the last
-    command is still in the part when it closes."""
+    """The controller notes a state frame as it arrives and packs it at the next command,
+    tick or event (off the lockstep critical path): the records keep the arrival's wall
+    time and tick ordinal, the tick names the frame it was given, the file keeps the order
+    things happened in, and a frame received after the last tick is still in the part
+    when it closes."""
     from hil_recording import rawlog as RAW
 
-    crec = R.ControllerRecorder(path=tmp_path / "c.raw", recording_id="t", n=6,
-                                config_text="", flush_interval_s=3600.0)
-    frames = [StateFrame(np.full(6, 0.1 * i), np.full(6, -1.0 * i), seq=i, ack=i,
-                         sim_time_s=1e-3 * i) for i in range(3)]
     s = run_lockstep(Config(), 0, max_steps=3)   # a firmware in a running state
     fw = s.firmware
     crec = R.ControllerRecorder(path=tmp_path / "c.raw", recording_id="t", n=6,
